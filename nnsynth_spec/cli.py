@@ -1,0 +1,158 @@
+"""``nnsynth-check``: the command line. The only module that prints; it owns the exit codes.
+
+Exit codes: 0 success (later: certified) · 1 not certified · 2 bad input · 3 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from pathlib import Path
+from typing import Sequence, TextIO
+
+from . import __version__
+from .diagnostics import Diagnostic, InputFileError
+from .model import Model, format_model, load_model
+from .spec import Spec, format_spec, load_spec
+
+EXIT_OK, EXIT_NOT_CERTIFIED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="nnsynth-check",
+        description="NN-guided controller synthesis for stochastic systems, with certificates.",
+        epilog="Run 'nnsynth-check COMMAND --help' for the options of a command.",
+    )
+    p.add_argument("--version", action="version", version=f"nnsynth {__version__}")
+    p.add_argument("--debug", action="store_true", help="show a traceback on internal errors")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    parse = sub.add_parser(
+        "parse", help="validate a model (.nnm) or a spec (.ltl) and pretty-print it",
+        description="Validate a model or a specification, print it in canonical form (it parses back "
+                    "to the same thing) with its grid sizes as comments. A spec is checked against its "
+                    "model: give --model, or keep exactly one .nnm file in the spec's folder.",
+    )
+    parse.add_argument("file", metavar="FILE", help="a .nnm model or a .ltl specification")
+    parse.add_argument("--model", metavar="MODEL", help="the model a spec refers to")
+    parse.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+    return p
+
+
+def _is_spec(path: Path) -> bool:
+    if path.suffix == ".ltl":
+        return True
+    if path.suffix == ".nnm":
+        return False
+    try:  # other names: a model starts with the keyword 'model'
+        for line in path.read_text(encoding="utf-8").splitlines():
+            stripped = line.split("#", 1)[0].strip()
+            if stripped:
+                return not stripped.startswith("model")
+    except (OSError, UnicodeDecodeError):
+        return False
+    return False
+
+
+def _model_for(spec_path: Path, given: str | None) -> Path:
+    if given is not None:
+        return Path(given)
+    candidates = sorted(spec_path.parent.glob("*.nnm"))
+    if len(candidates) == 1:
+        return candidates[0]
+    where = spec_path.parent or Path(".")
+    found = "none" if not candidates else ", ".join(c.name for c in candidates)
+    raise InputFileError(f"a specification needs its model to resolve names ({where} holds {found})",
+                         hint=f"give it: nnsynth-check parse {spec_path} --model MODEL.nnm")
+
+
+def grid_summary(model: Model) -> str:
+    cells = " x ".join(str(n) for n in model.cell_counts)
+    points = " x ".join(str(n) for n in model.input_counts)
+    return (f"{model.n_cells} cells x {model.n_inputs} inputs "
+            f"(cells {cells}; input points {points}; {model.n_cells * model.n_inputs} state-action pairs)")
+
+
+def _print_warnings(items: Sequence[Diagnostic], err: TextIO) -> None:
+    for w in items:
+        print(w.render(), file=err)
+
+
+def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    path = Path(args.file)
+    if not path.exists():
+        raise InputFileError(f"no such file: {path}", hint="check the path")
+    if _is_spec(path):
+        model_path = _model_for(path, args.model)
+        model = load_model(model_path)
+        spec = load_spec(path, model)
+        _print_warnings(model.warnings + spec.warnings, err)
+        out.write(render_spec(spec, model, path, model_path))
+    else:
+        if args.model is not None:
+            raise InputFileError(f"{path} is a model; --model is for specifications",
+                                 hint="drop --model, or give a .ltl file")
+        model = load_model(path)
+        _print_warnings(model.warnings, err)
+        out.write(render_model(model, path))
+    return EXIT_OK
+
+
+def render_model(model: Model, path: Path) -> str:
+    sigma = ", ".join(f"{s:.6g}" for s in model.std)
+    kind, values = model.truncation
+    trunc = (f"cutoff probability {values[0]:.3g} per dimension" if kind == "probability"
+             else "cutoff radius " + ", ".join(f"{v:.6g}" for v in values))
+    default = " (the default)" if model.cutoff is None else ""
+    head = [f"# {path}: valid model '{model.name}'",
+            f"# grid: {grid_summary(model)}",
+            f"# noise: Gaussian, std per state [{sigma}]; {trunc}{default}", ""]
+    return "\n".join(head) + format_model(model, annotate=True)
+
+
+def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
+    depth = spec.depth
+    depth_text = "unbounded" if depth is None else str(depth)
+    where = "from every init cell" if spec.threshold.everywhere else "on the average over init"
+    init = "all cells" if spec.init is None else "the cells satisfying init"
+    head = [f"# {path}: valid specification for model '{model.name}' ({model_path})",
+            f"# model grid: {grid_summary(model)}",
+            f"# horizon {spec.horizon}{'' if spec.horizon_declared else ' (the formula depth)'}: "
+            f"the trace is x_0 .. x_{spec.horizon}; bounded depth of the formula: {depth_text}",
+            f"# threshold: probability >= {spec.threshold.p:g} {where}; init: {init}", ""]
+    return "\n".join(head) + format_spec(spec)
+
+
+def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: TextIO | None = None) -> int:
+    out = out or sys.stdout
+    err = err or sys.stderr
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: usage errors are bad input
+        return EXIT_BAD_INPUT if exc.code not in (0, None) else EXIT_OK
+    try:
+        if args.command == "parse":
+            return cmd_parse(args, out, err)
+        raise AssertionError(f"unhandled command {args.command}")
+    except Diagnostic as d:
+        print(d.render(), file=err)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=err)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
+        if debug:
+            traceback.print_exc(file=err)
+        else:
+            print(f"internal error: {type(exc).__name__}: {exc}\n"
+                  "  this is a bug in nnsynth; run again with --debug for the traceback and report it",
+                  file=err)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,202 @@
+"""Source positions and user-facing diagnostics.
+
+Every mistake in a user's file becomes a :class:`Diagnostic`: ``file:line:col: error: message``,
+the source line, a caret under the offending text and, where we can guess, a hint. The CLI prints
+them and exits 2; nothing a user wrote ever produces a traceback.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+
+@dataclass(frozen=True)
+class Source:
+    """The text of one input file (or a string given in code), kept so messages can quote it."""
+
+    path: str
+    text: str = field(repr=False)
+
+    @classmethod
+    def read(cls, path: str | Path) -> "Source":
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise InputFileError(f"no such file: {p}", hint="check the path") from None
+        except IsADirectoryError:
+            raise InputFileError(f"{p} is a folder, not a file") from None
+        except UnicodeDecodeError as exc:
+            raise InputFileError(f"{p} is not UTF-8 text (byte {exc.start})") from None
+        except OSError as exc:
+            raise InputFileError(f"cannot read {p}: {exc.strerror}") from None
+        return cls(str(path), text)
+
+    def line(self, number: int) -> str:
+        lines = self.text.splitlines()
+        return lines[number - 1] if 1 <= number <= len(lines) else ""
+
+    @property
+    def directory(self) -> Path:
+        return Path(self.path).parent
+
+
+@dataclass(frozen=True)
+class Span:
+    """A region of a source file; lines and columns are 1-based, the end column exclusive."""
+
+    source: Source = field(compare=False, repr=False)
+    line: int
+    column: int
+    end_line: int
+    end_column: int
+
+    @classmethod
+    def at_end(cls, source: Source) -> "Span":
+        lines = source.text.splitlines() or [""]
+        last = len(lines)
+        col = len(lines[-1]) + 1
+        return cls(source, last, col, last, col + 1)
+
+    def to(self, other: "Span") -> "Span":
+        return Span(self.source, self.line, self.column, other.end_line, other.end_column)
+
+    def __str__(self) -> str:
+        return f"{self.source.path}:{self.line}:{self.column}"
+
+
+class Diagnostic(Exception):
+    """A problem in a user's input, with its position. Subclasses say which stage found it.
+
+    ``code`` is stable (documented in docs/language.md), ``message`` is one line, ``hint`` says what
+    to do. ``also`` carries further problems found in the same pass, so a user sees them all at once.
+    """
+
+    severity = "error"
+
+    def __init__(
+        self,
+        message: str,
+        span: Span | None = None,
+        *,
+        hint: str | None = None,
+        code: str = "E000",
+        also: Sequence["Diagnostic"] = (),
+    ) -> None:
+        super().__init__(message)
+        self.message = message
+        self.span = span
+        self.hint = hint
+        self.code = code
+        self.also = tuple(also)
+
+    @property
+    def path(self) -> str | None:
+        return self.span.source.path if self.span else None
+
+    @property
+    def line(self) -> int | None:
+        return self.span.line if self.span else None
+
+    @property
+    def column(self) -> int | None:
+        return self.span.column if self.span else None
+
+    def render_one(self) -> str:
+        """This diagnostic alone: location line, quoted source with a caret, hint."""
+        head = f"{self.severity}[{self.code}]: {self.message}"
+        if self.span is None:
+            out = [head]
+        else:
+            out = [f"{self.span}: {head}"]
+            text = self.span.source.line(self.span.line)
+            if text:
+                gutter = f"{self.span.line:>5} | "
+                out.append(gutter + text)
+                start = self.span.column - 1
+                end = self.span.end_column - 1 if self.span.end_line == self.span.line else len(text)
+                width = max(1, min(end, len(text)) - start) if start < len(text) else 1
+                # Reproduce tabs so the caret lines up however the terminal expands them.
+                pad = "".join("\t" if c == "\t" else " " for c in text[:start])
+                out.append(" " * (len(gutter) - 2) + "| " + pad + "^" * width)
+        if self.hint:
+            out.append(f"  hint: {self.hint}")
+        return "\n".join(out)
+
+    def render(self) -> str:
+        return "\n".join(d.render_one() for d in (self, *self.also))
+
+    def __str__(self) -> str:
+        return self.render()
+
+
+class InputFileError(Diagnostic):
+    """A file that cannot be read, or a data file a model refers to that is missing or malformed."""
+
+
+class SyntaxDiagnostic(Diagnostic):
+    """The text does not follow the grammar."""
+
+
+class ModelError(Diagnostic):
+    """A model file that parses but breaks a rule of the model language."""
+
+
+class SpecError(Diagnostic):
+    """A specification file that parses but breaks a rule of the specification language."""
+
+
+class DomainError(Diagnostic):
+    """An expression leaves the domain of a function (log, sqrt, division, tan) over a box."""
+
+
+class DiagnosticWarning(Diagnostic):
+    """Not an error: something the user probably wants to know (never raised, only collected)."""
+
+    severity = "warning"
+
+
+def suggest(name: str, candidates: Iterable[str]) -> str | None:
+    """The closest candidate to a misspelt name, or None when nothing is close."""
+    matches = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
+    return matches[0] if matches else None
+
+
+def did_you_mean(name: str, candidates: Iterable[str], *, otherwise: str | None = None) -> str | None:
+    candidates = list(candidates)
+    best = suggest(name, candidates)
+    if best is not None:
+        return f"did you mean '{best}'?"
+    return otherwise
+
+
+class Collector:
+    """Gathers the problems of one pass; ``raise_if_any`` raises the first with the rest attached."""
+
+    def __init__(self, kind: type[Diagnostic]) -> None:
+        self.kind = kind
+        self.errors: list[Diagnostic] = []
+        self.warnings: list[DiagnosticWarning] = []
+
+    def error(self, message: str, span: Span | None, *, code: str, hint: str | None = None) -> None:
+        self.errors.append(self.kind(message, span, hint=hint, code=code))
+
+    def add(self, diagnostic: Diagnostic) -> None:
+        self.errors.append(diagnostic)
+
+    def warn(self, message: str, span: Span | None, *, code: str, hint: str | None = None) -> None:
+        self.warnings.append(DiagnosticWarning(message, span, hint=hint, code=code))
+
+    def raise_if_any(self) -> None:
+        if self.errors:
+            first, *rest = sorted(self.errors, key=_position)
+            raise first.__class__(
+                first.message, first.span, hint=first.hint, code=first.code, also=rest
+            )
+
+
+def _position(d: Diagnostic) -> tuple[int, int]:
+    return (d.span.line, d.span.column) if d.span else (10**9, 0)

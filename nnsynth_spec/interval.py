@@ -1,0 +1,280 @@
+"""Interval arithmetic over expression trees: a sound enclosure of an expression over a box.
+
+``enclose(expr, {"x": Interval(lo, hi), ...})`` returns an :class:`Interval` that contains the value
+of ``expr`` at every point of the box. Bounds are numpy arrays, so one call encloses many boxes at
+once (every cell of a grid, say). Results are rounded outward by one ulp per operation (two for
+library functions, whose results may be off by an ulp), so floating-point error cannot make an
+enclosure unsound.
+
+Where an expression may leave the domain of a function over the box — ``log`` or ``sqrt`` of a value
+that may be negative, a division by an interval containing 0, ``tan`` across a pole, a non-integer
+power of a possibly negative base — a :class:`~nnsynth_spec.diagnostics.DomainError` says which
+sub-expression, where it is written and what range its argument covers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from .diagnostics import DomainError
+from .expr import BinOp, Call, Expr, Name, Neg, Num, names, to_source
+
+_INF = np.inf
+
+
+@dataclass(frozen=True)
+class Interval:
+    """Elementwise intervals ``[lo, hi]``; ``lo`` and ``hi`` broadcast against each other."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def point(cls, value: float | np.ndarray) -> "Interval":
+        v = np.asarray(value, dtype=np.float64)
+        return cls(v, v)
+
+    @classmethod
+    def of(cls, lo: float | np.ndarray, hi: float | np.ndarray) -> "Interval":
+        lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        if np.any(lo_a > hi_a):
+            raise ValueError("Interval: lo must not exceed hi")
+        return cls(lo_a, hi_a)
+
+    def contains(self, value: np.ndarray) -> np.ndarray:
+        return (self.lo <= value) & (value <= self.hi)
+
+    @property
+    def width(self) -> np.ndarray:
+        return self.hi - self.lo
+
+
+def _down(x: np.ndarray, ulps: int = 1) -> np.ndarray:
+    for _ in range(ulps):
+        x = np.nextafter(x, -_INF)
+    return x
+
+
+def _up(x: np.ndarray, ulps: int = 1) -> np.ndarray:
+    for _ in range(ulps):
+        x = np.nextafter(x, _INF)
+    return x
+
+
+def _out(lo: np.ndarray, hi: np.ndarray, ulps: int = 1) -> Interval:
+    return Interval(_down(lo, ulps), _up(hi, ulps))
+
+
+def _range_text(iv: Interval, bad: np.ndarray) -> str:
+    lo = np.broadcast_to(iv.lo, bad.shape)[bad]
+    hi = np.broadcast_to(iv.hi, bad.shape)[bad]
+    return f"[{lo.min():.6g}, {hi.max():.6g}]"
+
+
+def _domain_error(expr: Expr, what: str, iv: Interval, bad: np.ndarray, hint: str) -> DomainError:
+    return DomainError(
+        f"{what}: the argument of '{to_source(expr)}' ranges over {_range_text(iv, bad)}",
+        expr.span, hint=hint, code="E401",
+    )
+
+
+def _mul(a: Interval, b: Interval) -> Interval:
+    with np.errstate(invalid="ignore"):
+        p = np.stack(np.broadcast_arrays(a.lo * b.lo, a.lo * b.hi, a.hi * b.lo, a.hi * b.hi))
+    # 0 * inf is 0 for the sets involved (a zero factor times a bounded one)
+    p = np.where(np.isnan(p), 0.0, p)
+    return _out(p.min(axis=0), p.max(axis=0))
+
+
+def _reciprocal(b: Interval, expr: Expr, divisor: Expr) -> Interval:
+    bad = (b.lo <= 0) & (b.hi >= 0)
+    if np.any(bad):
+        raise DomainError(
+            f"division by a value that may be 0: '{to_source(divisor)}' ranges over {_range_text(b, bad)}",
+            expr.span, hint="keep the divisor away from 0 over the whole state and input space",
+            code="E402",
+        )
+    with np.errstate(divide="ignore"):
+        return _out(1.0 / b.hi, 1.0 / b.lo)
+
+
+def _int_power(a: Interval, n: int) -> Interval:
+    """a^n for an integer n >= 0."""
+    if n == 0:
+        return Interval.point(np.ones(np.broadcast_shapes(a.lo.shape, a.hi.shape)))
+    with np.errstate(over="ignore"):
+        plo, phi = np.power(a.lo, n), np.power(a.hi, n)
+    if n % 2 == 1:
+        return _out(plo, phi, 2)
+    lo = np.where(a.lo >= 0, plo, np.where(a.hi <= 0, phi, 0.0))
+    hi = np.where(a.lo >= 0, phi, np.where(a.hi <= 0, plo, np.maximum(plo, phi)))
+    out = _out(lo, hi, 2)
+    return Interval(np.maximum(out.lo, 0.0), out.hi)
+
+
+def _contains_point(lo: np.ndarray, hi: np.ndarray, offset: float, period: float) -> np.ndarray:
+    """Whether [lo, hi] contains offset + k*period for some integer k; errs towards True."""
+    slack = 1e-12 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+    k = np.ceil((lo - slack - offset) / period)
+    return offset + k * period <= hi + slack
+
+
+def _periodic(a: Interval, fn, peak: float, trough: float) -> Interval:
+    two_pi = 2.0 * math.pi
+    flo, fhi = fn(a.lo), fn(a.hi)
+    lo = np.where(_contains_point(a.lo, a.hi, trough, two_pi), -1.0, _down(np.minimum(flo, fhi), 2))
+    hi = np.where(_contains_point(a.lo, a.hi, peak, two_pi), 1.0, _up(np.maximum(flo, fhi), 2))
+    wide = (a.hi - a.lo) >= two_pi
+    lo = np.where(wide, -1.0, np.maximum(lo, -1.0))
+    hi = np.where(wide, 1.0, np.minimum(hi, 1.0))
+    return Interval(lo, hi)
+
+
+def _monotone(a: Interval, fn) -> Interval:
+    with np.errstate(over="ignore"):
+        return _out(fn(a.lo), fn(a.hi), 2)
+
+
+def _is_constant(e: Expr, env: Mapping[str, Interval]) -> bool:
+    return not (names(e) & set(env))
+
+
+def enclose(expr: Expr, env: Mapping[str, Interval],
+            constants: Mapping[str, float] | None = None) -> Interval:
+    """A sound enclosure of ``expr`` over the box ``env`` (name -> Interval)."""
+    return _Enclosure(env, constants or {}).eval(expr)
+
+
+class _Enclosure:
+    def __init__(self, env: Mapping[str, Interval], constants: Mapping[str, float]) -> None:
+        self.env = env
+        self.constants = constants
+
+    def eval(self, e: Expr) -> Interval:
+        if isinstance(e, Num):
+            return Interval.point(e.value)
+        if isinstance(e, Name):
+            if e.id in self.env:
+                return self.env[e.id]
+            if e.id in self.constants:
+                return Interval.point(self.constants[e.id])
+            raise KeyError(f"unbound name '{e.id}'")
+        if isinstance(e, Neg):
+            a = self.eval(e.arg)
+            return Interval(-a.hi, -a.lo)
+        if isinstance(e, BinOp):
+            return self.binop(e)
+        if isinstance(e, Call):
+            return self.call(e)
+        raise TypeError(f"not an expression: {e!r}")
+
+    def binop(self, e: BinOp) -> Interval:
+        if e.op == "^":
+            return self.power(e)
+        a, b = self.eval(e.left), self.eval(e.right)
+        if e.op == "+":
+            return _out(a.lo + b.lo, a.hi + b.hi)
+        if e.op == "-":
+            return _out(a.lo - b.hi, a.hi - b.lo)
+        if e.op == "*":
+            return _mul(a, b)
+        if e.op == "/":
+            return _mul(a, _reciprocal(b, e, e.right))
+        raise ValueError(f"unknown operator {e.op}")
+
+    def power(self, e: BinOp) -> Interval:
+        base = self.eval(e.left)
+        exponent = self.eval(e.right)
+        if _is_constant(e.right, self.env) and np.all(exponent.lo == exponent.hi):
+            p = np.unique(np.asarray(exponent.lo))
+            if p.size == 1:
+                return self.constant_power(e, base, float(p[0]))
+        # a general power x^y = exp(y log x) needs x > 0; it is monotone in each argument,
+        # and y*log(x) is bilinear, so the extremes sit at the corners of the box.
+        bad = base.lo <= 0
+        if np.any(bad):
+            raise _domain_error(e.left, "a power with a variable exponent needs a positive base",
+                                base, np.broadcast_to(bad, np.broadcast_shapes(base.lo.shape, base.hi.shape)),
+                                "use an integer or constant exponent, or keep the base above 0")
+        with np.errstate(over="ignore"):
+            c = np.stack(np.broadcast_arrays(
+                np.power(base.lo, exponent.lo), np.power(base.lo, exponent.hi),
+                np.power(base.hi, exponent.lo), np.power(base.hi, exponent.hi)))
+        return _out(c.min(axis=0), c.max(axis=0), 2)
+
+    def constant_power(self, e: BinOp, base: Interval, p: float) -> Interval:
+        shape = np.broadcast_shapes(base.lo.shape, base.hi.shape)
+        if p == round(p) and abs(p) < 2**53:
+            n = int(p)
+            if n >= 0:
+                return _int_power(base, n)
+            return _reciprocal(_int_power(base, -n), e, e)
+        if p > 0:
+            bad = base.lo < 0
+            if np.any(bad):
+                raise _domain_error(e.left, f"a non-integer power (^{p:g}) of a value that may be negative",
+                                    base, np.broadcast_to(bad, shape), "keep the base at or above 0")
+        else:
+            bad = base.lo <= 0
+            if np.any(bad):
+                raise _domain_error(e.left, f"a negative power (^{p:g}) of a value that may be 0 or negative",
+                                    base, np.broadcast_to(bad, shape), "keep the base above 0")
+        with np.errstate(over="ignore", divide="ignore"):
+            a, b = np.power(base.lo, p), np.power(base.hi, p)
+        return _out(np.minimum(a, b), np.maximum(a, b), 2)
+
+    def call(self, e: Call) -> Interval:
+        args = [self.eval(a) for a in e.args]
+        f = e.func
+        a = args[0]
+        shape = np.broadcast_shapes(a.lo.shape, a.hi.shape)
+        if f == "sin":
+            return _periodic(a, np.sin, math.pi / 2, -math.pi / 2)
+        if f == "cos":
+            return _periodic(a, np.cos, 0.0, math.pi)
+        if f == "tan":
+            pole = _contains_point(a.lo, a.hi, math.pi / 2, math.pi) | ((a.hi - a.lo) >= math.pi)
+            if np.any(pole):
+                raise _domain_error(e.args[0], "tan has a pole (at pi/2 + k pi) in the range", a,
+                                    np.broadcast_to(pole, shape), "keep tan's argument inside (-pi/2, pi/2)")
+            return _monotone(a, np.tan)
+        if f == "exp":
+            out = _monotone(a, np.exp)
+            return Interval(np.maximum(out.lo, 0.0), out.hi)
+        if f == "log":
+            bad = a.lo <= 0
+            if np.any(bad):
+                raise _domain_error(e.args[0], "log of a value that may be 0 or negative", a,
+                                    np.broadcast_to(bad, shape), "keep log's argument above 0")
+            return _monotone(a, np.log)
+        if f == "sqrt":
+            bad = a.lo < 0
+            if np.any(bad):
+                raise _domain_error(e.args[0], "sqrt of a value that may be negative", a,
+                                    np.broadcast_to(bad, shape), "keep sqrt's argument at or above 0")
+            out = _monotone(a, np.sqrt)
+            return Interval(np.maximum(out.lo, 0.0), out.hi)
+        if f == "tanh":
+            out = _monotone(a, np.tanh)
+            return Interval(np.maximum(out.lo, -1.0), np.minimum(out.hi, 1.0))
+        if f == "abs":
+            lo = np.where(a.lo >= 0, a.lo, np.where(a.hi <= 0, -a.hi, 0.0))
+            hi = np.maximum(np.abs(a.lo), np.abs(a.hi))
+            return Interval(lo, hi)
+        if f == "sign":
+            return Interval(np.sign(a.lo), np.sign(a.hi))
+        if f == "min":
+            b = args[1]
+            return Interval(np.minimum(a.lo, b.lo), np.minimum(a.hi, b.hi))
+        if f == "max":
+            b = args[1]
+            return Interval(np.maximum(a.lo, b.lo), np.maximum(a.hi, b.hi))
+        if f == "clip":
+            lo_b, hi_b = args[1], args[2]
+            m = Interval(np.maximum(a.lo, lo_b.lo), np.maximum(a.hi, lo_b.hi))
+            return Interval(np.minimum(m.lo, hi_b.lo), np.minimum(m.hi, hi_b.hi))
+        raise ValueError(f"unknown function {f}")

@@ -1,0 +1,594 @@
+"""The model stage: a parsed ``.nnm`` file checked against every rule of the model language.
+
+:func:`load_model` returns a :class:`Model` — names, grids, dynamics, noise, truncation, optional
+GP error, cost and guide defaults — or raises a :class:`~nnsynth_spec.diagnostics.ModelError` (with
+every other problem of the file attached). :func:`format_model` writes a model back as source text
+that parses to an equal model.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from . import expr as E
+from .diagnostics import Collector, DiagnosticWarning, DomainError, ModelError, Source, Span, did_you_mean
+from .interval import Interval, enclose
+from .numeric import to_numpy, to_torch
+from .syntax import (
+    ConstDecl, CostDecl, DynamicsBlock, Equation, ErrorDecl, GuideBlock, GuideEntry, ModelFile,
+    ValuesDecl, VariableDecl, parse_model_source,
+)
+
+KEYWORDS = frozenset({
+    "model", "const", "state", "input", "in", "step", "cells", "points", "dynamics", "noise",
+    "gaussian", "std", "variance", "cutoff", "probability", "radius", "error", "gp", "cost", "guide",
+})
+RESERVED = KEYWORDS | frozenset(E.FUNCTIONS) | frozenset(E.INTERNAL_FUNCTIONS)
+
+DEFAULT_CUTOFF_PROBABILITY = 1e-9  # DESIGN.md, "Truncation"
+GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
+
+# guide key -> (kind, description); kind: "path", "int", "ints", "float"
+GUIDE_KEYS: Mapping[str, tuple[str, str]] = {
+    "expert": ("path", 'a quoted CSV file name, e.g. "expert.csv"'),
+    "hidden": ("ints", "a list of positive layer widths, e.g. [10, 10]"),
+    "epochs": ("int", "a positive whole number of epochs per Update"),
+    "batch_size": ("int", "a positive whole number"),
+    "local_actions": ("int", "I, a positive whole number of grid points per input dimension"),
+    "iterations": ("int", "K, a positive whole number of rounds"),
+    "learning_rate": ("float", "a positive number, e.g. 1e-3"),
+    "seed": ("seed", "a whole number >= 0"),
+}
+
+
+@dataclass(frozen=True)
+class Model:
+    """A validated model. Equality ignores spans and the file it came from."""
+
+    name: str
+    constants: tuple[ConstDecl, ...]
+    states: tuple[VariableDecl, ...]
+    inputs: tuple[VariableDecl, ...]
+    dynamics: tuple[Equation, ...]  # one per state, in state order
+    noise: ValuesDecl
+    cutoff: ValuesDecl | None = None
+    error: ErrorDecl | None = None
+    cost: CostDecl | None = None
+    guide: GuideBlock | None = None
+    source: Source | None = field(default=None, compare=False, repr=False)
+    constant_values: Mapping[str, float] = field(default_factory=dict, compare=False, repr=False)
+    warnings: tuple[DiagnosticWarning, ...] = field(default=(), compare=False, repr=False)
+
+    # --- names and grids ------------------------------------------------------------------
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.states)
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return tuple(u.name for u in self.inputs)
+
+    @property
+    def cell_counts(self) -> tuple[int, ...]:
+        """Cells per state dimension."""
+        return tuple(grid_count(s) for s in self.states)
+
+    @property
+    def input_counts(self) -> tuple[int, ...]:
+        """Grid points per input dimension."""
+        return tuple(grid_count(u) for u in self.inputs)
+
+    @property
+    def n_cells(self) -> int:
+        return math.prod(self.cell_counts)
+
+    @property
+    def n_inputs(self) -> int:
+        return math.prod(self.input_counts)
+
+    @property
+    def state_steps(self) -> tuple[float, ...]:
+        return tuple(grid_step(s) for s in self.states)
+
+    @property
+    def input_steps(self) -> tuple[float, ...]:
+        return tuple(grid_step(u) for u in self.inputs)
+
+    def input_points(self, i: int) -> np.ndarray:
+        """The grid points of input ``i``: lo, lo + step, ..., hi."""
+        u = self.inputs[i]
+        return np.linspace(u.lo, u.hi, grid_count(u))
+
+    def cell_edges(self, i: int) -> np.ndarray:
+        """The cell boundaries of state ``i`` (cells + 1 values)."""
+        s = self.states[i]
+        return np.linspace(s.lo, s.hi, grid_count(s) + 1)
+
+    @property
+    def std(self) -> tuple[float, ...]:
+        """Noise standard deviation per state dimension."""
+        values = self.noise.values if self.noise.is_list else self.noise.values * len(self.states)
+        if self.noise.kind == "variance":
+            return tuple(math.sqrt(v) for v in values)
+        return tuple(values)
+
+    @property
+    def truncation(self) -> tuple[str, tuple[float, ...]]:
+        """("probability", (rho,)) or ("radius", per-state radii); the default when none is given."""
+        if self.cutoff is None:
+            return ("probability", (DEFAULT_CUTOFF_PROBABILITY,))
+        if self.cutoff.kind == "radius" and not self.cutoff.is_list:
+            return ("radius", self.cutoff.values * len(self.states))
+        return (self.cutoff.kind, self.cutoff.values)
+
+    @property
+    def guide_settings(self) -> dict[str, Any]:
+        """The guide block's keys with their values (paths resolved against the model's folder)."""
+        if self.guide is None:
+            return {}
+        out: dict[str, Any] = {}
+        for e in self.guide.entries:
+            kind = GUIDE_KEYS[e.key][0]
+            if kind == "path":
+                out[e.key] = self.resolve_path(str(e.value))
+            elif kind in ("int", "seed"):
+                out[e.key] = int(e.value)  # type: ignore[arg-type]
+            elif kind == "ints":
+                out[e.key] = tuple(int(v) for v in e.value)  # type: ignore[union-attr]
+            else:
+                out[e.key] = float(e.value)  # type: ignore[arg-type]
+        return out
+
+    def resolve_path(self, path: str) -> Path:
+        base = self.source.directory if self.source is not None else Path(".")
+        return (base / path) if not Path(path).is_absolute() else Path(path)
+
+    # --- functions ------------------------------------------------------------------------
+    @property
+    def variable_names(self) -> tuple[str, ...]:
+        """Argument order of the compiled functions: states, then inputs."""
+        return self.state_names + self.input_names
+
+    def dynamics_numpy(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """``f(x, u)`` on arrays of shape (..., n) and (..., m), returning (..., n)."""
+        fs = [to_numpy(eq.expr, self.variable_names, self.constant_values) for eq in self.dynamics]
+        n = len(self.states)
+
+        def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+            x, u = np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)
+            args = [x[..., i] for i in range(n)] + [u[..., j] for j in range(u.shape[-1])]
+            return np.stack([fi(*args) for fi in fs], axis=-1)
+
+        return f
+
+    def dynamics_torch(self) -> Callable[[Any, Any], Any]:
+        """``f(x, u)`` on tensors of shape (..., n) and (..., m), returning (..., n)."""
+        import torch
+
+        fs = [to_torch(eq.expr, self.variable_names, self.constant_values) for eq in self.dynamics]
+        n = len(self.states)
+
+        def f(x: Any, u: Any) -> Any:
+            args = [x[..., i] for i in range(n)] + [u[..., j] for j in range(u.shape[-1])]
+            return torch.stack([fi(*args) for fi in fs], dim=-1)
+
+        return f
+
+    def __str__(self) -> str:
+        return format_model(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# Grids
+
+
+def grid_count(v: VariableDecl) -> int:
+    """Cells of a state, grid points of an input (assumes a validated declaration)."""
+    width = v.hi - v.lo
+    if v.grid.kind == "step":
+        n = int(round(width / v.grid.value))
+        return n if v.role == "state" else n + 1
+    return int(v.grid.value)
+
+
+def grid_step(v: VariableDecl) -> float:
+    if v.grid.kind == "step":
+        return v.grid.value
+    intervals = int(v.grid.value) if v.grid.kind == "cells" else int(v.grid.value) - 1
+    return (v.hi - v.lo) / intervals
+
+
+def _check_grid(v: VariableDecl, out: Collector) -> None:
+    what = "state" if v.role == "state" else "input"
+    if not v.lo < v.hi:
+        out.error(f"empty range [{E.format_number(v.lo)}, {E.format_number(v.hi)}] for {what} '{v.name}': "
+                  "the lower bound must be below the upper", v.range_span, code="E203",
+                  hint=f"did you mean [{E.format_number(v.hi)}, {E.format_number(v.lo)}]?" if v.lo > v.hi else None)
+        return
+    g = v.grid
+    width = v.hi - v.lo
+    if v.role == "input" and g.kind == "cells":
+        out.error(f"inputs are grid points, not cells: '{v.name}' cannot use 'cells'", g.span, code="E207",
+                  hint=f"write 'points {E.format_number(g.value + 1)}' (cells + 1) or 'step {E.format_number(width / g.value) if g.value > 0 else 'S'}'")
+        return
+    if v.role == "state" and g.kind == "points":
+        out.error(f"states are divided into cells, not points: '{v.name}' cannot use 'points'", g.span,
+                  code="E207", hint="write 'cells N' or 'step S'")
+        return
+    if g.kind == "step":
+        if not g.value > 0:
+            out.error(f"the step of '{v.name}' must be > 0, not {E.format_number(g.value)}", g.value_span,
+                      code="E204")
+            return
+        ratio = width / g.value
+        n = round(ratio)
+        if n < 1 or abs(ratio - n) > GRID_TOLERANCE * max(1.0, ratio):
+            n = max(1, n)
+            unit = "cells" if v.role == "state" else "intervals between grid points"
+            out.error(f"step {E.format_number(g.value)} does not divide [{E.format_number(v.lo)}, "
+                      f"{E.format_number(v.hi)}]: (hi - lo) / step = {ratio:.6g} is not a whole number",
+                      g.value_span, code="E205",
+                      hint=f"step {width / n:.6g} would fit ({n} {unit})")
+        return
+    minimum = 1 if g.kind == "cells" else 2
+    if g.value != int(g.value) or g.value < minimum:
+        out.error(f"'{g.kind}' takes a whole number >= {minimum}, not {E.format_number(g.value)}",
+                  g.value_span, code="E206",
+                  hint="an input grid has at least its two end points" if g.kind == "points" else None)
+
+
+# ---------------------------------------------------------------------------------------------
+# Expressions: names and functions
+
+
+def _name_span(call: E.Call) -> Span | None:
+    s = call.span
+    return None if s is None else Span(s.source, s.line, s.column, s.line, s.column + len(call.func))
+
+
+def check_expression(expr: E.Expr, allowed: Mapping[str, str], out: Collector, *,
+                     context: str, extra_hint: Callable[[str], str | None] = lambda n: None) -> None:
+    """Every name declared (``allowed``: name -> what it is), every function known with its arity."""
+
+    def visit(e: E.Expr) -> None:
+        if isinstance(e, E.Name):
+            if e.id in E.FUNCTIONS:
+                out.error(f"'{e.id}' is a function; call it with arguments: {e.id}(...)", e.span, code="E223")
+            elif e.id not in allowed:
+                hint = extra_hint(e.id) or did_you_mean(e.id, allowed, otherwise=(
+                    f"{context} may use: {', '.join(allowed)}" if allowed else None))
+                out.error(f"unknown name '{e.id}' in {context}", e.span, code="E220", hint=hint)
+        elif isinstance(e, E.Call):
+            arity = E.FUNCTIONS.get(e.func)
+            if arity is None:
+                out.error(f"unknown function '{e.func}'", _name_span(e), code="E221",
+                          hint=did_you_mean(e.func, E.FUNCTIONS,
+                                            otherwise="functions: " + ", ".join(E.FUNCTIONS)))
+            elif len(e.args) != arity:
+                plural = "argument" if arity == 1 else "arguments"
+                out.error(f"{e.func} takes {arity} {plural}, got {len(e.args)}", e.span, code="E222",
+                          hint="clip(x, lo, hi) bounds x to [lo, hi]" if e.func == "clip" else None)
+
+    E.walk(expr, visit)
+
+
+# ---------------------------------------------------------------------------------------------
+# The checks
+
+
+def _first_and_duplicates(decls: list, what: str, out: Collector, code: str = "E211"):
+    for d in decls[1:]:
+        out.error(f"{what} is given twice (first at line {decls[0].span.line})", d.span, code=code,
+                  hint="keep one")
+    return decls[0] if decls else None
+
+
+def _check_values(decl: ValuesDecl, n_states: int, out: Collector) -> None:
+    spans = decl.value_spans or (decl.span,) * len(decl.values)
+    if decl.keyword == "noise":
+        for v, s in zip(decl.values, spans):
+            if not v > 0:
+                out.error(f"noise {decl.kind} must be > 0, not {E.format_number(v)}", s, code="E231",
+                          hint="the noise is Gaussian with a positive standard deviation in every dimension")
+        if decl.is_list and len(decl.values) != n_states:
+            out.error(f"noise lists one {decl.kind} per state: {n_states} states, {len(decl.values)} values",
+                      decl.span, code="E232", hint=f"give {n_states} values, or one number for all states")
+        return
+    if decl.kind == "probability":
+        if decl.is_list:
+            out.error("cutoff probability takes one number (the tail mass dropped per dimension)", decl.span,
+                      code="E235", hint="write e.g. 'cutoff probability 1e-3'")
+            return
+        v = decl.values[0]
+        if not 0 < v < 1:
+            out.error(f"cutoff probability must lie in (0, 1), not {E.format_number(v)}", spans[0], code="E233",
+                      hint="it is the per-dimension tail mass dropped, e.g. 1e-3")
+        return
+    for v, s in zip(decl.values, spans):
+        if not v > 0:
+            out.error(f"cutoff radius must be > 0, not {E.format_number(v)}", s, code="E234")
+    if decl.is_list and len(decl.values) != n_states:
+        out.error(f"cutoff radius lists one radius per state: {n_states} states, {len(decl.values)} values",
+                  decl.span, code="E236", hint=f"give {n_states} values, or one number for all states")
+
+
+def _check_data_file(model_dir: Path, path: str, span: Span | None, required: list[str], what: str,
+                     out: Collector) -> None:
+    full = model_dir / path
+    if not full.is_file():
+        out.error(f"{what} file not found: {path}", span, code="E240",
+                  hint=f"paths are relative to the model file's folder ({model_dir or '.'})")
+        return
+    try:
+        with full.open(newline="", encoding="utf-8") as fh:
+            header = next(csv.reader(fh), None)
+    except (OSError, UnicodeDecodeError) as exc:
+        out.error(f"cannot read {what} file {path}: {exc}", span, code="E242")
+        return
+    if not header:
+        out.error(f"{what} file {path} is empty; it needs a header line", span, code="E242",
+                  hint="columns: " + ",".join(required))
+        return
+    columns = [h.strip() for h in header]
+    missing = [c for c in required if c not in columns]
+    if missing:
+        out.error(f"{what} file {path} lacks the column{'s' if len(missing) > 1 else ''} "
+                  f"{', '.join(missing)}", span, code="E241",
+                  hint="the header must name: " + ",".join(required))
+
+
+def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Collector) -> None:
+    seen: dict[str, GuideEntry] = {}
+    for e in block.entries:
+        if e.key not in GUIDE_KEYS:
+            out.error(f"unknown guide key '{e.key}'", e.key_span, code="E250",
+                      hint=did_you_mean(e.key, GUIDE_KEYS, otherwise="keys: " + ", ".join(GUIDE_KEYS)))
+            continue
+        if e.key in seen:
+            out.error(f"guide key '{e.key}' is given twice (first at line {seen[e.key].span.line})",
+                      e.key_span, code="E252", hint="keep one")
+            continue
+        seen[e.key] = e
+        kind, description = GUIDE_KEYS[e.key]
+        v = e.value
+        ok = {
+            "path": isinstance(v, str),
+            "int": isinstance(v, float) and v == int(v) and v >= 1,
+            "seed": isinstance(v, float) and v == int(v) and v >= 0,
+            "float": isinstance(v, float) and v > 0 and math.isfinite(v),
+            "ints": isinstance(v, tuple) and len(v) > 0 and all(x == int(x) and x >= 1 for x in v),
+        }[kind]
+        if not ok:
+            out.error(f"guide key '{e.key}' takes {description}", e.value_span, code="E251")
+        elif kind == "path":
+            _check_data_file(model_dir, str(v), e.value_span, columns, "expert", out)
+
+
+def build_model(file: ModelFile) -> Model:
+    """Check a parsed model file against the rules of LANGUAGE.md; raise ModelError if any fails."""
+    out = Collector(ModelError)
+    source = file.source
+    model_dir = source.directory
+
+    if file.name in RESERVED:
+        out.error(f"'{file.name}' is a reserved word and cannot name a model", file.name_span, code="E201")
+
+    constants = [d for d in file.declarations if isinstance(d, ConstDecl)]
+    variables = [d for d in file.declarations if isinstance(d, VariableDecl)]
+    states = [v for v in variables if v.role == "state"]
+    inputs = [v for v in variables if v.role == "input"]
+
+    # names: reserved words, then uniqueness across const/state/input
+    declared: dict[str, Any] = {}
+    for d in sorted([*constants, *variables], key=lambda d: (d.span.line, d.span.column)):
+        role = "constant" if isinstance(d, ConstDecl) else d.role
+        if d.name in RESERVED:
+            kind = "function name" if d.name in E.FUNCTIONS else "keyword"
+            out.error(f"'{d.name}' is a {kind} and cannot name a {role}", d.name_span, code="E201",
+                      hint=f"choose another name, e.g. '{d.name}_'")
+        elif d.name in declared:
+            first = declared[d.name]
+            out.error(f"'{d.name}' is already declared (line {first.span.line})", d.name_span, code="E202",
+                      hint="names are unique across const, state and input")
+        else:
+            declared[d.name] = d
+
+    if not states:
+        out.error("a model needs at least one state", Span.at_end(source), code="E208",
+                  hint="declare one: state x in [lo, hi] step s")
+    if not inputs:
+        out.error("a model needs at least one input", Span.at_end(source), code="E208",
+                  hint="declare one: input u in [lo, hi] step s")
+    for v in variables:
+        _check_grid(v, out)
+
+    # constants: numbers and earlier constants only; evaluated here, once
+    constant_values: dict[str, float] = {}
+    for c in constants:
+        ok_names = {k: "constant" for k in constant_values}
+        before = len(out.errors)
+        later = {d.name for d in constants} - set(constant_values) - {c.name}
+        var_names = {v.name for v in variables}
+        check_expression(c.expr, ok_names, out, context=f"constant '{c.name}'",
+                         extra_hint=lambda n: (f"'{n}' is declared after '{c.name}'; constants may use only "
+                                               "earlier constants" if n in later else
+                                               "constants may use numbers and earlier constants only, "
+                                               "not states or inputs" if n in var_names else None))
+        if len(out.errors) > before:
+            continue
+        value = float(to_numpy(c.expr, [], constant_values)())
+        if not math.isfinite(value):
+            out.error(f"constant '{c.name}' is not a finite number ({value})", c.expr.span, code="E225")
+            continue
+        constant_values.setdefault(c.name, value)
+
+    # single blocks
+    dynamics_blocks = [d for d in file.declarations if isinstance(d, DynamicsBlock)]
+    dynamics_block = _first_and_duplicates(dynamics_blocks, "the dynamics block", out)
+    noise = _first_and_duplicates([d for d in file.declarations
+                                   if isinstance(d, ValuesDecl) and d.keyword == "noise"], "noise", out)
+    cutoff = _first_and_duplicates([d for d in file.declarations
+                                    if isinstance(d, ValuesDecl) and d.keyword == "cutoff"], "cutoff", out)
+    error = _first_and_duplicates([d for d in file.declarations if isinstance(d, ErrorDecl)], "error gp", out)
+    cost = _first_and_duplicates([d for d in file.declarations if isinstance(d, CostDecl)], "cost", out)
+    guide = _first_and_duplicates([d for d in file.declarations if isinstance(d, GuideBlock)], "the guide block",
+                                  out)
+
+    state_names = [s.name for s in states]
+    input_names = [u.name for u in inputs]
+    expr_names = {**{k: "constant" for k in constant_values}, **{s: "state" for s in state_names},
+                  **{u: "input" for u in input_names}}
+
+    # dynamics: exactly one equation per state
+    ordered: list[Equation] = []
+    if dynamics_block is None:
+        out.error("the model has no dynamics block", Span.at_end(source), code="E210",
+                  hint="add: dynamics { " + " ".join(f"{s}' = ..." for s in state_names) + " }")
+    else:
+        by_target: dict[str, Equation] = {}
+        for eq in dynamics_block.equations:
+            if eq.target in by_target:
+                out.error(f"'{eq.target}' has two equations (first at line {by_target[eq.target].span.line})",
+                          eq.target_span, code="E215", hint="keep one")
+                continue
+            if eq.target not in state_names:
+                if eq.target in input_names or eq.target in constant_values:
+                    what = "an input" if eq.target in input_names else "a constant"
+                    out.error(f"'{eq.target}' is {what}; only states have equations", eq.target_span,
+                              code="E214")
+                else:
+                    out.error(f"equation for undeclared state '{eq.target}'", eq.target_span, code="E213",
+                              hint=did_you_mean(eq.target, state_names,
+                                                otherwise="states: " + ", ".join(state_names)))
+                continue
+            by_target[eq.target] = eq
+            check_expression(eq.expr, expr_names, out, context=f"the equation of {eq.target}'")
+        for s in states:
+            if s.name not in by_target:
+                out.error(f"state '{s.name}' has no dynamics equation", dynamics_block.span, code="E212",
+                          hint=f"add {s.name}' = ... to the dynamics block")
+            else:
+                ordered.append(by_target[s.name])
+
+    if noise is None:
+        out.error("the model has no noise declaration", Span.at_end(source), code="E230",
+                  hint="add e.g.: noise gaussian std 0.1   (one number, or a list with one per state)")
+    else:
+        _check_values(noise, len(states), out)
+    if cutoff is not None:
+        _check_values(cutoff, len(states), out)
+    if cost is not None:
+        check_expression(cost.expr, expr_names, out, context="the cost")
+    if error is not None:
+        _check_data_file(model_dir, error.path, error.path_span,
+                         state_names + input_names + [f"g_{s}" for s in state_names], "GP error", out)
+    if guide is not None:
+        _check_guide(guide, model_dir, ["traj", "t"] + state_names + input_names, out)
+
+    out.raise_if_any()
+
+    model = Model(
+        name=file.name, constants=tuple(constants), states=tuple(states), inputs=tuple(inputs),
+        dynamics=tuple(ordered), noise=noise, cutoff=cutoff, error=error, cost=cost, guide=guide,
+        source=source, constant_values=constant_values,
+    )
+    return _with_warnings(model, out)
+
+
+def _with_warnings(model: Model, out: Collector) -> Model:
+    """Warnings about a valid model: unused inputs and constants, expressions that may leave their
+    domain somewhere in X x U (interval arithmetic over the whole box)."""
+    in_dynamics: set[str] = set().union(*(E.names(eq.expr) for eq in model.dynamics))
+    used = in_dynamics.union(*(E.names(c.expr) for c in model.constants))
+    if model.cost is not None:
+        used |= E.names(model.cost.expr)
+    for u in model.inputs:
+        if u.name not in in_dynamics:
+            out.warn(f"input '{u.name}' does not appear in the dynamics", u.name_span, code="W201",
+                     hint="it cannot influence the system")
+    for c in model.constants:
+        if c.name not in used:
+            out.warn(f"constant '{c.name}' is never used", c.name_span, code="W202")
+    box = {v.name: Interval.of(v.lo, v.hi) for v in (*model.states, *model.inputs)}
+    exprs = [(eq.expr, f"{eq.target}'") for eq in model.dynamics]
+    if model.cost is not None:
+        exprs.append((model.cost.expr, "the cost"))
+    for e, where in exprs:
+        try:
+            enclose(e, box, model.constant_values)
+        except DomainError as exc:
+            out.warn(f"{where} may be undefined somewhere in the state and input space: {exc.message}",
+                     exc.span, code="W401", hint=exc.hint)
+    return dataclasses.replace(model, warnings=tuple(out.warnings))
+
+
+def load_model(path: str | Path) -> Model:
+    """Read, parse and check a model file. Raises a Diagnostic subclass on any problem."""
+    return build_model(parse_model_source(Source.read(path)))
+
+
+def model_from_text(text: str, path: str = "<model>") -> Model:
+    """Parse and check model source given as a string (``path`` names it in messages)."""
+    return build_model(parse_model_source(Source(path, text)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Printing
+
+
+def _num(v: float) -> str:
+    return E.format_number(v)
+
+
+def _values(decl: ValuesDecl) -> str:
+    if decl.is_list:
+        return "[" + ", ".join(_num(v) for v in decl.values) + "]"
+    return _num(decl.values[0])
+
+
+def _guide_value(v: Any) -> str:
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_num(x) for x in v) + "]"
+    return _num(v)
+
+
+def format_model(model: Model, *, annotate: bool = False) -> str:
+    """Source text of the model; ``annotate`` adds comments with grid sizes (still parseable)."""
+    lines = [f"model {model.name}", ""]
+    if model.constants:
+        lines += [f"const {c.name} = {E.to_source(c.expr)}" for c in model.constants] + [""]
+    for group in (model.states, model.inputs):
+        for v in group:
+            text = f"{v.role} {v.name} in [{_num(v.lo)}, {_num(v.hi)}] {v.grid.kind} {_num(v.grid.value)}"
+            if annotate:
+                unit = "cells" if v.role == "state" else "points"
+                text += f"    # {grid_count(v)} {unit} of width {grid_step(v):.6g}" if v.role == "state" \
+                    else f"    # {grid_count(v)} {unit}, spacing {grid_step(v):.6g}"
+            lines.append(text)
+        lines.append("")
+    lines.append("dynamics {")
+    lines += [f"  {eq.target}' = {E.to_source(eq.expr)}" for eq in model.dynamics]
+    lines += ["}", ""]
+    lines.append(f"noise gaussian {model.noise.kind} {_values(model.noise)}")
+    if model.cutoff is not None:
+        lines.append(f"cutoff {model.cutoff.kind} {_values(model.cutoff)}")
+    elif annotate:
+        lines.append(f"# cutoff probability {_num(DEFAULT_CUTOFF_PROBABILITY)} (the default)")
+    if model.error is not None:
+        lines.append(f'error gp "{model.error.path}"')
+    if model.cost is not None:
+        lines.append(f"cost {E.to_source(model.cost.expr)}")
+    if model.guide is not None:
+        lines += ["", "guide {"]
+        lines += [f"  {e.key} {_guide_value(e.value)}" for e in model.guide.entries]
+        lines.append("}")
+    return "\n".join(lines).rstrip() + "\n"

@@ -1,0 +1,673 @@
+"""The syntax layer: Lark grammars in, frozen dataclasses with source spans out.
+
+No Lark ``Tree`` leaves this module. Syntax errors become :class:`SyntaxDiagnostic` with the
+position, the source line, a caret and — for the mistakes people make most — a hint. The checks of
+meaning (declared names, grids, noise, ...) are the next stage's: :mod:`nnsynth_spec.model` and
+:mod:`nnsynth_spec.spec`.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+from lark import Lark, Token, Transformer, v_args
+from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken, VisitError
+from lark.lexer import PatternStr
+
+from . import expr as E
+from . import formula as L
+from .diagnostics import Diagnostic, Source, Span, SyntaxDiagnostic, suggest
+
+# ---------------------------------------------------------------------------------------------
+# Declarations of the two file kinds. Spans never take part in equality.
+
+
+def _span() -> Any:
+    return field(default=None, compare=False, repr=False)
+
+
+@dataclass(frozen=True)
+class Number:
+    """A literal number with where it was written."""
+
+    value: float
+    span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class ConstDecl:
+    name: str
+    expr: E.Expr
+    span: Span | None = _span()
+    name_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """How a variable's grid was written: ``step 0.5``, ``cells 40`` or ``points 21``."""
+
+    kind: str
+    value: float
+    span: Span | None = _span()
+    value_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class VariableDecl:
+    """``state NAME in [lo, hi] grid`` or ``input NAME in [lo, hi] grid``."""
+
+    role: str
+    name: str
+    lo: float
+    hi: float
+    grid: GridSpec
+    span: Span | None = _span()
+    name_span: Span | None = _span()
+    range_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class Equation:
+    target: str
+    expr: E.Expr
+    span: Span | None = _span()
+    target_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class DynamicsBlock:
+    equations: tuple[Equation, ...]
+    span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class ValuesDecl:
+    """``noise gaussian std|variance V`` or ``cutoff probability|radius V``; V one number or a list."""
+
+    keyword: str
+    kind: str
+    values: tuple[float, ...]
+    is_list: bool
+    span: Span | None = _span()
+    value_spans: tuple[Span, ...] = field(default=(), compare=False, repr=False)
+
+
+@dataclass(frozen=True)
+class ErrorDecl:
+    """``error gp "file.csv"``: the learned model error g(x, u)."""
+
+    path: str
+    span: Span | None = _span()
+    path_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class CostDecl:
+    expr: E.Expr
+    span: Span | None = _span()
+
+
+GuideValue = Union[str, float, tuple[float, ...]]
+
+
+@dataclass(frozen=True)
+class GuideEntry:
+    key: str
+    value: GuideValue
+    span: Span | None = _span()
+    key_span: Span | None = _span()
+    value_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class GuideBlock:
+    entries: tuple[GuideEntry, ...]
+    span: Span | None = _span()
+
+
+ModelDeclaration = Union[ConstDecl, VariableDecl, DynamicsBlock, ValuesDecl, ErrorDecl, CostDecl, GuideBlock]
+
+
+@dataclass(frozen=True)
+class ModelFile:
+    name: str
+    declarations: tuple[ModelDeclaration, ...]
+    source: Source = field(compare=False, repr=False)
+    name_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class BoxConstraint:
+    """``state in [lo, hi]``."""
+
+    state: str
+    lo: float
+    hi: float
+    span: Span | None = _span()
+    state_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class LinearConstraint:
+    """``left OP right`` with OP one of <= >= < >; both sides affine in the states."""
+
+    left: E.Expr
+    op: str
+    right: E.Expr
+    span: Span | None = _span()
+
+
+Constraint = Union[BoxConstraint, LinearConstraint]
+
+
+@dataclass(frozen=True)
+class RegionDecl:
+    name: str
+    constraints: tuple[Constraint, ...]
+    span: Span | None = _span()
+    name_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class HorizonDecl:
+    value: float
+    span: Span | None = _span()
+    value_span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class InitDecl:
+    formula: L.Formula
+    span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class RequireDecl:
+    formula: L.Formula
+    span: Span | None = _span()
+
+
+@dataclass(frozen=True)
+class ProbabilityDecl:
+    value: float
+    everywhere: bool
+    span: Span | None = _span()
+    value_span: Span | None = _span()
+
+
+SpecItem = Union[RegionDecl, HorizonDecl, InitDecl, RequireDecl, ProbabilityDecl]
+
+
+@dataclass(frozen=True)
+class SpecFile:
+    items: tuple[SpecItem, ...]
+    source: Source = field(compare=False, repr=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Grammars
+
+
+def grammar_dir() -> Path:
+    """Where the .lark files are: inside the installed package, or grammars/ in a source tree."""
+    try:
+        from importlib.resources import files
+
+        here = Path(str(files("nnsynth_spec.grammars")))
+        if (here / "nnm.lark").is_file():
+            return here
+    except (ImportError, TypeError, OSError):
+        pass
+    return Path(__file__).resolve().parent.parent / "grammars"
+
+
+@functools.cache
+def _parser(kind: str) -> Lark:
+    name, starts = {"model": ("nnm.lark", ["start", "expression"]),
+                    "spec": ("ltl.lark", ["start", "formula_only"])}[kind]
+    path = grammar_dir() / name
+    return Lark.open(str(path), parser="lalr", propagate_positions=True, maybe_placeholders=True,
+                     start=starts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tree -> dataclasses
+
+
+def _tok_span(source: Source, tok: Token) -> Span:
+    end_line = tok.end_line if tok.end_line is not None else tok.line
+    end_col = tok.end_column if tok.end_column is not None else tok.column + len(tok)
+    return Span(source, tok.line, tok.column, end_line, end_col)
+
+
+def _meta_span(source: Source, meta: Any) -> Span | None:
+    if getattr(meta, "empty", True):
+        return None
+    return Span(source, meta.line, meta.column, meta.end_line, meta.end_column)
+
+
+class _Builder(Transformer):
+    """Shared by both grammars: numbers, expressions, formulas."""
+
+    def __init__(self, source: Source) -> None:
+        super().__init__()
+        self.source = source
+
+    def _s(self, meta: Any) -> Span | None:
+        return _meta_span(self.source, meta)
+
+    def _t(self, tok: Token) -> Span:
+        return _tok_span(self.source, tok)
+
+    # signed literals
+    @v_args(meta=True)
+    def expr__positive(self, meta: Any, items: list) -> Number:
+        return Number(float(items[0]), self._s(meta))
+
+    @v_args(meta=True)
+    def expr__negative(self, meta: Any, items: list) -> Number:
+        return Number(-float(items[0]), self._s(meta))
+
+    # expressions
+    @v_args(meta=True)
+    def expr__number(self, meta: Any, items: list) -> E.Expr:
+        return E.Num(float(items[0]), span=self._s(meta))
+
+    @v_args(meta=True)
+    def expr__name(self, meta: Any, items: list) -> E.Expr:
+        return E.Name(str(items[0]), span=self._s(meta))
+
+    def _bin(op: str):  # noqa: N805 - a small factory for the four arithmetic rules
+        @v_args(meta=True)
+        def rule(self: "_Builder", meta: Any, items: list) -> E.Expr:
+            return E.BinOp(op, items[0], items[1], span=self._s(meta))
+        return rule
+
+    expr__add = _bin("+")
+    expr__sub = _bin("-")
+    expr__mul = _bin("*")
+    expr__div = _bin("/")
+    expr__pow = _bin("^")
+
+    @v_args(meta=True)
+    def expr__neg(self, meta: Any, items: list) -> E.Expr:
+        return E.Neg(items[0], span=self._s(meta))
+
+    @v_args(meta=True)
+    def expr__call(self, meta: Any, items: list) -> E.Expr:
+        name, args = items
+        return E.Call(str(name), tuple(args), span=self._s(meta))
+
+    def expr__arguments(self, items: list) -> list:
+        return list(items)
+
+    def expression(self, items: list) -> E.Expr:
+        return items[0]
+
+    # formulas
+    def formula_only(self, items: list) -> L.Formula:
+        return items[0]
+
+    @v_args(meta=True)
+    def true(self, meta: Any, items: list) -> L.Formula:
+        return L.Const(True, span=self._s(meta))
+
+    @v_args(meta=True)
+    def false(self, meta: Any, items: list) -> L.Formula:
+        return L.Const(False, span=self._s(meta))
+
+    @v_args(meta=True)
+    def atom(self, meta: Any, items: list) -> L.Formula:
+        return L.Atom(str(items[0]), span=self._s(meta))
+
+    @v_args(meta=True)
+    def not_(self, meta: Any, items: list) -> L.Formula:
+        return L.Not(items[0], span=self._s(meta))
+
+    @v_args(meta=True)
+    def bounds(self, meta: Any, items: list) -> tuple[Number, Number, Span | None]:
+        return (items[0], items[1], self._s(meta))
+
+    @v_args(meta=True)
+    def steps(self, meta: Any, items: list) -> tuple[Number, Span | None]:
+        return (items[0], self._s(meta))
+
+    def _bool(cls):  # noqa: N805
+        @v_args(meta=True)
+        def rule(self: "_Builder", meta: Any, items: list) -> L.Formula:
+            return cls(items[0], items[1], span=self._s(meta))
+        return rule
+
+    and_ = _bool(L.And)
+    or_ = _bool(L.Or)
+    implies = _bool(L.Implies)
+    iff = _bool(L.Iff)
+
+    def _temporal2(cls):  # noqa: N805
+        @v_args(meta=True)
+        def rule(self: "_Builder", meta: Any, items: list) -> L.Formula:
+            left, bounds, right = items
+            return cls(left, right, self._bounds(bounds), span=self._s(meta))
+        return rule
+
+    until = _temporal2(L.Until)
+    release = _temporal2(L.Release)
+    weak_until = _temporal2(L.WeakUntil)
+
+    def _temporal1(cls):  # noqa: N805
+        @v_args(meta=True)
+        def rule(self: "_Builder", meta: Any, items: list) -> L.Formula:
+            bounds, arg = items
+            return cls(arg, self._bounds(bounds), span=self._s(meta))
+        return rule
+
+    finally_ = _temporal1(L.Finally)
+    globally = _temporal1(L.Globally)
+
+    @v_args(meta=True)
+    def next_(self, meta: Any, items: list) -> L.Formula:
+        steps, arg = items
+        count, where = (1, None) if steps is None else (steps[0].value, steps[0].span)
+        if count != int(count) or count < 0:
+            raise SyntaxDiagnostic(f"X[k] needs a whole number of steps k >= 0, not {E.format_number(count)}",
+                                   where, code="E104", hint="for example X[2] f, meaning X X f")
+        out = arg
+        for _ in range(int(count)):
+            out = L.Next(out, span=self._s(meta))
+        return out
+
+    def _bounds(self, raw: tuple[Number, Number, Span | None] | None) -> L.Bounds | None:
+        if raw is None:
+            return None
+        lo, hi, span = raw
+        for n in (lo, hi):
+            if n.value != int(n.value) or n.value < 0:
+                raise SyntaxDiagnostic(f"interval bounds are whole steps >= 0, not {E.format_number(n.value)}",
+                                       n.span, code="E102", hint="write bounds as [a,b] with 0 <= a <= b")
+        if lo.value > hi.value:
+            raise SyntaxDiagnostic(f"empty interval [{int(lo.value)},{int(hi.value)}]: the lower bound exceeds the upper",
+                                   span, code="E103", hint=f"did you mean [{int(hi.value)},{int(lo.value)}]?")
+        return L.Bounds(int(lo.value), int(hi.value), span=span)
+
+
+class _ModelBuilder(_Builder):
+    def start(self, items: list) -> ModelFile:
+        (name, name_span), *decls = items
+        return ModelFile(name, tuple(decls), self.source, name_span)
+
+    def model_header(self, items: list) -> tuple[str, Span]:
+        return (str(items[0]), self._t(items[0]))
+
+    @v_args(meta=True)
+    def constant(self, meta: Any, items: list) -> ConstDecl:
+        return ConstDecl(str(items[0]), items[1], self._s(meta), self._t(items[0]))
+
+    def _variable(role: str):  # noqa: N805
+        @v_args(meta=True)
+        def rule(self: "_ModelBuilder", meta: Any, items: list) -> VariableDecl:
+            name, (lo, hi, range_span), grid = items
+            return VariableDecl(role, str(name), lo.value, hi.value, grid, self._s(meta),
+                                self._t(name), range_span)
+        return rule
+
+    state = _variable("state")
+    input = _variable("input")
+
+    @v_args(meta=True)
+    def range(self, meta: Any, items: list) -> tuple[Number, Number, Span | None]:
+        return (items[0], items[1], self._s(meta))
+
+    def _grid(kind: str):  # noqa: N805
+        @v_args(meta=True)
+        def rule(self: "_ModelBuilder", meta: Any, items: list) -> GridSpec:
+            return GridSpec(kind, items[0].value, self._s(meta), items[0].span)
+        return rule
+
+    grid_step = _grid("step")
+    grid_cells = _grid("cells")
+    grid_points = _grid("points")
+
+    @v_args(meta=True)
+    def dynamics(self, meta: Any, items: list) -> DynamicsBlock:
+        return DynamicsBlock(tuple(items), self._s(meta))
+
+    @v_args(meta=True)
+    def equation(self, meta: Any, items: list) -> Equation:
+        return Equation(str(items[0]), items[1], self._s(meta), self._t(items[0]))
+
+    def one_value(self, items: list) -> tuple[bool, list[Number]]:
+        return (False, [items[0]])
+
+    def value_list(self, items: list) -> tuple[bool, list[Number]]:
+        return (True, list(items))
+
+    def _values(keyword: str):  # noqa: N805
+        @v_args(meta=True)
+        def rule(self: "_ModelBuilder", meta: Any, items: list) -> ValuesDecl:
+            kind, (is_list, numbers) = items
+            return ValuesDecl(keyword, str(kind), tuple(n.value for n in numbers), is_list,
+                              self._s(meta), tuple(n.span for n in numbers))
+        return rule
+
+    noise = _values("noise")
+    cutoff = _values("cutoff")
+
+    @v_args(meta=True)
+    def error(self, meta: Any, items: list) -> ErrorDecl:
+        return ErrorDecl(str(items[0])[1:-1], self._s(meta), self._t(items[0]))
+
+    @v_args(meta=True)
+    def cost(self, meta: Any, items: list) -> CostDecl:
+        return CostDecl(items[0], self._s(meta))
+
+    @v_args(meta=True)
+    def guide(self, meta: Any, items: list) -> GuideBlock:
+        return GuideBlock(tuple(items), self._s(meta))
+
+    @v_args(meta=True)
+    def guide_entry(self, meta: Any, items: list) -> GuideEntry:
+        key, (value, value_span) = items
+        return GuideEntry(str(key), value, self._s(meta), self._t(key), value_span)
+
+    @v_args(meta=True)
+    def guide_string(self, meta: Any, items: list) -> tuple[GuideValue, Span | None]:
+        return (str(items[0])[1:-1], self._s(meta))
+
+    @v_args(meta=True)
+    def guide_number(self, meta: Any, items: list) -> tuple[GuideValue, Span | None]:
+        return (items[0].value, self._s(meta))
+
+    @v_args(meta=True)
+    def guide_list(self, meta: Any, items: list) -> tuple[GuideValue, Span | None]:
+        return (tuple(n.value for n in items), self._s(meta))
+
+
+class _SpecBuilder(_Builder):
+    def start(self, items: list) -> SpecFile:
+        return SpecFile(tuple(items), self.source)
+
+    @v_args(meta=True)
+    def region(self, meta: Any, items: list) -> RegionDecl:
+        name, *constraints = items
+        return RegionDecl(str(name), tuple(constraints), self._s(meta), self._t(name))
+
+    @v_args(meta=True)
+    def box_constraint(self, meta: Any, items: list) -> BoxConstraint:
+        name, lo, hi = items
+        return BoxConstraint(str(name), lo.value, hi.value, self._s(meta), self._t(name))
+
+    @v_args(meta=True)
+    def linear_constraint(self, meta: Any, items: list) -> LinearConstraint:
+        left, op, right = items
+        return LinearConstraint(left, str(op), right, self._s(meta))
+
+    @v_args(meta=True)
+    def horizon(self, meta: Any, items: list) -> HorizonDecl:
+        return HorizonDecl(items[0].value, self._s(meta), items[0].span)
+
+    @v_args(meta=True)
+    def init(self, meta: Any, items: list) -> InitDecl:
+        return InitDecl(items[0], self._s(meta))
+
+    @v_args(meta=True)
+    def require(self, meta: Any, items: list) -> RequireDecl:
+        return RequireDecl(items[0], self._s(meta))
+
+    @v_args(meta=True)
+    def probability(self, meta: Any, items: list) -> ProbabilityDecl:
+        number, everywhere = items
+        return ProbabilityDecl(number.value, everywhere is not None, self._s(meta), number.span)
+
+
+def _run(kind: str, source: Source, start: str, builder: _Builder) -> Any:
+    parser = _parser(kind)
+    try:
+        tree = parser.parse(source.text, start=start)
+    except UnexpectedInput as exc:
+        raise _syntax_error(exc, source, parser, kind) from None
+    try:
+        return builder.transform(tree)
+    except VisitError as exc:  # a Diagnostic raised inside a rule arrives wrapped
+        if isinstance(exc.orig_exc, Diagnostic):
+            raise exc.orig_exc from None
+        raise
+
+
+def parse_model_source(source: Source) -> ModelFile:
+    return _run("model", source, "start", _ModelBuilder(source))
+
+
+def parse_spec_source(source: Source) -> SpecFile:
+    return _run("spec", source, "start", _SpecBuilder(source))
+
+
+def parse_expression(text: str, path: str = "<expression>") -> E.Expr:
+    """One expression of the model language (no name checks: that is the model's job)."""
+    source = Source(path, text)
+    return _run("model", source, "expression", _ModelBuilder(source))
+
+
+def parse_formula(text: str, path: str = "<formula>") -> L.Formula:
+    """One formula of the specification language (no name checks: that is the spec's job)."""
+    source = Source(path, text)
+    return _run("spec", source, "formula_only", _SpecBuilder(source))
+
+
+# ---------------------------------------------------------------------------------------------
+# Syntax errors people can act on
+
+_TERMINAL_WORDS = {
+    "NAME": "a name", "NUMBER": "a number", "STRING": 'a quoted "file name"',
+    "COMPARISON": "a comparison (<=, >=, <, >)", "NOISE_KIND": "'std' or 'variance'",
+    "CUTOFF_KIND": "'probability' or 'radius'", "EVERYWHERE": "'everywhere'",
+    "$END": "the end of the file",
+}
+_DECLARATION_KEYWORDS = {
+    "model": ["const", "state", "input", "dynamics", "noise", "cutoff", "error", "cost", "guide"],
+    "spec": ["region", "horizon", "init", "require", "probability"],
+}
+
+
+def _describe(parser: Lark, name: str) -> str:
+    if name in _TERMINAL_WORDS:
+        return _TERMINAL_WORDS[name]
+    try:
+        pattern = parser.get_terminal(name).pattern
+    except KeyError:
+        return name
+    if isinstance(pattern, PatternStr):
+        return f"'{pattern.value}'"
+    return name.lower()
+
+
+def _expected_text(parser: Lark, expected: set[str]) -> str:
+    words = sorted({_describe(parser, n) for n in expected})
+    if len(words) > 10:
+        words = words[:10] + ["..."]
+    return ", ".join(words)
+
+
+def _syntax_error(exc: UnexpectedInput, source: Source, parser: Lark, kind: str) -> SyntaxDiagnostic:
+    text = source.text
+    if isinstance(exc, UnexpectedCharacters):
+        char = text[exc.pos_in_stream]
+        span = Span(source, exc.line, exc.column, exc.line, exc.column + 1)
+        hint = _character_hint(char, text, exc.pos_in_stream)
+        return SyntaxDiagnostic(f"unexpected character {char!r}", span, hint=hint, code="E100")
+
+    expected = set(getattr(exc, "expected", None) or getattr(exc, "accepts", None) or ())
+    token = getattr(exc, "token", None)
+    at_end = isinstance(exc, UnexpectedEOF) or (token is not None and token.type == "$END")
+    if at_end:
+        span = Span.at_end(source)
+        hint = None
+        if "RBRACE" in expected or "}" in {_describe(parser, n).strip("'") for n in expected}:
+            hint = "a '{' block is not closed: add '}'"
+        return SyntaxDiagnostic(f"unexpected end of file; expected {_expected_text(parser, expected)}",
+                                span, hint=hint, code="E101")
+
+    assert token is not None
+    span = _tok_span(source, token)
+    value = str(token)
+    hint = _token_hint(token, value, expected, parser, kind, text)
+    return SyntaxDiagnostic(f"unexpected {value!r}; expected {_expected_text(parser, expected)}",
+                            span, hint=hint, code="E101")
+
+
+def _character_hint(char: str, text: str, pos: int) -> str | None:
+    unicode_ops = {"≤": "<=", "≥": ">=", "∧": "&", "∨": "|", "¬": "!", "→": "->", "↔": "<->", "−": "-",
+                   "·": "*", "×": "*"}
+    if char in unicode_ops:
+        return f"write '{unicode_ops[char]}' instead of '{char}'"
+    if char == '"':
+        return 'a quoted file name must close on the same line: "name.csv"'
+    if char == "=" and text[pos:pos + 2] == "==":
+        return "constraints use 'in [lo, hi]' or <=, >=, <, >; equations use a single '='"
+    if char == "'":
+        return "a prime (') only follows a state name on the left of a dynamics equation"
+    if char in "~&|" and text[pos:pos + 2] in ("&&", "||"):
+        return "write '&' and '|' (one character)"
+    return None
+
+
+def _token_hint(token: Token, value: str, expected: set[str], parser: Lark, kind: str,
+                text: str) -> str | None:
+    described = {_describe(parser, n) for n in expected}
+    prev = text[token.start_pos - 1] if token.start_pos and token.start_pos > 0 else ""
+    if value == "*" and prev == "*":
+        return "powers are written '^', not '**'"
+    if value in ("&", "|") and prev == value:
+        return "write '&' and '|' (one character)"
+    if value == "=" and "'''" in described:
+        return "an equation's left side is a primed state name: x1' = ..."
+    if kind == "model" and token.type != "$END" and token.start_pos == _first_token_pos(text) \
+            and "'model'" in described:
+        return "a model file starts with 'model NAME'"
+    if token.type == "NAME":
+        keywords = _DECLARATION_KEYWORDS[kind]
+        if any(f"'{k}'" in described for k in keywords):
+            best = suggest(value, keywords)
+            if best:
+                return f"did you mean '{best}'?"
+            return "each declaration starts with one of: " + ", ".join(keywords)
+    if value == "=" and kind == "spec":
+        return "a constraint is 'x in [lo, hi]' or uses <=, >=, <, >"
+    if token.type == "NUMBER" and value.startswith(".") and "','" in described:
+        return "write intervals as [a,b] or [a:b], not [a..b]"
+    return None
+
+
+def _first_token_pos(text: str) -> int:
+    i = 0
+    while i < len(text):
+        if text[i].isspace():
+            i += 1
+        elif text[i] == "#":
+            while i < len(text) and text[i] != "\n":
+                i += 1
+        else:
+            return i
+    return i
