@@ -20,7 +20,8 @@ FUNCTIONS: Mapping[str, int] = {
     "min": 2, "max": 2, "clip": 3,
 }
 # Functions that only derivatives produce; users cannot write them.
-INTERNAL_FUNCTIONS: Mapping[str, int] = {"sign": 1}
+# ifpos(z, a, b) is a where z > 0, else b (the branch of min, max and clip).
+INTERNAL_FUNCTIONS: Mapping[str, int] = {"sign": 1, "ifpos": 3}
 
 BINARY_OPERATORS = ("+", "-", "*", "/", "^")
 
@@ -237,8 +238,8 @@ def simplify(expr: Expr) -> Expr:
 
 
 def derivative(expr: Expr, var: str) -> Expr:
-    """d expr / d var, simplified. Non-smooth points (abs, min, max, clip) get a one-sided choice
-    through the internal ``sign`` function; interval evaluation still encloses the whole range."""
+    """d expr / d var, simplified. At the kinks of abs, min, max and clip the derivative takes one
+    side (through the internal ``sign`` and ``ifpos``); interval evaluation encloses both sides."""
     return simplify(_d(expr, var))
 
 
@@ -285,13 +286,14 @@ def _d(e: Expr, v: str) -> Expr:
             return BinOp("*", BinOp("-", Num(1.0), BinOp("^", Call("tanh", (x,)), Num(2.0))), dx)
         if f == "sign":
             return Num(0.0)
+        if f == "ifpos":
+            return Call("ifpos", (args[0], _d(args[1], v), _d(args[2], v)))
         if f in ("min", "max"):
-            # min(a,b) = (a+b)/2 - |a-b|/2 and max(a,b) = (a+b)/2 + |a-b|/2
             y = args[1]
             dy = _d(y, v)
-            mean = BinOp("/", BinOp("+", dx, dy), Num(2.0))
-            half = BinOp("/", BinOp("*", Call("sign", (BinOp("-", x, y),)), BinOp("-", dx, dy)), Num(2.0))
-            return BinOp("-" if f == "min" else "+", mean, half)
+            # min picks x where y - x > 0; max picks x where x - y > 0
+            z = BinOp("-", y, x) if f == "min" else BinOp("-", x, y)
+            return Call("ifpos", (z, dx, dy))
         if f == "clip":
             return _d(Call("min", (Call("max", (x, args[1])), args[2])), v)
     raise TypeError(f"cannot differentiate {e!r}")

@@ -22,6 +22,7 @@ import numpy as np
 
 from .diagnostics import DomainError
 from .expr import BinOp, Call, Expr, Name, Neg, Num, names, to_source
+from .numeric import to_numpy
 
 _INF = np.inf
 
@@ -146,7 +147,10 @@ def _is_constant(e: Expr, env: Mapping[str, Interval]) -> bool:
 def enclose(expr: Expr, env: Mapping[str, Interval],
             constants: Mapping[str, float] | None = None) -> Interval:
     """A sound enclosure of ``expr`` over the box ``env`` (name -> Interval)."""
-    return _Enclosure(env, constants or {}).eval(expr)
+    # Overflow to inf is sound; a NaN bound (inf - inf) widens to the whole line.
+    with np.errstate(all="ignore"):
+        iv = _Enclosure(env, constants or {}).eval(expr)
+    return Interval(np.where(np.isnan(iv.lo), -_INF, iv.lo), np.where(np.isnan(iv.hi), _INF, iv.hi))
 
 
 class _Enclosure:
@@ -188,11 +192,13 @@ class _Enclosure:
 
     def power(self, e: BinOp) -> Interval:
         base = self.eval(e.left)
+        if _is_constant(e.right, self.env):
+            # a constant exponent is evaluated exactly, so 2^(3-1) stays an integer power
+            with np.errstate(all="ignore"):
+                p = float(to_numpy(e.right, [], self.constants)())
+            if math.isfinite(p):
+                return self.constant_power(e, base, p)
         exponent = self.eval(e.right)
-        if _is_constant(e.right, self.env) and np.all(exponent.lo == exponent.hi):
-            p = np.unique(np.asarray(exponent.lo))
-            if p.size == 1:
-                return self.constant_power(e, base, float(p[0]))
         # a general power x^y = exp(y log x) needs x > 0; it is monotone in each argument,
         # and y*log(x) is bilinear, so the extremes sit at the corners of the box.
         bad = base.lo <= 0
@@ -267,6 +273,12 @@ class _Enclosure:
             return Interval(lo, hi)
         if f == "sign":
             return Interval(np.sign(a.lo), np.sign(a.hi))
+        if f == "ifpos":
+            a_iv, b_iv = args[1], args[2]
+            pos, nonpos = a.lo > 0, a.hi <= 0
+            lo = np.where(pos, a_iv.lo, np.where(nonpos, b_iv.lo, np.minimum(a_iv.lo, b_iv.lo)))
+            hi = np.where(pos, a_iv.hi, np.where(nonpos, b_iv.hi, np.maximum(a_iv.hi, b_iv.hi)))
+            return Interval(lo, hi)
         if f == "min":
             b = args[1]
             return Interval(np.minimum(a.lo, b.lo), np.minimum(a.hi, b.hi))

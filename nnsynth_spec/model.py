@@ -401,10 +401,10 @@ def build_model(file: ModelFile) -> Model:
             declared[d.name] = d
 
     if not states:
-        out.error("a model needs at least one state", Span.at_end(source), code="E208",
+        out.error(f"model '{file.name}' needs at least one state", file.name_span, code="E208",
                   hint="declare one: state x in [lo, hi] step s")
     if not inputs:
-        out.error("a model needs at least one input", Span.at_end(source), code="E208",
+        out.error(f"model '{file.name}' needs at least one input", file.name_span, code="E208",
                   hint="declare one: input u in [lo, hi] step s")
     for v in variables:
         _check_grid(v, out)
@@ -449,7 +449,7 @@ def build_model(file: ModelFile) -> Model:
     # dynamics: exactly one equation per state
     ordered: list[Equation] = []
     if dynamics_block is None:
-        out.error("the model has no dynamics block", Span.at_end(source), code="E210",
+        out.error(f"model '{file.name}' has no dynamics block", file.name_span, code="E210",
                   hint="add: dynamics { " + " ".join(f"{s}' = ..." for s in state_names) + " }")
     else:
         by_target: dict[str, Equation] = {}
@@ -478,7 +478,7 @@ def build_model(file: ModelFile) -> Model:
                 ordered.append(by_target[s.name])
 
     if noise is None:
-        out.error("the model has no noise declaration", Span.at_end(source), code="E230",
+        out.error(f"model '{file.name}' has no noise declaration", file.name_span, code="E230",
                   hint="add e.g.: noise gaussian std 0.1   (one number, or a list with one per state)")
     else:
         _check_values(noise, len(states), out)

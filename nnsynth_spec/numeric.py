@@ -53,6 +53,7 @@ _NUMPY_OPS: dict[str, Callable[..., Any]] = {
     "sin": np.sin, "cos": np.cos, "tan": np.tan, "exp": np.exp, "log": np.log, "sqrt": np.sqrt,
     "abs": np.abs, "tanh": np.tanh, "sign": np.sign, "min": np.minimum, "max": np.maximum,
     "clip": lambda x, lo, hi: np.minimum(np.maximum(x, lo), hi),
+    "ifpos": lambda z, a, b: np.where(z > 0, a, b),
 }
 
 
@@ -87,6 +88,7 @@ def _torch_ops() -> dict[str, Callable[..., Any]]:
         "sqrt": torch.sqrt, "abs": torch.abs, "tanh": torch.tanh, "sign": torch.sign,
         "min": torch.minimum, "max": torch.maximum,
         "clip": lambda x, lo, hi: torch.minimum(torch.maximum(x, lo), hi),
+        "ifpos": lambda z, a, b: torch.where(z > 0, a, b),
     }
 
 

@@ -565,6 +565,7 @@ _TERMINAL_WORDS = {
     "CUTOFF_KIND": "'probability' or 'radius'", "EVERYWHERE": "'everywhere'",
     "$END": "the end of the file",
 }
+PRIME = "a prime (')"
 _DECLARATION_KEYWORDS = {
     "model": ["const", "state", "input", "dynamics", "noise", "cutoff", "error", "cost", "guide"],
     "spec": ["region", "horizon", "init", "require", "probability"],
@@ -579,7 +580,7 @@ def _describe(parser: Lark, name: str) -> str:
     except KeyError:
         return name
     if isinstance(pattern, PatternStr):
-        return f"'{pattern.value}'"
+        return PRIME if pattern.value == "'" else f"'{pattern.value}'"
     return name.lower()
 
 
@@ -598,7 +599,13 @@ def _syntax_error(exc: UnexpectedInput, source: Source, parser: Lark, kind: str)
         hint = _character_hint(char, text, exc.pos_in_stream)
         return SyntaxDiagnostic(f"unexpected character {char!r}", span, hint=hint, code="E100")
 
-    expected = set(getattr(exc, "expected", None) or getattr(exc, "accepts", None) or ())
+    expected = set(getattr(exc, "expected", None) or ())
+    interactive = getattr(exc, "interactive_parser", None)
+    if interactive is not None:  # exact: LALR's merged lookaheads list tokens of other contexts
+        try:
+            expected = set(interactive.accepts()) or expected
+        except Exception:  # noqa: BLE001 - fall back to the parser's own list
+            pass
     token = getattr(exc, "token", None)
     at_end = isinstance(exc, UnexpectedEOF) or (token is not None and token.type == "$END")
     if at_end:
@@ -641,17 +648,19 @@ def _token_hint(token: Token, value: str, expected: set[str], parser: Lark, kind
         return "powers are written '^', not '**'"
     if value in ("&", "|") and prev == value:
         return "write '&' and '|' (one character)"
-    if value == "=" and "'''" in described:
+    if value == "=" and PRIME in described:
         return "an equation's left side is a primed state name: x1' = ..."
     if kind == "model" and token.type != "$END" and token.start_pos == _first_token_pos(text) \
             and "'model'" in described:
         return "a model file starts with 'model NAME'"
     if token.type == "NAME":
+        # a misspelt keyword: suggest among the words the parser would have taken here
+        words = sorted(d.strip("'") for d in described if d.startswith("'") and d.strip("'").isalpha())
+        best = suggest(value, words)
+        if best:
+            return f"did you mean '{best}'?"
         keywords = _DECLARATION_KEYWORDS[kind]
         if any(f"'{k}'" in described for k in keywords):
-            best = suggest(value, keywords)
-            if best:
-                return f"did you mean '{best}'?"
             return "each declaration starts with one of: " + ", ".join(keywords)
     if value == "=" and kind == "spec":
         return "a constraint is 'x in [lo, hi]' or uses <=, >=, <, >"

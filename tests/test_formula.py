@@ -1,0 +1,75 @@
+"""Formula syntax: Spot's precedence, printing round trip, bounded depth."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given
+
+from nnsynth_spec import formula as L
+from nnsynth_spec.diagnostics import SyntaxDiagnostic
+from nnsynth_spec.syntax import parse_formula
+
+from .strategies import formulas
+
+a, b, c = L.Atom("a"), L.Atom("b"), L.Atom("c")
+
+
+@given(formulas())
+def test_print_then_parse_gives_the_same_tree(f):
+    assert parse_formula(L.to_source(f)) == f
+
+
+@pytest.mark.parametrize("text, tree", [
+    ("a U b U c", L.Until(a, L.Until(b, c))),
+    ("!a U b", L.Until(L.Not(a), b)),
+    ("F a U b", L.Until(L.Finally(a), b)),
+    ("a & b | c", L.Or(L.And(a, b), c)),
+    ("a | b & c", L.Or(a, L.And(b, c))),
+    ("a -> b -> c", L.Implies(a, L.Implies(b, c))),
+    ("a -> b <-> c", L.Implies(a, L.Iff(b, c))),
+    ("a & b U c", L.And(a, L.Until(b, c))),
+    ("a -> b | c", L.Implies(a, L.Or(b, c))),
+    ("!F a", L.Not(L.Finally(a))),
+    ("G !a", L.Globally(L.Not(a))),
+    ("a R[1,4] b W c", L.Release(a, L.WeakUntil(b, c), L.Bounds(1, 4))),
+    ("F[0:5] a", L.Finally(a, L.Bounds(0, 5))),
+    ("F[0,5] a", L.Finally(a, L.Bounds(0, 5))),
+    ("X[3] a", L.Next(L.Next(L.Next(a)))),
+    ("X[0] a", a),
+    ("G[0,20] (a -> F[0,3] b)", L.Globally(L.Implies(a, L.Finally(b, L.Bounds(0, 3))), L.Bounds(0, 20))),
+    ("true & !false", L.And(L.Const(True), L.Not(L.Const(False)))),
+    ("Fa", L.Atom("Fa")),
+    ("F Ga", L.Finally(L.Atom("Ga"))),
+])
+def test_precedence_follows_spot(text, tree):
+    assert parse_formula(text) == tree
+
+
+def test_spans_cover_operators():
+    f = parse_formula("!obst U[0,16] goal")
+    assert (f.span.line, f.span.column, f.span.end_column) == (1, 1, 19)
+    assert (f.bounds.span.column, f.bounds.span.end_column) == (8, 14)
+
+
+@pytest.mark.parametrize("text, depth", [
+    ("a", 0), ("X a", 1), ("X[3] a", 3), ("F[0,10] a & F[0,20] b", 20),
+    ("G[0,20] (a -> F[0,3] b)", 23), ("!obst U[0,16] goal", 16), ("a U[2,5] X b", 6),
+    ("F a", None), ("G[0,3] F b", None), ("a W[0,4] b", 4),
+])
+def test_bounded_depth(text, depth):
+    assert L.bounded_depth(parse_formula(text)) == depth
+
+
+@pytest.mark.parametrize("text, message", [
+    ("F[3,1] a", r"empty interval \[3,1\]"),
+    ("F[0.5,2] a", "whole steps"),
+    ("X[1.5] a", "whole number of steps"),
+])
+def test_bad_bounds_are_syntax_errors(text, message):
+    with pytest.raises(SyntaxDiagnostic, match=message):
+        parse_formula(text)
+
+
+def test_propositional():
+    assert L.is_propositional(parse_formula("!a & (b | c)"))
+    assert not L.is_propositional(parse_formula("a & X b"))

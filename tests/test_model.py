@@ -1,0 +1,139 @@
+"""Models: the shipped benchmarks load with the paper's sizes; semantics of grids, noise, dynamics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+
+from nnsynth_spec import format_model, load_model, model_from_text
+from nnsynth_spec.expr import to_source
+
+from .conftest import MODELS
+from .strategies import expressions
+
+BENCHMARKS = {
+    "robot2d/robot2d.nnm": (1600, 441, (40, 40), (21, 21)),
+    "robot2d-paper/robot2d-paper.nnm": (1600, 441, (40, 40), (21, 21)),
+    "room5d/room5d.nnm": (7776, 441, (6,) * 5, (21, 21)),
+    "traffic5d/traffic5d.nnm": (12500, 10000, (10, 10, 5, 5, 5), (100, 100)),
+}
+
+
+@pytest.mark.parametrize("path", sorted(BENCHMARKS))
+def test_benchmark_sizes(path):
+    m = load_model(MODELS / path)
+    cells, inputs, cell_counts, input_counts = BENCHMARKS[path]
+    assert (m.n_cells, m.n_inputs, m.cell_counts, m.input_counts) == (cells, inputs, cell_counts, input_counts)
+    assert m.warnings == ()
+
+
+@pytest.mark.parametrize("path", sorted(BENCHMARKS))
+def test_benchmark_round_trip(path):
+    m = load_model(MODELS / path)
+    again = model_from_text(format_model(m, annotate=True), path=str(MODELS / path))
+    assert again == m
+
+
+def test_robot_dynamics_and_noise():
+    m = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    f = m.dynamics_numpy()
+    x, u = np.array([1.0, -2.0]), np.array([0.5, 0.3])
+    np.testing.assert_allclose(f(x, u), [1 + 2 * 0.5 * math.cos(0.3), -2 + 2 * 0.5 * math.sin(0.3)], rtol=1e-15)
+    ft = m.dynamics_torch()
+    np.testing.assert_allclose(ft(torch.tensor(x), torch.tensor(u)).numpy(), f(x, u), rtol=1e-15)
+    assert m.std == (0.75, 0.75)
+    assert m.truncation == ("probability", (1e-3,))
+    assert m.input_points(0)[[0, 10, 20]].tolist() == pytest.approx([-1.0, 0.0, 1.0])
+    assert m.cell_edges(0)[:3].tolist() == [-10.0, -9.5, -9.0]
+    assert m.guide_settings == {"hidden": (10, 10), "epochs": 50, "iterations": 5, "local_actions": 10}
+
+
+def test_paper_robot_takes_variance():
+    m = load_model(MODELS / "robot2d-paper" / "robot2d-paper.nnm")
+    assert m.std == pytest.approx((math.sqrt(0.75),) * 2)
+
+
+def test_room_constants_and_dynamics_by_hand():
+    m = load_model(MODELS / "room5d" / "room5d.nnm")
+    eta, beta, gamma, te, th = 0.3, 0.022, 0.05, -1.0, 50.0
+    T = np.array([19.0, 19.5, 20.0, 20.5, 21.0])
+    u = np.array([0.4, 0.9])
+    expected = [
+        (1 - 2 * eta - beta - gamma * u[0]) * T[0] + gamma * th * u[0] + eta * (T[4] + T[1]) + beta * te,
+        (1 - 2 * eta - beta) * T[1] + eta * (T[0] + T[2]) + beta * te,
+        (1 - 2 * eta - beta - gamma * u[1]) * T[2] + gamma * th * u[1] + eta * (T[1] + T[3]) + beta * te,
+        (1 - 2 * eta - beta) * T[3] + eta * (T[2] + T[4]) + beta * te,
+        (1 - 2 * eta - beta) * T[4] + eta * (T[3] + T[0]) + beta * te,
+    ]
+    np.testing.assert_allclose(m.dynamics_numpy()(T, u), expected, rtol=1e-14)
+    assert m.truncation == ("radius", (0.7,) * 5)
+    assert m.std == (0.01,) * 5
+
+
+def test_traffic_derived_constant():
+    m = load_model(MODELS / "traffic5d" / "traffic5d.nnm")
+    assert m.constant_values["r"] == pytest.approx(0.36)
+    assert m.state_steps == (1, 1, 2, 2, 2)
+    assert m.input_points(0)[-1] == pytest.approx(0.995)
+
+
+def test_grid_forms_and_default_cutoff():
+    m = model_from_text("""model m
+state x in [0, 1] cells 4
+input u in [-1, 1] points 5
+dynamics { x' = x + u }
+noise gaussian variance 0.04
+""")
+    assert m.cell_counts == (4,) and m.state_steps == (0.25,)
+    assert m.input_counts == (5,) and m.input_steps == (0.5,)
+    assert m.std == pytest.approx((0.2,))
+    assert m.truncation == ("probability", (1e-9,))
+
+
+def test_grid_tolerance_accepts_float_noise():
+    m = model_from_text("""model m
+state x in [18.8, 21.2] step 0.4
+input u in [0, 1] step 0.05
+dynamics { x' = x + u }
+noise gaussian std 0.1
+""")
+    assert m.cell_counts == (6,) and m.input_counts == (21,)
+
+
+def test_warnings_for_unused_names_and_possible_domain_errors():
+    m = model_from_text("""model m
+const k = 3
+state x in [-1, 1] step 0.5
+input u in [0, 1] step 0.5
+input w in [0, 1] step 0.5
+dynamics { x' = sqrt(x) + u }
+noise gaussian std 0.1
+""")
+    codes = sorted(w.code for w in m.warnings)
+    assert codes == ["W201", "W202", "W401"]
+    w401 = next(w for w in m.warnings if w.code == "W401")
+    assert "sqrt" in w401.message and w401.span.line == 6
+
+
+TEMPLATE = """model m
+const gain = 1.5
+state x in [-2, 2] step 0.5
+state y in [-2, 2] step 0.5
+input u in [-1, 1] step 0.5
+dynamics {{
+  x' = {fx}
+  y' = y
+}}
+noise gaussian std [0.3, 0.4]
+"""
+
+
+@given(expressions(("x", "y", "u", "gain"), max_leaves=8))
+def test_models_with_random_dynamics_round_trip(e):
+    m = model_from_text(TEMPLATE.format(fx=to_source(e)))
+    assert model_from_text(format_model(m)) == m
+    assert m.dynamics[0].expr == e
