@@ -65,7 +65,7 @@ def _model_for(spec_path: Path, given: str | None) -> Path:
     where = spec_path.parent or Path(".")
     found = "none" if not candidates else ", ".join(c.name for c in candidates)
     raise InputFileError(f"a specification needs its model to resolve names ({where} holds {found})",
-                         hint=f"give it: nnsynth-check parse {spec_path} --model MODEL.nnm")
+                         hint=f"give it: nnsynth-check parse {spec_path} --model MODEL.nnm", code="E002")
 
 
 def grid_summary(model: Model) -> str:
@@ -83,7 +83,7 @@ def _print_warnings(items: Sequence[Diagnostic], err: TextIO) -> None:
 def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     path = Path(args.file)
     if not path.exists():
-        raise InputFileError(f"no such file: {path}", hint="check the path")
+        raise InputFileError(f"no such file: {path}", hint="check the path", code="E001")
     if _is_spec(path):
         model_path = _model_for(path, args.model)
         model = load_model(model_path)
@@ -93,7 +93,7 @@ def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     else:
         if args.model is not None:
             raise InputFileError(f"{path} is a model; --model is for specifications",
-                                 hint="drop --model, or give a .ltl file")
+                                 hint="drop --model, or give a .ltl file", code="E003")
         model = load_model(path)
         _print_warnings(model.warnings, err)
         out.write(render_model(model, path))

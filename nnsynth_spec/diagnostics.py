@@ -26,13 +26,13 @@ class Source:
         try:
             text = p.read_text(encoding="utf-8")
         except FileNotFoundError:
-            raise InputFileError(f"no such file: {p}", hint="check the path") from None
+            raise InputFileError(f"no such file: {p}", hint="check the path", code="E001") from None
         except IsADirectoryError:
-            raise InputFileError(f"{p} is a folder, not a file") from None
+            raise InputFileError(f"{p} is a folder, not a file", code="E001") from None
         except UnicodeDecodeError as exc:
-            raise InputFileError(f"{p} is not UTF-8 text (byte {exc.start})") from None
+            raise InputFileError(f"{p} is not UTF-8 text (byte {exc.start})", code="E001") from None
         except OSError as exc:
-            raise InputFileError(f"cannot read {p}: {exc.strerror}") from None
+            raise InputFileError(f"cannot read {p}: {exc.strerror}", code="E001") from None
         return cls(str(path), text)
 
     def line(self, number: int) -> str:
@@ -83,7 +83,7 @@ class Diagnostic(Exception):
         span: Span | None = None,
         *,
         hint: str | None = None,
-        code: str = "E000",
+        code: str,
         also: Sequence["Diagnostic"] = (),
     ) -> None:
         super().__init__(message)

@@ -149,7 +149,7 @@ def enclose(expr: Expr, env: Mapping[str, Interval],
     """A sound enclosure of ``expr`` over the box ``env`` (name -> Interval)."""
     # Overflow to inf is sound; a NaN bound (inf - inf) widens to the whole line.
     with np.errstate(all="ignore"):
-        iv = _Enclosure(env, constants or {}).eval(expr)
+        iv = _Enclosure(env, constants or {}).evaluate(expr)
     return Interval(np.where(np.isnan(iv.lo), -_INF, iv.lo), np.where(np.isnan(iv.hi), _INF, iv.hi))
 
 
@@ -158,7 +158,7 @@ class _Enclosure:
         self.env = env
         self.constants = constants
 
-    def eval(self, e: Expr) -> Interval:
+    def evaluate(self, e: Expr) -> Interval:
         if isinstance(e, Num):
             return Interval.point(e.value)
         if isinstance(e, Name):
@@ -168,7 +168,7 @@ class _Enclosure:
                 return Interval.point(self.constants[e.id])
             raise KeyError(f"unbound name '{e.id}'")
         if isinstance(e, Neg):
-            a = self.eval(e.arg)
+            a = self.evaluate(e.arg)
             return Interval(-a.hi, -a.lo)
         if isinstance(e, BinOp):
             return self.binop(e)
@@ -179,7 +179,7 @@ class _Enclosure:
     def binop(self, e: BinOp) -> Interval:
         if e.op == "^":
             return self.power(e)
-        a, b = self.eval(e.left), self.eval(e.right)
+        a, b = self.evaluate(e.left), self.evaluate(e.right)
         if e.op == "+":
             return _out(a.lo + b.lo, a.hi + b.hi)
         if e.op == "-":
@@ -191,14 +191,14 @@ class _Enclosure:
         raise ValueError(f"unknown operator {e.op}")
 
     def power(self, e: BinOp) -> Interval:
-        base = self.eval(e.left)
+        base = self.evaluate(e.left)
         if _is_constant(e.right, self.env):
             # a constant exponent is evaluated exactly, so 2^(3-1) stays an integer power
             with np.errstate(all="ignore"):
                 p = float(to_numpy(e.right, [], self.constants)())
             if math.isfinite(p):
                 return self.constant_power(e, base, p)
-        exponent = self.eval(e.right)
+        exponent = self.evaluate(e.right)
         # a general power x^y = exp(y log x) needs x > 0; it is monotone in each argument,
         # and y*log(x) is bilinear, so the extremes sit at the corners of the box.
         bad = base.lo <= 0
@@ -234,7 +234,7 @@ class _Enclosure:
         return _out(np.minimum(a, b), np.maximum(a, b), 2)
 
     def call(self, e: Call) -> Interval:
-        args = [self.eval(a) for a in e.args]
+        args = [self.evaluate(a) for a in e.args]
         f = e.func
         a = args[0]
         shape = np.broadcast_shapes(a.lo.shape, a.hi.shape)
