@@ -6,6 +6,7 @@ Exit codes: 0 success (later: certified) · 1 not certified · 2 bad input · 3 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -75,9 +76,28 @@ def grid_summary(model: Model) -> str:
             f"(cells {cells}; input points {points}; {model.n_cells * model.n_inputs} state-action pairs)")
 
 
+def emit(diagnostic: Diagnostic, err: TextIO) -> None:
+    """Print a diagnostic; in colour (rich) on a terminal unless NO_COLOR is set."""
+    text = diagnostic.render()
+    if not (hasattr(err, "isatty") and err.isatty()) or os.environ.get("NO_COLOR"):
+        print(text, file=err)
+        return
+    from rich.console import Console
+    from rich.text import Text
+
+    console = Console(file=err, highlight=False, soft_wrap=True)
+    for line in text.splitlines():
+        styled = Text(line)
+        styled.highlight_regex(r"error\[E\d+\]", "bold red")
+        styled.highlight_regex(r"warning\[W\d+\]", "bold yellow")
+        styled.highlight_regex(r"\^+$", "bold red")
+        styled.highlight_regex(r"^  hint:", "cyan")
+        console.print(styled)
+
+
 def _print_warnings(items: Sequence[Diagnostic], err: TextIO) -> None:
     for w in items:
-        print(w.render(), file=err)
+        emit(w, err)
 
 
 def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
@@ -139,7 +159,7 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
             return cmd_parse(args, out, err)
         raise AssertionError(f"unhandled command {args.command}")
     except Diagnostic as d:
-        print(d.render(), file=err)
+        emit(d, err)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("interrupted", file=err)
