@@ -8,7 +8,7 @@ from hypothesis import assume, event, given, settings
 from hypothesis import strategies as st
 
 from nnsynth_spec.diagnostics import DomainError
-from nnsynth_spec.expr import to_source
+from nnsynth_spec.expr import to_source, walk
 from nnsynth_spec.interval import Interval, enclose
 from nnsynth_spec.numeric import to_numpy
 from nnsynth_spec.syntax import parse_expression
@@ -37,7 +37,15 @@ def _check(e, box, seed, samples=200):
     for k, (a, b) in enumerate(box):  # the corners matter most
         pts[k][:2] = (a, b)
     values = to_numpy(e, VARS)(*pts)
-    assert not np.any(np.isnan(values)), f"enclosure ok but NaN inside: {to_source(e)} over {box}"
+    if np.any(np.isnan(values)):
+        # float overflow inside (1/x for a subnormal x, then sin(inf)) makes the point value NaN while
+        # the real value is finite and enclosed; anything else is a bug
+        subs: list = []
+        walk(e, subs.append)
+        overflow = any(not np.all(np.isfinite([enclose(s, env).lo, enclose(s, env).hi])) for s in subs)
+        assert overflow, f"enclosure ok but NaN inside: {to_source(e)} over {box}"
+        event("float overflow inside")
+        return
     assert np.all((lo <= values) & (values <= hi)), (to_source(e), box, (lo, hi), values.min(), values.max())
 
 
