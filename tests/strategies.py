@@ -48,3 +48,31 @@ def formulas(atoms=("a", "b", "c"), max_leaves: int = 16):
         )
 
     return st.recursive(leaves, extend, max_leaves=max_leaves)
+
+
+def formulas_of_depth(depth: int, atoms=("a", "b", "c"), max_bound: int = 3):
+    """Formulas whose syntax tree is exactly ``depth`` deep, drawing every operator, with bounded
+    and unbounded intervals."""
+    small_bounds = st.tuples(st.integers(0, max_bound), st.integers(0, max_bound)).map(
+        lambda ab: L.Bounds(min(ab), max(ab)))
+    maybe_bounds = st.one_of(st.none(), small_bounds)
+    leaf = st.one_of(st.sampled_from(list(atoms)).map(L.Atom), st.booleans().map(L.Const))
+    if depth == 0:
+        return leaf
+    full = formulas_of_depth(depth - 1, atoms, max_bound)
+    any_lower = st.integers(0, depth - 1).flatmap(lambda d: formulas_of_depth(d, atoms, max_bound))
+    pair = st.tuples(full, any_lower).flatmap(lambda ab: st.sampled_from([ab, ab[::-1]]))
+    return st.one_of(
+        st.builds(L.Not, full),
+        st.builds(L.Next, full),
+        st.builds(L.Finally, full, maybe_bounds),
+        st.builds(L.Globally, full, maybe_bounds),
+        *(pair.map(lambda ab, cls=cls: cls(*ab)) for cls in (L.And, L.Or, L.Implies, L.Iff)),
+        *(st.tuples(pair, maybe_bounds).map(lambda x, cls=cls: cls(x[0][0], x[0][1], x[1]))
+          for cls in (L.Until, L.Release, L.WeakUntil)),
+    )
+
+
+def traces(atoms=("a", "b", "c"), max_length: int = 9):
+    letter = st.frozensets(st.sampled_from(list(atoms)))
+    return st.lists(letter, min_size=1, max_size=max_length)
