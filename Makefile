@@ -23,6 +23,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/nnsynth-check parse models/robot2d/robot2d.nnm
 	$(BIN)/nnsynth-check parse models/robot2d/reach-avoid.ltl --model models/robot2d/robot2d.nnm
+	$(BIN)/nnsynth-check automaton models/robot2d/reach-avoid.ltl --model models/robot2d/robot2d.nnm
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

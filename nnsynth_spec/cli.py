@@ -15,6 +15,10 @@ from typing import Sequence, TextIO
 from . import __version__
 from .diagnostics import Diagnostic, InputFileError
 from .model import Model, format_model, load_model
+from .abstraction import Labelling, UniformGrid, label_cells
+from .automaton import Automaton, to_automaton
+from .formula import to_source as format_formula
+from .product import Product
 from .spec import Spec, format_spec, load_spec
 
 EXIT_OK, EXIT_NOT_CERTIFIED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
@@ -39,6 +43,17 @@ def _parser() -> argparse.ArgumentParser:
     parse.add_argument("file", metavar="FILE", help="a .nnm model or a .ltl specification")
     parse.add_argument("--model", metavar="MODEL", help="the model a spec refers to")
     parse.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
+    auto = sub.add_parser(
+        "automaton", help="show the automaton of a spec's formula and the product's layers",
+        description="Translate the spec's formula into a deterministic automaton (by formula "
+                    "progression) and show its states, transitions and the live states of each time "
+                    "layer of the product with the model's grid. --dot prints Graphviz DOT instead.",
+    )
+    auto.add_argument("spec", metavar="SPEC", help="a .ltl specification")
+    auto.add_argument("--model", metavar="MODEL", help="its model (default: the one .nnm beside it)")
+    auto.add_argument("--dot", action="store_true", help="print the automaton as Graphviz DOT")
+    auto.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     return p
 
 
@@ -120,6 +135,54 @@ def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     return EXIT_OK
 
 
+def cmd_automaton(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    path = Path(args.spec)
+    if not path.exists():
+        raise InputFileError(f"no such file: {path}", hint="check the path", code="E001")
+    model_path = _model_for(path, args.model)
+    model = load_model(model_path)
+    spec = load_spec(path, model)
+    automaton = to_automaton(spec)
+    if args.dot:
+        out.write(automaton.to_dot(name=f"{path.stem}"))
+        return EXIT_OK
+    grid = UniformGrid.of(model)
+    labelling = label_cells(grid, spec)
+    _print_warnings(model.warnings + spec.warnings + labelling.warnings, err)
+    product = Product.build(automaton, spec.horizon, labelling)
+    out.write(render_automaton(spec, automaton, product, labelling, path, model))
+    return EXIT_OK
+
+
+def render_automaton(spec: Spec, automaton: Automaton, product: Product, labelling: Labelling,
+                     path: Path, model: Model) -> str:
+    live = sum(not automaton.is_sink(s) for s in range(len(automaton)))
+    lines = [f"# {path}: automaton of  {format_formula(spec.formula)}",
+             f"# {len(automaton)} states ({live} live, accepting sink {_sink(automaton.accept_sink)}, "
+             f"rejecting sink {_sink(automaton.reject_sink)}); letters are sets of regions "
+             f"({', '.join(spec.region_names)})", "",
+             "state  accepts-at-end  residual"]
+    for s in range(len(automaton)):
+        mark = "->" if s == automaton.initial else "  "
+        lines.append(f"{mark}{s:>4}  {'yes' if automaton.accepting[s] else 'no':<14}  {automaton.text(s)}")
+    lines += ["", "transitions"]
+    for s, t in automaton.graph.edges:
+        lines.append(f"  {s} -> {t}  on  {automaton.guard_text(s, t)}")
+    counts = " ".join(str(c) for c in product.live_counts)
+    lines += ["", f"# product with the grid of model '{model.name}' ({grid_summary(model)}):",
+              f"# trace x_0 .. x_{spec.horizon}; live states per layer t = 0..{spec.horizon}: {counts}",
+              f"# product states: {sum(product.live_counts)} live (state, t) pairs x {model.n_cells} cells",
+              "# labels (inside / partial / outside cells):"]
+    for r in spec.region_names:
+        i, p, o = labelling.counts(r)
+        lines.append(f"#   {r}: {i} / {p} / {o}")
+    return "\n".join(lines) + "\n"
+
+
+def _sink(s: int | None) -> str:
+    return "none" if s is None else str(s)
+
+
 def render_model(model: Model, path: Path) -> str:
     sigma = ", ".join(f"{s:.6g}" for s in model.std)
     kind, values = model.truncation
@@ -157,6 +220,8 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
     try:
         if args.command == "parse":
             return cmd_parse(args, out, err)
+        if args.command == "automaton":
+            return cmd_automaton(args, out, err)
         raise AssertionError(f"unhandled command {args.command}")
     except Diagnostic as d:
         emit(d, err)

@@ -89,3 +89,22 @@ def test_internal_errors_exit_3_without_traceback(monkeypatch):
     assert code == 3 and "internal error: RuntimeError: kaboom" in err and "Traceback" not in err
     code, _, err = run("--debug", "parse", str(MODELS / "robot2d" / "robot2d.nnm"))
     assert code == 3 and "Traceback" in err
+
+
+def test_automaton_command_lists_states_and_layers():
+    code, out, err = run("automaton", str(MODELS / "robot2d" / "reach-avoid.ltl"))
+    assert code == 0, err
+    assert "19 states (17 live, accepting sink 2, rejecting sink 3)" in out
+    assert "->   0  no              !obst U[0,16] goal" in out
+    assert "live states per layer t = 0..16: " + " ".join(["1"] * 16 + ["0"]) in out
+    assert "#   goal: 16 / 0 / 1584" in out
+
+
+def test_automaton_command_dot():
+    code, out, _ = run("automaton", str(MODELS / "room5d" / "safety.ltl"), "--dot")
+    assert code == 0 and out.startswith('digraph "safety" {') and out.rstrip().endswith("}")
+
+
+def test_automaton_command_bad_spec_exits_2():
+    code, _, err = run("automaton", str(DATA / "bad" / "s_unknown_region.ltl"), "--model", str(DATA / "plant.nnm"))
+    assert code == 2 and "error[E310]" in err
