@@ -1,0 +1,133 @@
+"""The transition kernel: exact Gaussian cell-to-cell probabilities, per dimension, for batches of
+(cell, action) pairs.
+
+From cell q under action u the next state is Gaussian with mean ``m = f(ct(q), u)`` and diagonal
+standard deviations σ. Along dimension i the probability of cell j is the exact normal-CDF difference
+``Φ((e_{j+1} - m_i)/σ_i) - Φ((e_j - m_i)/σ_i)`` over its edges; the probability of a cell of the grid
+is the product over dimensions. Nothing is ever a dense |X| x |X| matrix: a pair carries, per
+dimension, the start of its window and the probabilities of the window's cells.
+
+Windows (DESIGN.md, "Truncation"): per dimension the cells that meet ``[m_i - r_i, m_i + r_i]``,
+``r_i`` from the model's cutoff, and never wider than ``TRIM_SIGMAS`` standard deviations, beyond
+which a tail holds less than 1e-16. Mass outside the state box goes to the failing sink; mass inside
+the box but outside the window is *dropped*: also failure, and reported (the largest per pair).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from scipy.special import ndtri
+
+from .model import Model
+
+TRIM_SIGMAS = 8.3  # Φ(-8.3) < 1e-16: wider windows only add mass below float64 resolution
+
+
+@dataclass(frozen=True)
+class Window:
+    """Per-dimension window geometry of a model: cell counts, edges, noise, radius, width."""
+
+    lo: np.ndarray
+    step: np.ndarray
+    counts: np.ndarray
+    sigma: np.ndarray
+    radius: np.ndarray
+    width: np.ndarray  # cells a window can span, per dimension
+
+    @classmethod
+    def of(cls, model: Model) -> "Window":
+        lo = np.array([s.lo for s in model.states], dtype=np.float64)
+        counts = np.array(model.cell_counts, dtype=np.int64)
+        hi = np.array([s.hi for s in model.states], dtype=np.float64)
+        step = (hi - lo) / counts
+        sigma = np.array(model.std, dtype=np.float64)
+        kind, values = model.truncation
+        if kind == "probability":
+            radius = sigma * float(-ndtri(values[0] / 2))
+        else:
+            radius = np.array(values, dtype=np.float64)
+        radius = np.minimum(radius, TRIM_SIGMAS * sigma)
+        # a closed interval of length 2r meets at most floor(2r / step) + 2 cells
+        width = np.minimum(np.floor(2 * radius / step).astype(np.int64) + 2, counts)
+        return cls(lo, step, counts, sigma, radius, width)
+
+    @property
+    def dim(self) -> int:
+        return int(self.counts.size)
+
+
+@dataclass
+class PairKernel:
+    """Kernel data of a batch of B pairs, for the dimensions ``dims``.
+
+    ``start[:, k]`` is the index of the first window cell along ``dims[k]`` (it may lie outside the
+    grid, by up to one window width on either side: such cells have value 0), ``prob[k]`` the (B, W)
+    probabilities of the window's cells (zero beyond the radius)."""
+
+    dims: tuple[int, ...]
+    start: torch.Tensor
+    prob: list[torch.Tensor]
+
+    def index(self, i: torch.Tensor) -> "PairKernel":
+        return PairKernel(self.dims, self.start[i], [p[i] for p in self.prob])
+
+
+def _phi_diff(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Φ(b) - Φ(a) for a <= b, accurate in both tails."""
+    upper = torch.special.ndtr(-a) - torch.special.ndtr(-b)
+    lower = torch.special.ndtr(b) - torch.special.ndtr(a)
+    return torch.where(a > 0, upper, lower)
+
+
+def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int]) -> PairKernel:
+    """Windows and probabilities along ``dims`` for means of shape (B, n)."""
+    starts, probs = [], []
+    for i in dims:
+        m = mean[:, i]
+        lo, step, n, w = float(win.lo[i]), float(win.step[i]), int(win.counts[i]), int(win.width[i])
+        r, sigma = float(win.radius[i]), float(win.sigma[i])
+        first = torch.floor((m - r - lo) / step)
+        # keep windows within one width of the grid: farther cells all have value 0 anyway
+        first = torch.clamp(first, -w, n).to(torch.int64)
+        j = first[:, None] + torch.arange(w, device=mean.device)[None, :]
+        left = lo + j.to(mean.dtype) * step
+        right = left + step
+        p = _phi_diff((left - m[:, None]) / sigma, (right - m[:, None]) / sigma)
+        meets = (right >= (m - r)[:, None]) & (left <= (m + r)[:, None])
+        probs.append(torch.where(meets, p, torch.zeros((), dtype=p.dtype, device=p.device)))
+        starts.append(first)
+    start = torch.stack(starts, dim=1) if starts else torch.zeros((mean.shape[0], 0), dtype=torch.int64,
+                                                                   device=mean.device)
+    return PairKernel(tuple(dims), start, probs)
+
+
+def mass_accounting(mean: torch.Tensor, win: Window, kernel: PairKernel) -> tuple[torch.Tensor, torch.Tensor]:
+    """(outside, dropped) per pair: mass leaving the state box, and mass inside the box but outside
+    the window. ``kernel`` must cover every dimension."""
+    inside = torch.ones(mean.shape[0], dtype=mean.dtype, device=mean.device)
+    kept = torch.ones_like(inside)
+    for k, i in enumerate(kernel.dims):
+        lo, n, sigma = float(win.lo[i]), int(win.counts[i]), float(win.sigma[i])
+        hi = lo + n * float(win.step[i])
+        m = mean[:, i]
+        inside = inside * _phi_diff((lo - m) / sigma, (hi - m) / sigma)
+        j = kernel.start[:, k:k + 1] + torch.arange(kernel.prob[k].shape[1], device=mean.device)[None, :]
+        in_grid = (j >= 0) & (j < n)
+        kept = kept * torch.where(in_grid, kernel.prob[k], torch.zeros((), dtype=mean.dtype, device=mean.device)).sum(1)
+    outside = torch.clamp(1 - inside, min=0.0)
+    dropped = torch.clamp(inside - kept, min=0.0)
+    return outside, dropped
+
+
+def pair_bytes(win: Window, dims: Sequence[int]) -> int:
+    """Bytes a cached pair costs for ``dims``: a start index and W probabilities per dimension."""
+    return int(sum(8 + 8 * int(win.width[i]) for i in dims))
+
+
+def window_size(win: Window, dims: Sequence[int]) -> int:
+    return int(math.prod(int(win.width[i]) for i in dims)) if dims else 1
