@@ -7,7 +7,8 @@ standard deviations σ. Along dimension i the probability of cell j is the exact
 is the product over dimensions. Nothing is ever a dense |X| x |X| matrix: a pair carries, per
 dimension, the start of its window and the probabilities of the window's cells.
 
-Windows (DESIGN.md, "Truncation"): per dimension the cells that meet ``[m_i - r_i, m_i + r_i]``,
+Windows (DESIGN.md, "Truncation"): per dimension the cells whose interior meets ``(m_i - r_i, m_i + r_i)``
+(a cell that only touches the interval at an edge is out),
 ``r_i`` from the model's cutoff, and never wider than ``TRIM_SIGMAS`` standard deviations, beyond
 which a tail holds less than 1e-16. Mass outside the state box goes to the failing sink; mass inside
 the box but outside the window is *dropped*: also failure, and reported (the largest per pair).
@@ -65,9 +66,9 @@ class Window:
 class PairKernel:
     """Kernel data of a batch of B pairs, for the dimensions ``dims``.
 
-    ``start[:, k]`` is the index of the first window cell along ``dims[k]`` (it may lie outside the
-    grid, by up to one window width on either side: such cells have value 0), ``prob[k]`` the (B, W)
-    probabilities of the window's cells (zero beyond the radius)."""
+    ``start[:, k]`` is the index of the first window cell along ``dims[k]``, in 0 .. n (the window's
+    cells past the grid's end have value 0), ``prob[k]`` the (B, W) probabilities of the window's
+    cells (zero beyond the radius)."""
 
     dims: tuple[int, ...]
     start: torch.Tensor
@@ -91,14 +92,17 @@ def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int]) -
         m = mean[:, i]
         lo, step, n, w = float(win.lo[i]), float(win.step[i]), int(win.counts[i]), int(win.width[i])
         r, sigma = float(win.radius[i]), float(win.sigma[i])
+        # the first cell whose interior meets (m - r, m + r), robust to the rounding of the floor
         first = torch.floor((m - r - lo) / step)
-        # keep windows within one width of the grid: farther cells all have value 0 anyway
-        first = torch.clamp(first, -w, n).to(torch.int64)
+        first = torch.where(lo + first * step > m - r, first - 1, first)
+        first = torch.where(lo + (first + 1) * step <= m - r, first + 1, first)
+        # the w cells from there hold every such cell (w never exceeds the grid); n: none in the grid
+        first = torch.clamp(first, 0, n).to(torch.int64)
         j = first[:, None] + torch.arange(w, device=mean.device)[None, :]
         left = lo + j.to(mean.dtype) * step
-        right = left + step
+        right = lo + (j + 1).to(mean.dtype) * step
         p = _phi_diff((left - m[:, None]) / sigma, (right - m[:, None]) / sigma)
-        meets = (right >= (m - r)[:, None]) & (left <= (m + r)[:, None])
+        meets = (right > (m - r)[:, None]) & (left < (m + r)[:, None])
         probs.append(torch.where(meets, p, torch.zeros((), dtype=p.dtype, device=p.device)))
         starts.append(first)
     start = torch.stack(starts, dim=1) if starts else torch.zeros((mean.shape[0], 0), dtype=torch.int64,
