@@ -15,6 +15,7 @@ from .model import Model, format_model, load_model, model_from_text
 from .spec import Region, Spec, Threshold, format_spec, load_spec, spec_from_text
 from .semantics import holds
 from .automaton import Automaton, to_automaton
+from .engine import Problem, SynthesisResult, evaluate_policy, synthesize
 from .syntax import parse_expression, parse_formula
 
 __version__ = "0.1.0"
@@ -23,5 +24,6 @@ __all__ = [
     "Diagnostic", "DiagnosticWarning", "DomainError", "InputFileError", "ModelError", "SpecError",
     "SyntaxDiagnostic", "Model", "Spec", "Region", "Threshold", "load_model", "load_spec",
     "model_from_text", "spec_from_text", "format_model", "format_spec", "parse_expression",
-    "parse_formula", "holds", "to_automaton", "Automaton", "__version__",
+    "parse_formula", "holds", "to_automaton", "Automaton", "synthesize", "evaluate_policy", "Problem",
+    "SynthesisResult", "__version__",
 ]

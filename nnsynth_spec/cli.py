@@ -1,11 +1,12 @@
 """``nnsynth-check``: the command line. The only module that prints; it owns the exit codes.
 
-Exit codes: 0 success (later: certified) · 1 not certified · 2 bad input · 3 internal error.
+Exit codes: 0 success / threshold met · 1 threshold not met · 2 bad input · 3 internal error.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import traceback
@@ -208,16 +209,111 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
     return "\n".join(head) + format_spec(spec)
 
 
+SUBCOMMANDS = ("parse", "automaton")
+
+
+def _run_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="nnsynth-check",
+        usage="nnsynth-check MODEL SPEC [options]\n       nnsynth-check {parse,automaton} ...",
+        description="Synthesize a controller for MODEL (.nnm) that maximises the probability of SPEC "
+                    "(.ltl), and report the values. Subcommands: parse (validate a file), automaton "
+                    "(show the spec's automaton and product).",
+    )
+    p.add_argument("model", metavar="MODEL", help="the model (.nnm)")
+    p.add_argument("spec", metavar="SPEC", help="the specification (.ltl)")
+    p.add_argument("--exhaustive", action="store_true",
+                   help="search every input grid point (the AMYTISS-equivalent baseline)")
+    p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
+    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
+    p.add_argument("--max-memory", metavar="SIZE", type=parse_size,
+                   help="memory budget, e.g. 8G or 512M (default: half of the available memory)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--version", action="version", version=f"nnsynth {__version__}")
+    p.add_argument("--debug", action="store_true", help="show a traceback on internal errors")
+    return p
+
+
+def parse_size(text: str) -> int:
+    """'8G', '512M', '1.5GiB', '1000000' -> bytes."""
+    units = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+    t = text.strip().lower().removesuffix("ib").removesuffix("b")
+    unit = t[-1] if t and t[-1] in units else ""
+    try:
+        value = float(t[:-1] if unit else t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a size: {text!r} (write e.g. 8G or 512M)") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"a size must be positive, not {text!r}")
+    return int(value * units[unit])
+
+
+def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    from .engine import ProblemTooLarge, synthesize
+
+    model = load_model(args.model)
+    spec = load_spec(args.spec, model)
+    if not args.exhaustive:
+        raise InputFileError(
+            "the guided synthesis (the default mode) is not available in this version",
+            hint="run the exhaustive synthesis: nnsynth-check MODEL SPEC --exhaustive", code="E004")
+    _print_warnings(model.warnings + spec.warnings, err)
+    show = not args.quiet and not args.json and hasattr(err, "isatty") and err.isatty()
+    progress = (lambda what, done, total: print(f"\r  {what} {done}/{total}", end="", file=err, flush=True)) \
+        if show else None
+    try:
+        result = synthesize(model, spec, "exhaustive", device=args.device, max_memory=args.max_memory,
+                            progress=progress)
+    except ProblemTooLarge as exc:
+        print(f"error: {exc}", file=err)
+        return EXIT_BAD_INPUT
+    if show:
+        print(file=err)
+    p = spec.threshold.p
+    measured = result.v_min if spec.threshold.everywhere else result.v_avg
+    meets = bool(measured >= p)
+    summary = {"model": str(args.model), "spec": str(args.spec), **result.summary(),
+               "threshold": p, "everywhere": spec.threshold.everywhere, "meets_threshold": meets}
+    if args.json:
+        out.write(json.dumps(summary, indent=2) + "\n")
+    else:
+        out.write(render_run(summary, model, spec))
+    return EXIT_OK if meets else EXIT_NOT_CERTIFIED
+
+
+def render_run(s: dict, model: Model, spec: Spec) -> str:
+    layers = " ".join(str(n) for n in s["live_states_per_layer"])
+    which = "V_min (everywhere)" if s["everywhere"] else "V_avg"
+    verdict = "meets" if s["meets_threshold"] else "does NOT meet"
+    lines = [
+        f"{s['model']} / {s['spec']}: {s['mode']} synthesis",
+        f"  grid        {s['cells']} cells x {s['actions']} inputs ({s['actions_per_cell']} searched per cell), "
+        f"horizon {s['horizon']}",
+        f"  product     live automaton states per layer: {layers}",
+        f"  values      V_avg {s['v_avg']:.6f}   V_min {s['v_min']:.6f}   V_max {s['v_max']:.6f}   "
+        f"over {s['init_cells']} init cells",
+        f"  truncation  largest dropped mass {s['max_dropped_mass']:.3g} (counted as failure)",
+        f"  threshold   probability >= {s['threshold']:g}: the abstraction's {which} {verdict} it "
+        "(no certificate yet)",
+        f"  time        {s['seconds']:.2f} s synthesis on {s['device']}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: TextIO | None = None) -> int:
     out = out or sys.stdout
     err = err or sys.stderr
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
+    first = next((a for a in argv if not a.startswith("-")), None)
+    use_subcommand = first in SUBCOMMANDS or first is None
     try:
-        args = _parser().parse_args(argv)
+        args = (_parser() if use_subcommand else _run_parser()).parse_args(argv)
     except SystemExit as exc:  # argparse: usage errors are bad input
         return EXIT_BAD_INPUT if exc.code not in (0, None) else EXIT_OK
     try:
+        if not use_subcommand:
+            return cmd_run(args, out, err)
         if args.command == "parse":
             return cmd_parse(args, out, err)
         if args.command == "automaton":

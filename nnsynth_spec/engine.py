@@ -92,6 +92,10 @@ class Problem:
         reads_input = [bool(E.names(eq.expr) & inputs) for eq in model.dynamics]
         self.u_dims = tuple(i for i, r in enumerate(reads_input) if r)
         self.x_dims = tuple(i for i, r in enumerate(reads_input) if not r)
+        self.cell_index = torch.as_tensor(self.grid.multi_index(), device=self.device)  # (N, n)
+        self.action_index = torch.as_tensor(
+            np.stack(np.unravel_index(np.arange(self.n_actions), self.input_counts), axis=1), device=self.device)
+        self.dim_tables = self._dimension_tables(model)
         self.tables = {(t, s): torch.as_tensor(self.product.successor_table(self.labelling, t, s), device=self.device)
                        for t in range(spec.horizon) for s in self.product.layers[t]}
         self.initial_table = torch.as_tensor(self.product.initial_table(self.labelling), device=self.device)
@@ -114,10 +118,40 @@ class Problem:
         return self._x_kernel
 
     def u_kernel(self, cells: torch.Tensor, actions: torch.Tensor) -> tuple[PairKernel, torch.Tensor, torch.Tensor]:
+        """The input-dependent dimensions' windows of pairs, and their in-box and kept masses."""
+        if self.dim_tables is not None:
+            starts, probs = [], []
+            inside = torch.ones(cells.shape[0], dtype=torch.float64, device=self.device)
+            kept = torch.ones_like(inside)
+            for table in self.dim_tables:
+                key = table.key(self.cell_index[cells], self.action_index[actions])
+                starts.append(table.start[key])
+                probs.append(table.prob[key])
+                inside = inside * table.inside[key]
+                kept = kept * table.kept[key]
+            start = torch.stack(starts, dim=1) if starts else torch.zeros((cells.shape[0], 0), dtype=torch.int64,
+                                                                           device=self.device)
+            return PairKernel(self.u_dims, start, probs), inside, kept
         mean = self.means(cells, actions)
         k = window_probabilities(mean, self.window, self.u_dims)
         inside, kept = _masses(mean, self.window, k)
         return k, inside, kept
+
+    def _dimension_tables(self, model: Model, max_keys: int = 1 << 22) -> list["DimensionTable"] | None:
+        """Per input-dependent dimension i, the kernel over every combination of the states and
+        inputs that f_i reads — usually far fewer than the pairs (the robot's x1' reads x1, u1, u2:
+        40 x 441 keys for 705 600 pairs). None when some dimension reads too much to tabulate."""
+        tables = []
+        states, inputs = list(model.state_names), list(model.input_names)
+        for i in self.u_dims:
+            read = E.names(model.dynamics[i].expr)
+            sdims = tuple(j for j, n in enumerate(states) if n in read)
+            idims = tuple(k for k, n in enumerate(inputs) if n in read)
+            shape = [int(self.window.counts[j]) for j in sdims] + [self.input_counts[k] for k in idims]
+            if math.prod(shape) > max_keys:
+                return None
+            tables.append(DimensionTable.build(self, model, i, sdims, idims, shape))
+        return tables
 
 
 def _masses(mean: torch.Tensor, win: Window, k: PairKernel) -> tuple[torch.Tensor, torch.Tensor]:
@@ -128,6 +162,44 @@ def _masses(mean: torch.Tensor, win: Window, k: PairKernel) -> tuple[torch.Tenso
     outside, dropped = mass_accounting(mean, win, k)
     inside = 1 - outside
     return inside, inside - dropped
+
+
+@dataclass
+class DimensionTable:
+    """The kernel of one dimension over the states and inputs its dynamics read (C-order keys)."""
+
+    dim: int
+    state_dims: tuple[int, ...]
+    input_dims: tuple[int, ...]
+    strides: torch.Tensor
+    start: torch.Tensor
+    prob: torch.Tensor
+    inside: torch.Tensor
+    kept: torch.Tensor
+
+    @classmethod
+    def build(cls, problem: "Problem", model: Model, i: int, sdims: tuple[int, ...], idims: tuple[int, ...],
+              shape: list[int]) -> "DimensionTable":
+        dev = problem.device
+        keys = np.stack(np.unravel_index(np.arange(math.prod(shape)), shape), axis=1) if shape else np.zeros((1, 0), int)
+        x = problem.centres[torch.zeros(keys.shape[0], dtype=torch.int64, device=dev)].clone()
+        u = problem.actions[torch.zeros(keys.shape[0], dtype=torch.int64, device=dev)].clone()
+        win = problem.window
+        for c, j in enumerate(sdims):  # centre coordinates of the key's cells
+            x[:, j] = torch.as_tensor(win.lo[j] + (keys[:, c] + 0.5) * win.step[j], device=dev)
+        for c, k in enumerate(idims):
+            x_col = c + len(sdims)
+            u[:, k] = torch.as_tensor(model.input_points(k)[keys[:, x_col]], device=dev)
+        mean = torch.zeros_like(x)
+        mean[:, i] = problem.f(x, u)[:, i]
+        kernel = window_probabilities(mean, win, (i,))
+        outside, dropped = mass_accounting(mean, win, kernel)
+        strides = torch.as_tensor(_strides(shape) if shape else [], dtype=torch.int64, device=dev)
+        return cls(i, sdims, idims, strides, kernel.start[:, 0], kernel.prob[0], 1 - outside, 1 - outside - dropped)
+
+    def key(self, cell_index: torch.Tensor, action_index: torch.Tensor) -> torch.Tensor:
+        coords = torch.cat([cell_index[:, list(self.state_dims)], action_index[:, list(self.input_dims)]], dim=1)
+        return (coords * self.strides).sum(1)
 
 
 class TransitionCache:
@@ -436,6 +508,8 @@ class _Run:
             raise ProblemTooLarge(
                 f"the synthesis needs about {_gib(need)} but the memory budget is {_gib(self.budget)}; "
                 "raise --max-memory, use fewer cells or input points, or fewer local actions")
+        # per-pair kernels are cached when they fit (fastest over many steps); otherwise they come
+        # from the per-dimension tables, or are computed, chunk by chunk at every step
         use_cache = self.use_cache = fits
         if use_cache:
             t0 = time.perf_counter()
@@ -570,6 +644,22 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
         if int(cand.min()) < 0 or int(cand.max()) >= problem.n_actions:
             raise ValueError(f"synthesize: candidate indices must lie in 0 .. {problem.n_actions - 1}")
     return _Run(problem, max_memory, progress).solve(cand, mode)
+
+
+def window_candidates(input_counts: Sequence[int], centre: np.ndarray, size: int | Sequence[int]) -> np.ndarray:
+    """Candidate sets of ``size`` grid points per input dimension around flat action indices
+    ``centre`` (any shape), shifted to lie inside U: shape ``centre.shape + (Π size,)``, sorted.
+    This is Project-by-Synth's I x I window (the paper's 4, 16, 49, 100 local actions)."""
+    counts = np.asarray(input_counts)
+    sizes = np.broadcast_to(np.asarray(size), counts.shape)
+    if np.any(sizes < 1) or np.any(sizes > counts):
+        raise ValueError(f"window_candidates: sizes must lie in 1 .. {counts.tolist()}, got {sizes.tolist()}")
+    idx = np.stack(np.unravel_index(np.asarray(centre), tuple(counts)), axis=-1)  # (..., m)
+    start = np.clip(idx - (sizes - 1) // 2, 0, counts - sizes)
+    offsets = np.stack(np.unravel_index(np.arange(int(np.prod(sizes))), tuple(sizes)), axis=-1)  # (K, m)
+    points = start[..., None, :] + offsets  # (..., K, m)
+    flat = np.ravel_multi_index(tuple(np.moveaxis(points, -1, 0)), tuple(counts))
+    return np.sort(flat, axis=-1)
 
 
 def evaluate_policy(problem: Problem, controller: Sequence[np.ndarray], max_memory: int | None = None

@@ -108,3 +108,53 @@ def test_automaton_command_dot():
 def test_automaton_command_bad_spec_exits_2():
     code, _, err = run("automaton", str(DATA / "bad" / "s_unknown_region.ltl"), "--model", str(DATA / "plant.nnm"))
     assert code == 2 and "error[E310]" in err
+
+
+def _tiny(tmp_path):
+    model = tmp_path / "line.nnm"
+    model.write_text("model line\nstate x in [0, 4] step 1\ninput u in [-1, 1] step 1\n"
+                     "dynamics { x' = x + u }\nnoise gaussian std 0.5\ncutoff probability 1e-3\n")
+    spec = tmp_path / "reach.ltl"
+    spec.write_text("region goal = x in [3, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n")
+    return model, spec
+
+
+def test_run_exhaustive_json(tmp_path):
+    import json
+
+    model, spec = _tiny(tmp_path)
+    code, out, err = run(str(model), str(spec), "--exhaustive", "--json")
+    assert code == 0, err
+    s = json.loads(out)
+    for key in ("mode", "cells", "actions", "v_avg", "v_min", "v_max", "max_dropped_mass", "seconds"):
+        assert key in s
+    assert (s["mode"], s["cells"], s["actions"], s["actions_per_cell"]) == ("exhaustive", 4, 3, 3)
+    assert 0.5 <= s["v_min"] <= s["v_avg"] <= s["v_max"] <= 1
+    assert s["meets_threshold"] is True
+
+
+def test_run_table_and_exit_1_below_threshold(tmp_path):
+    model, spec = _tiny(tmp_path)
+    spec.write_text("region goal = x in [3, 4]\nrequire X goal\nprobability >= 0.99 everywhere\n")
+    code, out, _ = run(str(model), str(spec), "--exhaustive")
+    assert code == 1
+    assert "exhaustive synthesis" in out and "does NOT meet" in out
+
+
+def test_run_needs_exhaustive_for_now(tmp_path):
+    model, spec = _tiny(tmp_path)
+    code, _, err = run(str(model), str(spec))
+    assert code == 2 and "error[E004]" in err and "--exhaustive" in err
+
+
+def test_run_refuses_what_cannot_fit(tmp_path):
+    model, spec = _tiny(tmp_path)
+    code, _, err = run(str(model), str(spec), "--exhaustive", "--max-memory", "1k")
+    assert code == 2 and "memory budget" in err and "--max-memory" in err
+
+
+def test_sizes_parse():
+    from nnsynth_spec.cli import parse_size
+
+    assert parse_size("8G") == 8 << 30 and parse_size("512M") == 512 << 20 and parse_size("1.5GiB") == int(1.5 * 2**30)
+    assert parse_size("1000") == 1000
