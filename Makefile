@@ -21,9 +21,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/nnsynth-check parse models/robot2d/robot2d.nnm
 	$(BIN)/nnsynth-check parse models/robot2d/reach-avoid.ltl --model models/robot2d/robot2d.nnm
-	$(BIN)/nnsynth-check automaton models/robot2d/reach-avoid.ltl --model models/robot2d/robot2d.nnm
+	$(BIN)/nnsynth-check models/robot2d/robot2d.nnm models/robot2d/reach-avoid.ltl --exhaustive
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

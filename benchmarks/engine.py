@@ -72,7 +72,7 @@ def main(names: list[str]) -> None:
             rows.append(figures)
             ex, lo = figures["exhaustive"], figures["local"]
             print(f"# {name}: done (exhaustive {ex['seconds']:.2f} s, local {lo['seconds']:.2f} s)", flush=True)
-    head = ("| benchmark | |X| | |U| | actions/cell (local) | exhaustive s | exhaustive peak | "
+    head = ("| benchmark | cells | inputs | actions/cell (local) | exhaustive s | exhaustive peak | "
             "V_avg exhaustive | local s | local peak | V_avg local | speed-up |")
     print()
     print(head)

@@ -603,7 +603,7 @@ class _Run:
                         cells = torch.arange(lo, min(N, lo + chunk), device=p.device)
                         k, inside_u, kept_u = p.u_kernel(cells, psi[r, lo:lo + chunk])
                         self._note_mass(cells, inside_u, kept_u)
-                        v_t[r, lo:lo + chunk] = stage.values(p, cells, k, rows=torch.tensor([r]))[0]
+                        v_t[r, lo:lo + chunk] = stage.values(p, cells, k, rows=torch.tensor([r], device=p.device))[0]
             values.append(v_t.cpu().numpy())
             v_next = v_t
         v_init = _adversarial(v_next, p.initial_table).cpu().numpy()

@@ -205,3 +205,32 @@ def test_reported_masses():
     # every dimension drops at most the cutoff probability
     assert 0 < result.max_dropped_mass <= 0.05 + 1e-12
     assert 0 < result.max_outside_mass < 1
+
+
+def test_transition_cache_is_reused_across_calls():
+    model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
+    spec = spec_from_text("region goal = x1 in [2, 3]\nrequire F[0,3] goal\nprobability >= 0.5\n", model)
+    problem = Problem(model, spec)
+    first = np.zeros((spec.horizon, problem.n_cells, 2), dtype=int)
+    first[..., 1] = 1
+    synthesize(model, spec, "local", candidates=first, problem=problem)
+    assert problem.cache.ids.numel() == problem.n_cells * 2
+    second = first + 1  # actions 1 and 2: action 1 is cached already, action 2 is new
+    again = synthesize(model, spec, "local", candidates=second, problem=problem)
+    assert problem.cache.ids.numel() == problem.n_cells * 3
+    fresh = synthesize(model, spec, "local", candidates=second)
+    np.testing.assert_array_equal(again.v_init, fresh.v_init)
+
+
+def test_window_candidates_shift_inside_the_grid():
+    from nnsynth_spec.engine import window_candidates
+
+    counts = (5, 4)
+    centre = np.ravel_multi_index(([0, 4, 2], [0, 3, 1]), counts)
+    cand = window_candidates(counts, centre, 2)
+    rows = [sorted(map(tuple, np.stack(np.unravel_index(c, counts), 1).tolist())) for c in cand]
+    assert rows[0] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert rows[1] == [(3, 2), (3, 3), (4, 2), (4, 3)]
+    assert rows[2] == [(2, 1), (2, 2), (3, 1), (3, 2)]  # (I - 1) // 2 points below the centre
+    assert sorted(window_candidates((10,), np.array([5]), 3)[0].tolist()) == [4, 5, 6]
+    assert window_candidates(counts, centre, (5, 4)).shape == (3, 20)
