@@ -532,7 +532,8 @@ class _Run:
                 w = torch.stack([_adversarial(v_next, p.tables[(t, s)]) for s in layer])
                 stage = _Stage(p, w, self.chunk_elems)
                 best, arg = self._maximise(stage, candidates, t, K)
-                v_t[:S], psi[:] = best, arg
+                # sums of probabilities can exceed 1 by rounding: a probability is at most 1
+                v_t[:S], psi[:] = best.clamp_(0.0, 1.0), arg
             values.append(v_t.cpu().numpy())
             controller.append(psi.cpu().numpy())
             v_next = v_t
@@ -604,6 +605,7 @@ class _Run:
                         k, inside_u, kept_u = p.u_kernel(cells, psi[r, lo:lo + chunk])
                         self._note_mass(cells, inside_u, kept_u)
                         v_t[r, lo:lo + chunk] = stage.values(p, cells, k, rows=torch.tensor([r], device=p.device))[0]
+                v_t[:S].clamp_(0.0, 1.0)
             values.append(v_t.cpu().numpy())
             v_next = v_t
         v_init = _adversarial(v_next, p.initial_table).cpu().numpy()
