@@ -517,33 +517,13 @@ class _Run:
             p.cache.add(p.cache.missing(ids), self._pair_chunk())
             self.timings["kernel"] += time.perf_counter() - t0
 
-        v_next = torch.zeros((len(p.product.layers[H]) + 2, N), dtype=torch.float64, device=p.device)
-        v_next[:] = torch.as_tensor(p.product.terminal_values(), device=p.device)[:, None]
-        values: list[np.ndarray] = [v_next.cpu().numpy()]
-        controller: list[np.ndarray] = []
         t_dp = time.perf_counter()
-        for t in range(H - 1, -1, -1):
-            layer = p.product.layers[t]
-            S = len(layer)
-            v_t = torch.zeros((S + 2, N), dtype=torch.float64, device=p.device)
-            v_t[S] = 1.0
-            psi = torch.zeros((S, N), dtype=torch.int64, device=p.device)
-            if S:
-                w = torch.stack([_adversarial(v_next, p.tables[(t, s)]) for s in layer])
-                stage = _Stage(p, w, self.chunk_elems)
-                best, arg = self._maximise(stage, candidates, t, K)
-                # sums of probabilities can exceed 1 by rounding: a probability is at most 1
-                v_t[:S], psi[:] = best.clamp_(0.0, 1.0), arg
-            values.append(v_t.cpu().numpy())
-            controller.append(psi.cpu().numpy())
-            v_next = v_t
-            self.progress("time step", H - t, H)
+        values, controller, v_init = self._backward(lambda t, stage: self._maximise(stage, candidates, t, K))
         self.timings["dp"] = time.perf_counter() - t_dp
-        v_init = _adversarial(v_next, p.initial_table).cpu().numpy()
         seconds = time.perf_counter() - t_start
         return SynthesisResult(
             mode=mode, cells=N, actions=A, actions_per_cell=K, horizon=H, v_init=v_init,
-            init_mask=p.init_mask, values=tuple(reversed(values)), controller=tuple(reversed(controller)),
+            init_mask=p.init_mask, values=values, controller=controller,
             layers=p.product.layers, max_dropped_mass=self.max_dropped, max_outside_mass=self.max_outside,
             seconds=seconds, timings=dict(self.timings), memory_estimate=self._estimate(distinct, distinct if use_cache else 0),
             device=str(p.device),
@@ -578,38 +558,56 @@ class _Run:
             arg[:, lo:hi] = acts.reshape(hi - lo, K)[torch.arange(hi - lo, device=p.device)[None, :], i]
         return best, arg
 
-    def evaluate(self, controller: Sequence[np.ndarray]) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-        """Values of a fixed controller: the same recursion with Ψ's action instead of the max."""
+    def _backward(self, step: Callable[[int, _Stage], tuple[torch.Tensor, torch.Tensor]]
+                  ) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], np.ndarray]:
+        """The recursion from t = H - 1 down to 0; ``step(t, stage)`` gives (values, actions) of
+        layer t's live states. Returns the values and actions per layer and v_init per cell."""
         p = self.p
-        H = p.spec.horizon
-        N, A = p.n_cells, p.n_actions
+        H, N = p.spec.horizon, p.n_cells
         v_next = torch.zeros((len(p.product.layers[H]) + 2, N), dtype=torch.float64, device=p.device)
         v_next[:] = torch.as_tensor(p.product.terminal_values(), device=p.device)[:, None]
-        values = [v_next.cpu().numpy()]
-        chunk = self._pair_chunk()
+        values: list[np.ndarray] = [v_next.cpu().numpy()]
+        actions: list[np.ndarray] = []
         for t in range(H - 1, -1, -1):
             layer = p.product.layers[t]
             S = len(layer)
             v_t = torch.zeros((S + 2, N), dtype=torch.float64, device=p.device)
-            v_t[S] = 1.0
-            psi = torch.as_tensor(np.asarray(controller[t]), dtype=torch.int64, device=p.device)
-            if psi.shape != (S, N):
-                raise ValueError(f"evaluate: the controller of layer {t} has shape {tuple(psi.shape)}, "
-                                 f"expected ({S}, {N})")
+            v_t[S] = 1.0  # the accepting sink; the rejecting sink's row stays 0
+            psi = torch.zeros((S, N), dtype=torch.int64, device=p.device)
             if S:
                 w = torch.stack([_adversarial(v_next, p.tables[(t, s)]) for s in layer])
-                stage = _Stage(p, w, self.chunk_elems)
-                for r in range(S):
-                    for lo in range(0, N, chunk):
-                        cells = torch.arange(lo, min(N, lo + chunk), device=p.device)
-                        k, inside_u, kept_u = p.u_kernel(cells, psi[r, lo:lo + chunk])
-                        self._note_mass(cells, inside_u, kept_u)
-                        v_t[r, lo:lo + chunk] = stage.values(p, cells, k, rows=torch.tensor([r], device=p.device))[0]
-                v_t[:S].clamp_(0.0, 1.0)
+                best, arg = step(t, _Stage(p, w, self.chunk_elems))
+                # sums of probabilities can exceed 1 by rounding: a probability is at most 1
+                v_t[:S], psi[:] = best.clamp_(0.0, 1.0), arg
             values.append(v_t.cpu().numpy())
+            actions.append(psi.cpu().numpy())
             v_next = v_t
+            self.progress("time step", H - t, H)
         v_init = _adversarial(v_next, p.initial_table).cpu().numpy()
-        return tuple(reversed(values)), v_init
+        return tuple(reversed(values)), tuple(reversed(actions)), v_init
+
+    def evaluate(self, controller: Sequence[np.ndarray]) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+        """Values of a fixed controller: the same recursion with Ψ's action instead of the max."""
+        p = self.p
+        N = p.n_cells
+        chunk = self._pair_chunk()
+
+        def fixed(t: int, stage: _Stage) -> tuple[torch.Tensor, torch.Tensor]:
+            psi = torch.as_tensor(np.asarray(controller[t]), dtype=torch.int64, device=p.device)
+            if psi.shape != (stage.S, N):
+                raise ValueError(f"evaluate: the controller of layer {t} has shape {tuple(psi.shape)}, "
+                                 f"expected ({stage.S}, {N})")
+            out = torch.empty((stage.S, N), dtype=torch.float64, device=p.device)
+            for r in range(stage.S):
+                for lo in range(0, N, chunk):
+                    cells = torch.arange(lo, min(N, lo + chunk), device=p.device)
+                    k, inside_u, kept_u = p.u_kernel(cells, psi[r, lo:lo + chunk])
+                    self._note_mass(cells, inside_u, kept_u)
+                    out[r, lo:lo + chunk] = stage.values(p, cells, k, rows=torch.tensor([r], device=p.device))[0]
+            return out, psi
+
+        values, _, v_init = self._backward(fixed)
+        return values, v_init
 
 
 def _adversarial(v_next: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
