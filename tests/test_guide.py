@@ -1,0 +1,82 @@
+"""NN guidance (work in progress of the guide issue): snapping, expert data, determinism, margin."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from nnsynth_spec import Diagnostic, load_model, model_from_text, spec_from_text
+from nnsynth_spec.guide import guided_synthesis, load_expert, snap
+from nnsynth_spec.margin import margin
+
+from .conftest import MODELS
+
+LINE = """model line
+state x in [0, 4] step 1
+input u in [-1, 1] step 0.5
+dynamics { x' = x + u }
+noise gaussian std 0.5
+"""
+
+
+def test_snap_to_the_nearest_grid_point():
+    m = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    u = np.array([[-1.0, -1.0], [0.04, 0.06], [1.5, 0.96]])
+    idx = snap(m, u)
+    assert np.stack(np.unravel_index(idx, m.input_counts), 1).tolist() == [[0, 0], [10, 11], [20, 20]]
+
+
+@pytest.mark.parametrize("system, trajectories", [("robot2d", 121), ("room5d", 935), ("traffic5d", 500)])
+def test_shipped_expert_data(system, trajectories):
+    m = load_model(MODELS / system / f"{system}.nnm")
+    data = load_expert(m.guide_settings["expert"], m)
+    assert data.trajectories == trajectories
+    lo = np.array([u.lo for u in m.inputs]) - 1e-9
+    hi = np.array([u.hi for u in m.inputs]) + 1e-9
+    assert np.all((data.u >= lo) & (data.u <= hi))
+
+
+def test_bad_expert_file_is_a_diagnostic(tmp_path):
+    m = model_from_text(LINE)
+    path = tmp_path / "e.csv"
+    path.write_text("traj,t,x\n0,0,1\n")
+    with pytest.raises(Diagnostic, match="lacks the columns u"):
+        load_expert(path, m)
+    path.write_text("traj,t,x,u\n0,0,1,abc\n")
+    with pytest.raises(Diagnostic, match="not all numbers"):
+        load_expert(path, m)
+
+
+def test_same_seed_gives_the_same_controller():
+    m = model_from_text(LINE)
+    s = spec_from_text("region goal = x in [3, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n", m)
+    runs = [guided_synthesis(m, s, local_actions=2, iterations=2, epochs=5, lift_epochs=5, seed=7) for _ in range(2)]
+    assert all(np.array_equal(a, b) for a, b in zip(runs[0].result.controller, runs[1].result.controller))
+    assert runs[0].bootstrap is not None and "coarsened 1x" in runs[0].bootstrap
+    assert [r.v_avg for r in runs[0].rounds] == [r.v_avg for r in runs[1].rounds]
+
+
+def test_robot_margin_by_hand():
+    m = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    mg = margin(m, 16)
+    lam, area = math.sqrt(0.5 ** 2 * 2), 400.0
+    l_tau = 1.0 * math.exp(-0.5) / (0.75 * (2 * math.pi) * 0.75 ** 2)  # L_f = 1: the Jacobian is I
+    assert mg.cell_diameter == pytest.approx(lam) and mg.measure == area
+    assert mg.lipschitz_f == pytest.approx(1.0, rel=1e-9)
+    assert mg.value == pytest.approx(lam * 16 * area * l_tau, rel=1e-9)
+    assert mg.vacuous and mg.value == pytest.approx(1035.5, abs=0.1)
+
+
+def test_room_margin_by_hand():
+    m = load_model(MODELS / "room5d" / "room5d.nnm")
+    mg = margin(m, 8)
+    eta, beta, gamma = 0.3, 0.022, 0.05
+    # |J| is bounded entrywise by the circulant matrix with diagonal 1 - 2 eta - beta (+ gamma u in
+    # rooms 1, 3, whose bound over u in [0, 1] is 1 - 2 eta - beta) and eta off-diagonal; its spectral
+    # norm is the row sum
+    diag = 1 - 2 * eta - beta
+    assert mg.lipschitz_f == pytest.approx(diag + 2 * eta, rel=1e-9)
+    assert mg.cell_diameter == pytest.approx(math.sqrt(5 * 0.4 ** 2))
+    assert mg.measure == pytest.approx(2.4 ** 5)
