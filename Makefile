@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/nnsynth-check parse models/robot2d/reach-avoid.ltl --model models/robot2d/robot2d.nnm
-	$(BIN)/nnsynth-check models/robot2d/robot2d.nnm models/robot2d/reach-avoid.ltl --exhaustive
+	$(BIN)/nnsynth-check models/robot2d/robot2d.nnm models/robot2d/reach-avoid.ltl
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

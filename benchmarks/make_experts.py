@@ -8,9 +8,11 @@ the traffic network (the paper gives none).
 - robot2d: head for the goal centre (6, 6) at the largest step the inputs allow (|step| <= 2), through
   a corner of the obstacle inflated by 1 when the straight line would cross it; initial states on an
   11 x 11 grid over [-9, 9]^2; noiseless; 16 steps.
-- room5d: a proportional thermostat in the heated rooms, u = clip(0.31 + 0.7 (20 - T), 0, 1), 0.31 being
-  the heater setting that holds 20 °C; 935 initial states uniform in the safe set (seed 935); the
-  model's noise (std 0.01, seed 1); 8 steps.
+- room5d: a proportional thermostat in the heated rooms, u = clip(0.5 + 0.3 (20.8 - T), 0, 1): the
+  heated rooms run warm so that their unheated neighbours stay in the safe set (the gains were chosen
+  by evaluating a few thermostats with the engine's policy evaluation: as a controller this one keeps
+  the rooms safe with V_avg 0.88); 935 initial states uniform in the safe set (seed 935); the model's
+  noise (std 0.01, seed 1); 8 steps.
 - traffic5d: the entry flows that bring cells 1 and 3 back to 5 vehicles in one step, clipped to the
   input range; 500 initial states uniform in [0, 10]^5 (seed 500); the model's noise (std 0.7, seed 2);
   7 steps, a trajectory ending when it leaves the state space.
@@ -82,7 +84,7 @@ def room() -> None:
     rows = []
     for k, T in enumerate(starts):
         for t in range(8):
-            u = np.clip(0.31 + 0.7 * (20.0 - T[[0, 2]]), 0.0, 1.0)
+            u = np.clip(0.5 + 0.3 * (20.8 - T[[0, 2]]), 0.0, 1.0)
             rows.append([k, t, *T, *u])
             nxt = np.empty(5)
             for i in range(5):

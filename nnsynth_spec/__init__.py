@@ -15,7 +15,9 @@ from .model import Model, format_model, load_model, model_from_text
 from .spec import Region, Spec, Threshold, format_spec, load_spec, spec_from_text
 from .semantics import holds
 from .automaton import Automaton, to_automaton
-from .engine import Problem, SynthesisResult, evaluate_policy, synthesize
+from .engine import Problem, SynthesisResult, evaluate_policy
+from .guide import GuidedResult
+from .synthesis import synthesize
 from .syntax import parse_expression, parse_formula
 
 __version__ = "0.1.0"
@@ -25,5 +27,5 @@ __all__ = [
     "SyntaxDiagnostic", "Model", "Spec", "Region", "Threshold", "load_model", "load_spec",
     "model_from_text", "spec_from_text", "format_model", "format_spec", "parse_expression",
     "parse_formula", "holds", "to_automaton", "Automaton", "synthesize", "evaluate_policy", "Problem",
-    "SynthesisResult", "__version__",
+    "SynthesisResult", "GuidedResult", "__version__",
 ]

@@ -223,7 +223,17 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("model", metavar="MODEL", help="the model (.nnm)")
     p.add_argument("spec", metavar="SPEC", help="the specification (.ltl)")
     p.add_argument("--exhaustive", action="store_true",
-                   help="search every input grid point (the AMYTISS-equivalent baseline)")
+                   help="search every input grid point (the AMYTISS-equivalent baseline) instead of the "
+                        "NN-guided synthesis")
+    g = p.add_argument_group("guided synthesis (defaults: the model's guide block)")
+    g.add_argument("--local-actions", type=int, metavar="I", help="grid points per input dimension around "
+                   "the network's action")
+    g.add_argument("--iterations", type=int, metavar="K", help="the most lift/update/project rounds")
+    g.add_argument("--epochs", type=int, help="expert epochs per Update")
+    g.add_argument("--hidden", type=_widths, metavar="W,W", help="hidden layer widths, e.g. 10,10")
+    g.add_argument("--learning-rate", type=float, metavar="LR")
+    g.add_argument("--seed", type=int, help="seed of the network's initialisation and training")
+    g.add_argument("--expert", metavar="CSV", help="expert trajectories (traj,t,<states>,<inputs>)")
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
     p.add_argument("--max-memory", metavar="SIZE", type=parse_size,
@@ -232,6 +242,16 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"nnsynth {__version__}")
     p.add_argument("--debug", action="store_true", help="show a traceback on internal errors")
     return p
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a list of widths: {text!r} (write e.g. 10,10)") from None
+    if not widths or any(w < 1 for w in widths):
+        raise argparse.ArgumentTypeError(f"widths must be positive: {text!r}")
+    return widths
 
 
 def parse_size(text: str) -> int:
@@ -249,28 +269,34 @@ def parse_size(text: str) -> int:
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .engine import ProblemTooLarge, synthesize
+    from .engine import ProblemTooLarge
+    from .synthesis import synthesize
 
     model = load_model(args.model)
     spec = load_spec(args.spec, model)
-    if not args.exhaustive:
-        raise InputFileError(
-            "the guided synthesis (the default mode) is not available in this version",
-            hint="run the exhaustive synthesis: nnsynth-check MODEL SPEC --exhaustive", code="E004")
     _print_warnings(model.warnings + spec.warnings, err)
     show = not args.quiet and not args.json and hasattr(err, "isatty") and err.isatty()
-    progress = (lambda what, done, total: print(f"\r  {what} {done}/{total}", end="", file=err, flush=True)) \
+    progress = (lambda what, done, total: print(f"\r  {what} {done}/{total}   ", end="", file=err, flush=True)) \
         if show else None
+    common = {"device": args.device, "max_memory": args.max_memory, "progress": progress}
     try:
-        result = synthesize(model, spec, "exhaustive", device=args.device, max_memory=args.max_memory,
-                            progress=progress)
+        if args.exhaustive:
+            result = synthesize(model, spec, "exhaustive", **common)
+        else:
+            expert = Path(args.expert) if args.expert else None
+            if expert is not None and not expert.is_file():
+                raise InputFileError(f"no such file: {expert}", hint="check the path", code="E001")
+            result = synthesize(model, spec, "guided", local_actions=args.local_actions,
+                                iterations=args.iterations, epochs=args.epochs, hidden=args.hidden,
+                                learning_rate=args.learning_rate, seed=args.seed, expert=expert, **common)
     except ProblemTooLarge as exc:
         print(f"error: {exc}", file=err)
         return EXIT_BAD_INPUT
     if show:
         print(file=err)
     p = spec.threshold.p
-    measured = result.v_min if spec.threshold.everywhere else result.v_avg
+    best = getattr(result, "result", result)
+    measured = best.v_min if spec.threshold.everywhere else best.v_avg
     meets = bool(measured >= p)
     summary = {"model": str(args.model), "spec": str(args.spec), **result.summary(),
                "threshold": p, "everywhere": spec.threshold.everywhere, "meets_threshold": meets}
@@ -297,6 +323,21 @@ def render_run(s: dict, model: Model, spec: Spec) -> str:
         "(no certificate yet)",
         f"  time        {s['seconds']:.2f} s synthesis on {s['device']}",
     ]
+    if s["mode"] == "guided":
+        history = ", ".join(f"{r['v_avg']:.4f}" for r in s["rounds"])
+        agreement = [r["lift_agreement"] for r in s["rounds"] if r["lift_agreement"] is not None]
+        m = s["margin"]
+        lines[-1] = (f"  time        {s['seconds']:.2f} s end to end on {s['device']} "
+                     f"({s['training_seconds']:.2f} s training, {s['synthesis_seconds']:.2f} s synthesis)")
+        lines += [f"  rounds      V_avg per round {history}; best round {s['best_round']}; stopped by {s['stopped_by']}"]
+        if agreement:
+            lines.append(f"  lift        the snapped network reproduced the previous controller on "
+                         f"{100 * min(agreement):.1f}% to {100 * max(agreement):.1f}% of (cell, t)")
+        lines.append(f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·"
+                     f"{m['l_tau']:.4g} = {m['value']:.4g}" + ("  (vacuous: above 1, Theorem 1 certifies nothing)"
+                                                              if m["vacuous"] else ""))
+        if s["bootstrap"]:
+            lines.append(f"  note        {s['bootstrap']}")
     return "\n".join(lines) + "\n"
 
 

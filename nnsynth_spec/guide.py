@@ -34,7 +34,7 @@ from .spec import Spec, spec_from_text, format_spec
 Progress = Callable[[str, int, int], None]
 
 DEFAULTS = {"hidden": (10, 10), "epochs": 50, "batch_size": 256, "local_actions": 10, "iterations": 5,
-            "learning_rate": 1e-2, "seed": 0, "lift_epochs": 100}
+            "learning_rate": 1e-2, "seed": 0, "lift_epochs": 50}
 LIFT_BATCH = 2048  # lifting fits every (cell, t): large batches, far fewer optimiser steps
 
 
@@ -185,6 +185,23 @@ class GuidedResult:
     @property
     def v_avg(self) -> float:
         return self.result.v_avg
+
+    def summary(self) -> dict:
+        """The engine's summary of the best round, with the loop's history (docs/cli.md)."""
+        out = self.result.summary()
+        out.update({
+            "mode": "guided", "seconds": self.seconds, "synthesis_seconds": sum(r.seconds for r in self.rounds),
+            "training_seconds": sum(r.training_seconds for r in self.rounds),
+            "rounds": [{"round": r.index, "v_avg": r.v_avg, "seconds": r.seconds,
+                        "training_seconds": r.training_seconds, "lift_agreement": r.lift_agreement}
+                       for r in self.rounds],
+            "best_round": self.best_round, "stopped_by": self.stopped_by, "bootstrap": self.bootstrap,
+            "margin": {"lambda": self.margin.cell_diameter, "horizon": self.margin.horizon,
+                       "measure": self.margin.measure, "lipschitz_f": self.margin.lipschitz_f,
+                       "l_tau": self.margin.l_tau, "value": self.margin.value, "vacuous": self.margin.vacuous},
+            "settings": self.settings,
+        })
+        return out
 
 
 def _modes(problem: Problem) -> tuple[int, dict[tuple[int, int], int]]:

@@ -141,10 +141,24 @@ def test_run_table_and_exit_1_below_threshold(tmp_path):
     assert "exhaustive synthesis" in out and "does NOT meet" in out
 
 
-def test_run_needs_exhaustive_for_now(tmp_path):
+def test_run_guided_is_the_default(tmp_path):
+    import json
+
     model, spec = _tiny(tmp_path)
-    code, _, err = run(str(model), str(spec))
-    assert code == 2 and "error[E004]" in err and "--exhaustive" in err
+    code, out, err = run(str(model), str(spec), "--json", "--iterations", "2", "--local-actions", "2",
+                         "--epochs", "5", "--seed", "3")
+    assert code == 0, err
+    s = json.loads(out)
+    assert s["mode"] == "guided" and s["actions_per_cell"] == 2 and len(s["rounds"]) <= 2
+    assert "coarsened" in s["bootstrap"] and s["margin"]["value"] > 0
+    code, table, _ = run(str(model), str(spec), "--iterations", "1", "--local-actions", "2", "--epochs", "5")
+    assert "guided synthesis" in table and "margin" in table and "bootstrapped" in table
+
+
+def test_run_guided_with_a_missing_expert_file(tmp_path):
+    model, spec = _tiny(tmp_path)
+    code, _, err = run(str(model), str(spec), "--expert", str(tmp_path / "none.csv"))
+    assert code == 2 and "no such file" in err
 
 
 def test_run_refuses_what_cannot_fit(tmp_path):
