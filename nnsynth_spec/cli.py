@@ -331,8 +331,10 @@ def render_run(s: dict, model: Model, spec: Spec) -> str:
                      f"({s['training_seconds']:.2f} s training, {s['synthesis_seconds']:.2f} s synthesis)")
         lines += [f"  rounds      V_avg per round {history}; best round {s['best_round']}; stopped by {s['stopped_by']}"]
         if agreement:
+            coverage = [r["lift_coverage"] for r in s["rounds"] if r["lift_coverage"] is not None]
             lines.append(f"  lift        the snapped network reproduced the previous controller on "
-                         f"{100 * min(agreement):.1f}% to {100 * max(agreement):.1f}% of (cell, t)")
+                         f"{100 * min(agreement):.1f}% to {100 * max(agreement):.1f}% of (cell, t); its "
+                         f"windows held it on {100 * min(coverage):.1f}% to {100 * max(coverage):.1f}%")
         lines.append(f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·"
                      f"{m['l_tau']:.4g} = {m['value']:.4g}" + ("  (vacuous: above 1, Theorem 1 certifies nothing)"
                                                               if m["vacuous"] else ""))

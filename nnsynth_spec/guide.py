@@ -167,6 +167,7 @@ class Round:
     seconds: float
     lift_agreement: float | None  # share of (cell, t, state) where the snapped NN equals Ψ_{k-1}
     training_seconds: float
+    lift_coverage: float | None = None  # share where Ψ_{k-1} lies in the round's candidate window
 
 
 @dataclass
@@ -193,7 +194,8 @@ class GuidedResult:
             "mode": "guided", "seconds": self.seconds, "synthesis_seconds": sum(r.seconds for r in self.rounds),
             "training_seconds": sum(r.training_seconds for r in self.rounds),
             "rounds": [{"round": r.index, "v_avg": r.v_avg, "seconds": r.seconds,
-                        "training_seconds": r.training_seconds, "lift_agreement": r.lift_agreement}
+                        "training_seconds": r.training_seconds, "lift_agreement": r.lift_agreement,
+                        "lift_coverage": r.lift_coverage}
                        for r in self.rounds],
             "best_round": self.best_round, "stopped_by": self.stopped_by, "bootstrap": self.bootstrap,
             "margin": {"lambda": self.margin.cell_diameter, "horizon": self.margin.horizon,
@@ -327,9 +329,10 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
             train_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         cand = project(net, problem, I)
+        coverage = None if previous is None else _coverage(previous, cand)
         result = synthesize(model, spec, "local", candidates=cand, device=device, max_memory=max_memory,
                             problem=problem)
-        rounds.append(Round(k, result.v_avg, time.perf_counter() - t0, agreement, train_s))
+        rounds.append(Round(k, result.v_avg, time.perf_counter() - t0, agreement, train_s, coverage))
         progress("round", k + 1, K)
         if best is None or result.v_avg > best.v_avg:
             best, best_round = result, k
@@ -345,6 +348,16 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                 "seed": sd, "hidden": list(widths), "lift_epochs": lift_e,
                 "expert": None if expert_path is None else str(expert_path)}
     return GuidedResult(best, rounds, best_round, mg, stopped_by, bootstrap, time.perf_counter() - t_start, settings)
+
+
+def _coverage(controller: Sequence[np.ndarray], candidates: np.ndarray) -> float:
+    """The share of (t, state, cell) whose action of ``controller`` is among the candidates."""
+    hits, total = 0, 0
+    for t, psi in enumerate(controller):
+        for r in range(psi.shape[0]):
+            hits += int(np.sum(np.any(candidates[t] == psi[r][:, None], axis=1)))
+            total += psi.shape[1]
+    return hits / total if total else 1.0
 
 
 def _bootstrap_factor(model: Model, target_cells: int = 2000) -> int:
