@@ -231,6 +231,7 @@ def _run_parser() -> argparse.ArgumentParser:
     g.add_argument("--iterations", type=int, metavar="K", help="the most lift/update/project rounds")
     g.add_argument("--epochs", type=int, help="expert epochs per Update")
     g.add_argument("--hidden", type=_widths, metavar="W,W", help="hidden layer widths, e.g. 10,10")
+    g.add_argument("--batch-size", type=int, metavar="B", help="training batch size")
     g.add_argument("--learning-rate", type=float, metavar="LR")
     g.add_argument("--seed", type=int, help="seed of the network's initialisation and training")
     g.add_argument("--expert", metavar="CSV", help="expert trajectories (traj,t,<states>,<inputs>)")
@@ -269,7 +270,7 @@ def parse_size(text: str) -> int:
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .engine import ProblemTooLarge
+    from .engine import NonFiniteDynamics, ProblemTooLarge
     from .synthesis import synthesize
 
     model = load_model(args.model)
@@ -288,8 +289,9 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
                 raise InputFileError(f"no such file: {expert}", hint="check the path", code="E001")
             result = synthesize(model, spec, "guided", local_actions=args.local_actions,
                                 iterations=args.iterations, epochs=args.epochs, hidden=args.hidden,
+                                batch_size=args.batch_size,
                                 learning_rate=args.learning_rate, seed=args.seed, expert=expert, **common)
-    except ProblemTooLarge as exc:
+    except (ProblemTooLarge, NonFiniteDynamics) as exc:
         print(f"error: {exc}", file=err)
         return EXIT_BAD_INPUT
     if show:

@@ -45,6 +45,10 @@ class ProblemTooLarge(Exception):
     """The problem cannot run within the memory budget; the message says what to change."""
 
 
+class NonFiniteDynamics(Exception):
+    """f(x, u) is NaN or infinite at some cell centre and input: the model is not usable there."""
+
+
 def default_memory_budget() -> int:
     """Half of the memory available now (MemAvailable), at least 256 MiB."""
     try:
@@ -104,7 +108,21 @@ class Problem:
 
     # --- kernel pieces -----------------------------------------------------------------------
     def means(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.f(self.centres[cells], self.actions[actions])
+        x, u = self.centres[cells], self.actions[actions]
+        return self.checked(self.f(x, u), x, u)
+
+    def checked(self, mean: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``mean`` unchanged, or a clear error where the dynamics are not a finite number."""
+        bad = ~torch.isfinite(mean)
+        if bool(bad.any()):
+            row, dim = (int(i) for i in torch.nonzero(bad)[0])
+            names = self.model.state_names
+            point = ", ".join(f"{n} = {float(v):.6g}" for n, v in zip(names, x[row]))
+            action = ", ".join(f"{n} = {float(v):.6g}" for n, v in zip(self.model.input_names, u[row]))
+            raise NonFiniteDynamics(
+                f"the dynamics of {names[dim]}' give {float(mean[row, dim])} at the cell centre ({point}) "
+                f"under the input ({action}); every f(x, u) must be a finite number over the grid")
+        return mean
 
     def x_kernel(self) -> tuple[PairKernel, torch.Tensor, torch.Tensor]:
         """Per cell: the state-only dimensions' windows, and their in-box and kept masses."""
@@ -191,7 +209,7 @@ class DimensionTable:
             x_col = c + len(sdims)
             u[:, k] = torch.as_tensor(model.input_points(k)[keys[:, x_col]], device=dev)
         mean = torch.zeros_like(x)
-        mean[:, i] = problem.f(x, u)[:, i]
+        mean[:, i] = problem.checked(problem.f(x, u), x, u)[:, i]
         kernel = window_probabilities(mean, win, (i,))
         outside, dropped = mass_accounting(mean, win, kernel)
         strides = torch.as_tensor(_strides(shape) if shape else [], dtype=torch.int64, device=dev)

@@ -145,7 +145,7 @@ def test_run_guided_is_the_default(tmp_path):
     import json
 
     model, spec = _tiny(tmp_path)
-    code, out, err = run(str(model), str(spec), "--json", "--iterations", "2", "--local-actions", "2",
+    code, out, err = run(str(model), str(spec), "--json", "--iterations", "2", "--local-actions", "2", "--batch-size", "64",
                          "--epochs", "5", "--seed", "3")
     assert code == 0, err
     s = json.loads(out)
@@ -172,3 +172,14 @@ def test_sizes_parse():
 
     assert parse_size("8G") == 8 << 30 and parse_size("512M") == 512 << 20 and parse_size("1.5GiB") == int(1.5 * 2**30)
     assert parse_size("1000") == 1000
+
+
+def test_run_with_dynamics_undefined_on_the_grid(tmp_path):
+    model = tmp_path / "bad.nnm"
+    model.write_text("model bad\nstate x in [-1, 1] step 0.5\ninput u in [0, 1] step 1\n"
+                     "dynamics { x' = log(x) + u }\nnoise gaussian std 0.5\n")
+    spec = tmp_path / "s.ltl"
+    spec.write_text("region a = x in [0, 1]\nrequire G[0,2] a\nprobability >= 0.5\n")
+    code, _, err = run(str(model), str(spec), "--exhaustive")
+    assert code == 2 and "warning[W401]" in err
+    assert "give nan at the cell centre (x = -0.75)" in err and "Traceback" not in err
