@@ -80,3 +80,38 @@ def test_room_margin_by_hand():
     assert mg.lipschitz_f == pytest.approx(diag + 2 * eta, rel=1e-9)
     assert mg.cell_diameter == pytest.approx(math.sqrt(5 * 0.4 ** 2))
     assert mg.measure == pytest.approx(2.4 ** 5)
+
+
+def test_project_windows_around_the_snapped_network_action():
+    import torch
+
+    from nnsynth_spec.engine import Problem
+    from nnsynth_spec.guide import PolicyNet, project
+
+    m = model_from_text(LINE)
+    s = spec_from_text("region goal = x in [3, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n", m)
+    problem = Problem(m, s)
+    net = PolicyNet(m, s.horizon, 1, (4,))
+    cand = project(net, problem, 3)
+    assert cand.shape == (3, 4, 3)
+    with torch.no_grad():
+        u = net(torch.as_tensor(problem.grid.centres()), torch.zeros(4, dtype=torch.int64)).numpy()
+    centre = snap(m, u)
+    for q in range(4):
+        assert centre[q] in cand[0, q] and np.all(np.diff(cand[0, q]) == 1)
+
+
+def test_coarsened_grid():
+    from nnsynth_spec.guide import coarsened
+
+    m = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    s = load_spec_for(m)
+    cm, cs = coarsened(m, s, 4)
+    assert cm.cell_counts == (10, 10) and cm.input_counts == m.input_counts
+    assert cs.formula == s.formula and cm.dynamics == m.dynamics
+
+
+def load_spec_for(model):
+    from nnsynth_spec import load_spec
+
+    return load_spec(MODELS / "robot2d" / "reach-avoid.ltl", model)
