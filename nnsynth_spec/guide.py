@@ -206,11 +206,9 @@ class GuidedResult:
         return out
 
 
-def _modes(problem: Problem) -> tuple[int, dict[tuple[int, int], int]]:
-    """How many live states the widest layer has, and each (t, state)'s position in its layer."""
-    layers = problem.product.layers
-    widest = max([len(layer) for layer in layers] + [1])
-    return widest, {(t, s): i for t, layer in enumerate(layers) for i, s in enumerate(layer)}
+def _widest_layer(problem: Problem) -> int:
+    """The most live automaton states any layer of the product has (at least 1)."""
+    return max([len(layer) for layer in problem.product.layers] + [1])
 
 
 def project(net: PolicyNet, problem: Problem, local_actions: int) -> np.ndarray:
@@ -293,8 +291,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     torch.manual_seed(sd)
     problem = problem or Problem(model, spec, device)
     H = spec.horizon
-    widest, _ = _modes(problem)
-    net = PolicyNet(model, H, widest, widths)
+    net = PolicyNet(model, H, _widest_layer(problem), widths)
     mg = margin(model, H)
     rule = stopping_rule or (lambda r: mg.holds(r.v_avg, spec.threshold.p))
 
@@ -307,8 +304,9 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         data = None
         factor = _bootstrap_factor(model)
         coarse_model, coarse_spec = coarsened(model, spec, factor)
-        coarse = synthesize(coarse_model, coarse_spec, "exhaustive", device=device, max_memory=max_memory)
         coarse_problem = Problem(coarse_model, coarse_spec, device)
+        coarse = synthesize(coarse_model, coarse_spec, "exhaustive", device=device, max_memory=max_memory,
+                            problem=coarse_problem)
         lift(net, coarse_problem, coarse.controller, epochs=lift_e, batch_size=B, learning_rate=lr, seed=sd)
         bootstrap = (f"no expert data: the network was bootstrapped from an exhaustive solve on the grid "
                      f"coarsened {factor}x per state dimension ({coarse_model.n_cells} cells)")

@@ -115,3 +115,16 @@ def load_spec_for(model):
     from nnsynth_spec import load_spec
 
     return load_spec(MODELS / "robot2d" / "reach-avoid.ltl", model)
+
+
+def test_guided_with_several_live_states_per_layer():
+    from nnsynth_spec.engine import synthesize
+
+    m = model_from_text(LINE)
+    s = spec_from_text("region a = x in [0, 1]\nregion b = x in [3, 4]\nrequire F[0,2] a & F[0,3] b\n"
+                       "probability >= 0.1\n", m)
+    g = guided_synthesis(m, s, local_actions=2, iterations=2, epochs=5, lift_epochs=5, seed=1)
+    assert max(len(layer) for layer in g.result.layers) > 1
+    assert g.result.actions_per_cell == 2 * max(len(layer) for layer in g.result.layers[:-1])
+    exhaustive = synthesize(m, s)
+    assert np.all(g.result.v_init <= exhaustive.v_init + 1e-12)
