@@ -20,7 +20,6 @@ actions in Python.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence

@@ -21,7 +21,7 @@ from .diagnostics import Collector, DiagnosticWarning, Source, Span, SpecError, 
 from .model import Model, check_expression
 from .numeric import to_numpy
 from .syntax import (
-    BoxConstraint, Constraint, HorizonDecl, InitDecl, LinearConstraint, ProbabilityDecl, RegionDecl,
+    BoxConstraint, Constraint, HorizonDecl, InitDecl, ProbabilityDecl, RegionDecl,
     RequireDecl, SpecFile, parse_spec_source,
 )
 

@@ -72,7 +72,7 @@ def test_robot_margin_by_hand():
 def test_room_margin_by_hand():
     m = load_model(MODELS / "room5d" / "room5d.nnm")
     mg = margin(m, 8)
-    eta, beta, gamma = 0.3, 0.022, 0.05
+    eta, beta = 0.3, 0.022
     # |J| is bounded entrywise by the circulant matrix with diagonal 1 - 2 eta - beta (+ gamma u in
     # rooms 1, 3, whose bound over u in [0, 1] is 1 - 2 eta - beta) and eta off-diagonal; its spectral
     # norm is the row sum
