@@ -337,6 +337,9 @@ def render_run(s: dict, model: Model, spec: Spec) -> str:
             lines.append(f"  lift        the snapped network reproduced the previous controller on "
                          f"{100 * min(agreement):.1f}% to {100 * max(agreement):.1f}% of (cell, t); its "
                          f"windows held it on {100 * min(coverage):.1f}% to {100 * max(coverage):.1f}%")
+            if not s["lift_target_met"]:
+                lines.append(f"              below the {100 * s['lift_target']:.0f}% the design asks of a lift: "
+                             "the network does not memorise the controller")
         lines.append(f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·"
                      f"{m['l_tau']:.4g} = {m['value']:.4g}" + ("  (vacuous: above 1, Theorem 1 certifies nothing)"
                                                               if m["vacuous"] else ""))

@@ -36,6 +36,7 @@ Progress = Callable[[str, int, int], None]
 DEFAULTS = {"hidden": (10, 10), "epochs": 50, "batch_size": 256, "local_actions": 10, "iterations": 5,
             "learning_rate": 1e-2, "seed": 0, "lift_epochs": 50}
 LIFT_BATCH = 2048  # lifting fits every (cell, t): large batches, far fewer optimiser steps
+LIFT_TARGET = 0.99  # DESIGN.md: after Lift the snapped network should equal Ψ_k on 99% of (cell, t)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,6 +199,8 @@ class GuidedResult:
                         "lift_coverage": r.lift_coverage}
                        for r in self.rounds],
             "best_round": self.best_round, "stopped_by": self.stopped_by, "bootstrap": self.bootstrap,
+            "lift_target": LIFT_TARGET,
+            "lift_target_met": all(r.lift_agreement is None or r.lift_agreement >= LIFT_TARGET for r in self.rounds),
             "margin": {"lambda": self.margin.cell_diameter, "horizon": self.margin.horizon,
                        "measure": self.margin.measure, "lipschitz_f": self.margin.lipschitz_f,
                        "l_tau": self.margin.l_tau, "value": self.margin.value, "vacuous": self.margin.vacuous},
