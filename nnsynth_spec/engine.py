@@ -525,9 +525,10 @@ class _Run:
             raise ProblemTooLarge(
                 f"the synthesis needs about {_gib(need)} but the memory budget is {_gib(self.budget)}; "
                 "raise --max-memory, use fewer cells or input points, or fewer local actions")
-        # per-pair kernels are cached when they fit (fastest over many steps); otherwise they come
-        # from the per-dimension tables, or are computed, chunk by chunk at every step
-        use_cache = self.use_cache = fits
+        # Exhaustive runs cache every pair's kernel when it fits (fastest over many steps). Local runs
+        # read the per-dimension tables, themselves a cache across steps and calls: cheaper than
+        # caching pairs that change with every round. Without tables, local pairs are cached too.
+        use_cache = self.use_cache = fits and (candidates is None or p.dim_tables is None)
         if use_cache:
             t0 = time.perf_counter()
             ids = torch.arange(N * A, device=p.device) if all_ids is None else all_ids

@@ -207,10 +207,28 @@ def test_reported_masses():
     assert 0 < result.max_outside_mass < 1
 
 
+def test_kernel_tables_serve_every_call():
+    model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
+    spec = spec_from_text("region goal = x1 in [2, 3]\nrequire F[0,3] goal\nprobability >= 0.5\n", model)
+    problem = Problem(model, spec)
+    tables = problem.dim_tables
+    assert [t.dim for t in tables] == [0]  # x1' reads x1, x2 and u: 3 x 3 x 5 keys
+    assert tables[0].start.numel() == 3 * 3 * 5
+    cand = np.zeros((spec.horizon, problem.n_cells, 2), dtype=int)
+    cand[..., 1] = 3
+    a = synthesize(model, spec, "local", candidates=cand, problem=problem)
+    assert problem.dim_tables is tables and problem.cache.ids.numel() == 0
+    # the same values with the kernels computed pair by pair, without tables
+    problem.dim_tables = None
+    b = synthesize(model, spec, "local", candidates=cand, problem=problem)
+    np.testing.assert_allclose(a.v_init, b.v_init, rtol=0, atol=1e-15)
+
+
 def test_transition_cache_is_reused_across_calls():
     model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
     spec = spec_from_text("region goal = x1 in [2, 3]\nrequire F[0,3] goal\nprobability >= 0.5\n", model)
     problem = Problem(model, spec)
+    problem.dim_tables = None  # the per-pair cache serves local runs when there are no tables
     first = np.zeros((spec.horizon, problem.n_cells, 2), dtype=int)
     first[..., 1] = 1
     synthesize(model, spec, "local", candidates=first, problem=problem)
