@@ -275,7 +275,8 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
     model = load_model(args.model)
     spec = load_spec(args.spec, model)
-    _print_warnings(model.warnings + spec.warnings, err)
+    labels = label_cells(UniformGrid.of(model), spec)  # for its warnings (unaligned regions)
+    _print_warnings(model.warnings + spec.warnings + labels.warnings, err)
     show = not args.quiet and not args.json and hasattr(err, "isatty") and err.isatty()
     progress = (lambda what, done, total: print(f"\r  {what} {done}/{total}   ", end="", file=err, flush=True)) \
         if show else None

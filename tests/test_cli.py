@@ -183,3 +183,10 @@ def test_run_with_dynamics_undefined_on_the_grid(tmp_path):
     code, _, err = run(str(model), str(spec), "--exhaustive")
     assert code == 2 and "warning[W401]" in err
     assert "give nan at the cell centre (x = -0.75)" in err and "Traceback" not in err
+
+
+def test_run_warns_about_unaligned_regions(tmp_path):
+    model, spec = _tiny(tmp_path)
+    spec.write_text("region goal = x in [2.5, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n")
+    code, _, err = run(str(model), str(spec), "--exhaustive", "--quiet")
+    assert code in (0, 1) and "warning[W303]" in err and "not aligned with the grid" in err
