@@ -273,6 +273,7 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .engine import NonFiniteDynamics, ProblemTooLarge
     from .synthesis import synthesize
 
+    _check_device(args.device)
     model = load_model(args.model)
     spec = load_spec(args.spec, model)
     labels = label_cells(UniformGrid.of(model), spec)  # for its warnings (unaligned regions)
@@ -308,6 +309,19 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     else:
         out.write(render_run(summary, model, spec))
     return EXIT_OK if meets else EXIT_NOT_CERTIFIED
+
+
+def _check_device(device: str) -> None:
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise InputFileError(f"not a torch device: {device!r}", hint="use cpu, cuda or cuda:N", code="E005") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputFileError("no CUDA device is available to torch here", hint="use --device cpu", code="E005")
+    if dev.type not in ("cpu", "cuda"):
+        raise InputFileError(f"device {device!r} is not supported", hint="use cpu or cuda", code="E005")
 
 
 def render_run(s: dict, model: Model, spec: Spec) -> str:

@@ -190,3 +190,14 @@ def test_run_warns_about_unaligned_regions(tmp_path):
     spec.write_text("region goal = x in [2.5, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n")
     code, _, err = run(str(model), str(spec), "--exhaustive", "--quiet")
     assert code in (0, 1) and "warning[W303]" in err and "not aligned with the grid" in err
+
+
+def test_run_with_an_unusable_device(tmp_path):
+    import torch
+
+    model, spec = _tiny(tmp_path)
+    code, _, err = run(str(model), str(spec), "--exhaustive", "--device", "nonsense")
+    assert code == 2 and "error[E005]" in err
+    if not torch.cuda.is_available():
+        code, _, err = run(str(model), str(spec), "--exhaustive", "--device", "cuda")
+        assert code == 2 and "no CUDA device" in err
