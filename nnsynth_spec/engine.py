@@ -569,7 +569,8 @@ class _Run:
                 self.timings["kernel"] += time.perf_counter() - t0
             else:
                 k, inside_u, kept_u = self._kernels(ids, self.use_cache)
-            self._note_mass(pair_cells, inside_u, kept_u)
+            if candidates is not None or t == p.spec.horizon - 1:  # exhaustive pairs repeat every step
+                self._note_mass(pair_cells, inside_u, kept_u)
             vals = stage.values(p, pair_cells, k).reshape(S, hi - lo, K)
             m, i = vals.max(dim=2)  # the first maximum: the lowest candidate index among ties
             best[:, lo:hi] = m
