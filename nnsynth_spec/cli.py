@@ -116,14 +116,24 @@ def _print_warnings(items: Sequence[Diagnostic], err: TextIO) -> None:
         emit(w, err)
 
 
-def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    path = Path(args.file)
+def _existing(name: str) -> Path:
+    path = Path(name)
     if not path.exists():
         raise InputFileError(f"no such file: {path}", hint="check the path", code="E001")
+    return path
+
+
+def _spec_and_model(path: Path, given_model: str | None) -> tuple[Spec, Model, Path]:
+    """A spec file loaded against its model (given, or the one .nnm beside it)."""
+    model_path = _model_for(path, given_model)
+    model = load_model(model_path)
+    return load_spec(path, model), model, model_path
+
+
+def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    path = _existing(args.file)
     if _is_spec(path):
-        model_path = _model_for(path, args.model)
-        model = load_model(model_path)
-        spec = load_spec(path, model)
+        spec, model, model_path = _spec_and_model(path, args.model)
         _print_warnings(model.warnings + spec.warnings, err)
         out.write(render_spec(spec, model, path, model_path))
     else:
@@ -137,12 +147,8 @@ def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
 
 def cmd_automaton(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    path = Path(args.spec)
-    if not path.exists():
-        raise InputFileError(f"no such file: {path}", hint="check the path", code="E001")
-    model_path = _model_for(path, args.model)
-    model = load_model(model_path)
-    spec = load_spec(path, model)
+    path = _existing(args.spec)
+    spec, model, _ = _spec_and_model(path, args.model)
     automaton = to_automaton(spec)
     if args.dot:
         out.write(automaton.to_dot(name=f"{path.stem}"))
@@ -270,19 +276,20 @@ def parse_size(text: str) -> int:
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .engine import NonFiniteDynamics, ProblemTooLarge
+    from .engine import NonFiniteDynamics, Problem, ProblemTooLarge
     from .synthesis import synthesize
 
     _check_device(args.device)
     model = load_model(args.model)
     spec = load_spec(args.spec, model)
-    labels = label_cells(UniformGrid.of(model), spec)  # for its warnings (unaligned regions)
-    _print_warnings(model.warnings + spec.warnings + labels.warnings, err)
+    _print_warnings(model.warnings + spec.warnings, err)
     show = not args.quiet and not args.json and hasattr(err, "isatty") and err.isatty()
     progress = (lambda what, done, total: print(f"\r  {what} {done}/{total}   ", end="", file=err, flush=True)) \
         if show else None
-    common = {"device": args.device, "max_memory": args.max_memory, "progress": progress}
     try:
+        problem = Problem(model, spec, args.device)
+        _print_warnings(problem.labelling.warnings, err)  # unaligned regions
+        common = {"device": args.device, "max_memory": args.max_memory, "progress": progress, "problem": problem}
         if args.exhaustive:
             result = synthesize(model, spec, "exhaustive", **common)
         else:

@@ -110,12 +110,16 @@ def test_automaton_command_bad_spec_exits_2():
     assert code == 2 and "error[E310]" in err
 
 
-def _tiny(tmp_path):
+TINY_MODEL = ("model line\nstate x in [0, 4] step 1\ninput u in [-1, 1] step 1\n"
+              "dynamics { x' = x + u }\nnoise gaussian std 0.5\ncutoff probability 1e-3\n")
+TINY_SPEC = "region goal = x in [3, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n"
+
+
+def _tiny(tmp_path, model_text=TINY_MODEL, spec_text=TINY_SPEC):
     model = tmp_path / "line.nnm"
-    model.write_text("model line\nstate x in [0, 4] step 1\ninput u in [-1, 1] step 1\n"
-                     "dynamics { x' = x + u }\nnoise gaussian std 0.5\ncutoff probability 1e-3\n")
+    model.write_text(model_text)
     spec = tmp_path / "reach.ltl"
-    spec.write_text("region goal = x in [3, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n")
+    spec.write_text(spec_text)
     return model, spec
 
 
@@ -175,11 +179,9 @@ def test_sizes_parse():
 
 
 def test_run_with_dynamics_undefined_on_the_grid(tmp_path):
-    model = tmp_path / "bad.nnm"
-    model.write_text("model bad\nstate x in [-1, 1] step 0.5\ninput u in [0, 1] step 1\n"
-                     "dynamics { x' = log(x) + u }\nnoise gaussian std 0.5\n")
-    spec = tmp_path / "s.ltl"
-    spec.write_text("region a = x in [0, 1]\nrequire G[0,2] a\nprobability >= 0.5\n")
+    model, spec = _tiny(tmp_path, "model bad\nstate x in [-1, 1] step 0.5\ninput u in [0, 1] step 1\n"
+                                  "dynamics { x' = log(x) + u }\nnoise gaussian std 0.5\n",
+                        "region a = x in [0, 1]\nrequire G[0,2] a\nprobability >= 0.5\n")
     code, _, err = run(str(model), str(spec), "--exhaustive")
     assert code == 2 and "warning[W401]" in err
     assert "give nan at the cell centre (x = -0.75)" in err and "Traceback" not in err
