@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from nnsynth_spec import load_model, load_spec  # noqa: E402
 from nnsynth_spec.engine import Problem, synthesize  # noqa: E402
-from nnsynth_spec.guide import PolicyNet, guided_synthesis, load_expert, project, train  # noqa: E402
+from nnsynth_spec.guide import DEFAULTS, PolicyNet, guided_synthesis, imitate, load_expert, project  # noqa: E402
 
 BENCHMARKS = {
     "robot2d": ("models/robot2d/robot2d.nnm", "models/robot2d/reach-avoid.ltl"),
@@ -41,11 +41,15 @@ def load(name):
     return model, load_spec(ROOT / s, model)
 
 
+def agreement(g) -> str:
+    return ", ".join(f"{100 * r.lift_agreement:.1f}%" for r in g.rounds if r.lift_agreement is not None) or "-"
+
+
 def table_one(names):
     print("Table I: guided (end to end) against exhaustive, same machine, same run")
     print("| benchmark | cells x inputs | I | guided V_avg | guided s | exhaustive V_avg | exhaustive s | "
-          "speed-up | rounds | best round |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "speed-up | rounds | best round | lift agreement |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         model, spec = load(name)
         t0 = time.perf_counter()
@@ -56,7 +60,7 @@ def table_one(names):
         ex_s = time.perf_counter() - t0
         print(f"| {name} | {model.n_cells} x {model.n_inputs} | {g.settings['local_actions']} | {g.v_avg:.4f} | "
               f"{guided_s:.2f} | {ex.v_avg:.4f} | {ex_s:.2f} | {ex_s / guided_s:.1f}x | {len(g.rounds)} | "
-              f"{g.best_round} |", flush=True)
+              f"{g.best_round} | {agreement(g)} |", flush=True)
     print("(guided s: imitation + every round's lift, update and synthesis + the problem build; "
           "exhaustive s: the problem build + the DP)\n")
 
@@ -70,13 +74,15 @@ def table_four():
         problem = Problem(model, spec)
         g = model.guide_settings
         torch.manual_seed(0)
-        net = PolicyNet(model, spec.horizon, 1, g.get("hidden", (10, 10)))
+        net = PolicyNet(model, spec.horizon, 1, g.get("hidden", DEFAULTS["hidden"]))
         data = load_expert(g["expert"], model)
-        train(net, data.x, data.t, data.u, None, epochs=g.get("epochs", 50), batch_size=256, learning_rate=1e-2, seed=0)
+        imitate(net, model, data, epochs=g.get("epochs", DEFAULTS["epochs"]), batch_size=DEFAULTS["batch_size"],
+                learning_rate=DEFAULTS["learning_rate"], seed=0)
         cells = []
         for I in (2, 4, 7, 10):
             t0 = time.perf_counter()
-            r = synthesize(model, spec, "local", candidates=project(net, problem, I), problem=problem)
+            cand, proposal = project(net, problem, I)
+            r = synthesize(model, spec, "local", candidates=cand, preferred=proposal, problem=problem)
             cells.append(f"{r.v_avg:.4f} ({time.perf_counter() - t0:.2f} s)")
         print(f"| {name} | " + " | ".join(cells) + " |", flush=True)
     print()
@@ -91,14 +97,14 @@ def table_five():
     print("|---|---|---|---|---|")
     for label, g in (("1 round x 250 epochs", one), ("5 rounds x 50 epochs, lifting", five)):
         hist = ", ".join(f"{r.v_avg:.4f}" for r in g.rounds)
-        agree = ", ".join("-" if r.lift_agreement is None else f"{100 * r.lift_agreement:.1f}%" for r in g.rounds)
+        agree = agreement(g)
         print(f"| {label} | {hist} | {g.v_avg:.4f} | {agree} | {g.seconds:.2f} |")
     print()
 
 
 if __name__ == "__main__":
     print(f"# guided benchmarks on {platform.node()}: {platform.machine()}, {torch.get_num_threads()} torch threads, "
-          f"torch {torch.__version__}, float64, CPU\n")
+          f"torch {torch.__version__}, CPU; the DP in float64, the network in float32\n")
     quick = "--quick" in sys.argv
     table_one(["robot2d", "room5d"] if quick else list(BENCHMARKS))
     table_four()

@@ -236,11 +236,13 @@ def _run_parser() -> argparse.ArgumentParser:
                    "the network's action")
     g.add_argument("--iterations", type=int, metavar="K", help="the most lift/update/project rounds")
     g.add_argument("--epochs", type=int, help="expert epochs per Update")
-    g.add_argument("--hidden", type=_widths, metavar="W,W", help="hidden layer widths, e.g. 10,10")
+    g.add_argument("--hidden", type=_widths, metavar="W,W", help="hidden layer widths, e.g. 128,128")
     g.add_argument("--batch-size", type=int, metavar="B", help="training batch size")
     g.add_argument("--learning-rate", type=float, metavar="LR")
     g.add_argument("--seed", type=int, help="seed of the network's initialisation and training")
     g.add_argument("--expert", metavar="CSV", help="expert trajectories (traj,t,<states>,<inputs>)")
+    g.add_argument("--lift-epochs", type=int, metavar="E", help="the most epochs of a Lift (it ends earlier "
+                   "once the network reproduces 99%% of the controller; default 100)")
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
     p.add_argument("--max-memory", metavar="SIZE", type=parse_size,
@@ -298,7 +300,7 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
                 raise InputFileError(f"no such file: {expert}", hint="check the path", code="E001")
             result = synthesize(model, spec, "guided", local_actions=args.local_actions,
                                 iterations=args.iterations, epochs=args.epochs, hidden=args.hidden,
-                                batch_size=args.batch_size,
+                                batch_size=args.batch_size, lift_epochs=args.lift_epochs,
                                 learning_rate=args.learning_rate, seed=args.seed, expert=expert, **common)
     except (ProblemTooLarge, NonFiniteDynamics) as exc:
         print(f"error: {exc}", file=err)
@@ -331,6 +333,11 @@ def _check_device(device: str) -> None:
         raise InputFileError(f"device {device!r} is not supported", hint="use cpu or cuda", code="E005")
 
 
+def _share_range(shares: list[float]) -> str:
+    lo, hi = f"{100 * min(shares):.1f}%", f"{100 * max(shares):.1f}%"
+    return lo if lo == hi else f"{lo} to {hi}"
+
+
 def render_run(s: dict, model: Model, spec: Spec) -> str:
     layers = " ".join(str(n) for n in s["live_states_per_layer"])
     which = "V_min (everywhere)" if s["everywhere"] else "V_avg"
@@ -356,12 +363,12 @@ def render_run(s: dict, model: Model, spec: Spec) -> str:
         lines += [f"  rounds      V_avg per round {history}; best round {s['best_round']}; stopped by {s['stopped_by']}"]
         if agreement:
             coverage = [r["lift_coverage"] for r in s["rounds"] if r["lift_coverage"] is not None]
-            lines.append(f"  lift        the snapped network reproduced the previous controller on "
-                         f"{100 * min(agreement):.1f}% to {100 * max(agreement):.1f}% of (cell, t); its "
-                         f"windows held it on {100 * min(coverage):.1f}% to {100 * max(coverage):.1f}%")
+            lines.append(f"  lift        the network's proposals reproduced the previous controller on "
+                         f"{_share_range(agreement)} of (cell, t); the next windows held it on "
+                         f"{_share_range(coverage)}")
             if not s["lift_target_met"]:
-                lines.append(f"              below the {100 * s['lift_target']:.0f}% the design asks of a lift: "
-                             "the network does not memorise the controller")
+                lines.append(f"              below the {100 * s['lift_target']:.0f}% the design asks of a lift "
+                             "within --lift-epochs: the network did not memorise the whole controller")
         lines.append(f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·"
                      f"{m['l_tau']:.4g} = {m['value']:.4g}" + ("  (vacuous: above 1, Theorem 1 certifies nothing)"
                                                               if m["vacuous"] else ""))

@@ -38,6 +38,10 @@ from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
 MODES = ("exhaustive", "local")
+# A local run keeps its preferred action (the NN's proposal) unless another candidate is better by more
+# than this: differences below it are rounding in the kernel sums, and following them would make the
+# controller jump between near-equal actions that no network can reproduce. The loss is <= H * TIE_TOLERANCE.
+TIE_TOLERANCE = 1e-9
 
 
 class ProblemTooLarge(Exception):
@@ -506,7 +510,8 @@ class _Run:
         self.max_dropped = max(self.max_dropped, float((inside - kept).max()))
         self.max_outside = max(self.max_outside, float((1 - inside).max()))
 
-    def solve(self, candidates: torch.Tensor | None, mode: str) -> SynthesisResult:
+    def solve(self, candidates: torch.Tensor | None, mode: str, preferred: torch.Tensor | None = None
+              ) -> SynthesisResult:
         p = self.p
         H = p.spec.horizon
         A, N = p.n_actions, p.n_cells
@@ -536,7 +541,7 @@ class _Run:
             self.timings["kernel"] += time.perf_counter() - t0
 
         t_dp = time.perf_counter()
-        values, controller, v_init = self._backward(lambda t, stage: self._maximise(stage, candidates, t, K))
+        values, controller, v_init = self._backward(lambda t, stage: self._maximise(stage, candidates, t, K, preferred))
         self.timings["dp"] = time.perf_counter() - t_dp
         seconds = time.perf_counter() - t_start
         return SynthesisResult(
@@ -547,7 +552,8 @@ class _Run:
             device=str(p.device),
         )
 
-    def _maximise(self, stage: _Stage, candidates: torch.Tensor | None, t: int, K: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _maximise(self, stage: _Stage, candidates: torch.Tensor | None, t: int, K: int,
+                  preferred: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         p = self.p
         N, A = p.n_cells, p.n_actions
         S = stage.S
@@ -573,8 +579,16 @@ class _Run:
                 self._note_mass(pair_cells, inside_u, kept_u)
             vals = stage.values(p, pair_cells, k).reshape(S, hi - lo, K)
             m, i = vals.max(dim=2)  # the first maximum: the lowest candidate index among ties
+            block = acts.reshape(hi - lo, K)
+            if preferred is not None:
+                pref = preferred[t, :S, lo:hi]  # (S, cells): each among its cell's candidates
+                at = (block[None, :, :] == pref[:, :, None]).to(torch.int8).argmax(dim=2)
+                v_pref = vals.gather(2, at[:, :, None])[:, :, 0]
+                keep = v_pref >= m - TIE_TOLERANCE
+                i = torch.where(keep, at, i)
+                m = torch.where(keep, v_pref, m)
             best[:, lo:hi] = m
-            arg[:, lo:hi] = acts.reshape(hi - lo, K)[torch.arange(hi - lo, device=p.device)[None, :], i]
+            arg[:, lo:hi] = block[torch.arange(hi - lo, device=p.device)[None, :], i]
         return best, arg
 
     def _backward(self, step: Callable[[int, _Stage], tuple[torch.Tensor, torch.Tensor]]
@@ -640,12 +654,15 @@ def _adversarial(v_next: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
 
 
 def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates: np.ndarray | None = None,
-               device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
+               preferred: np.ndarray | None = None, device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
                problem: Problem | None = None) -> SynthesisResult:
     """Synthesize a controller by the DP on the product.
 
     ``mode="exhaustive"`` searches every input grid point; ``mode="local"`` searches ``candidates``,
-    an integer array (H, cells, K) of flat input-grid indices per (t, cell). ``max_memory`` is the
+    an integer array (H, cells, K) of flat input-grid indices per (t, cell). ``preferred`` (optional,
+    local only), an integer array (H, S, cells) with S at least the widest layer's live states, names
+    one candidate per (t, state, cell) that is kept unless another is better by more than
+    ``TIE_TOLERANCE`` (the NN's proposal, so that the controller stays learnable). ``max_memory`` is the
     budget in bytes (default: half of the available memory). Pass a ``problem`` (from
     :class:`Problem`) to reuse its transition cache across calls.
     """
@@ -662,7 +679,18 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
             raise ValueError(f"synthesize: candidates must have shape (H={expected[0]}, cells={expected[1]}, K)")
         if int(cand.min()) < 0 or int(cand.max()) >= problem.n_actions:
             raise ValueError(f"synthesize: candidate indices must lie in 0 .. {problem.n_actions - 1}")
-    return _Run(problem, max_memory, progress).solve(cand, mode)
+    pref = None
+    if preferred is not None:
+        if cand is None:
+            raise ValueError("synthesize: preferred actions need mode='local' and candidates")
+        pref = torch.as_tensor(np.asarray(preferred), dtype=torch.int64, device=problem.device)
+        widest = max([len(layer) for layer in problem.product.layers[:spec.horizon]] + [1])
+        if pref.ndim != 3 or pref.shape[0] != spec.horizon or pref.shape[1] < widest or pref.shape[2] != problem.n_cells:
+            raise ValueError(f"synthesize: preferred must have shape (H={spec.horizon}, S>={widest}, "
+                             f"cells={problem.n_cells})")
+        if not bool((cand[:, None, :, :] == pref[:, :, :, None]).any(dim=3).all()):
+            raise ValueError("synthesize: every preferred action must be among its cell's candidates")
+    return _Run(problem, max_memory, progress).solve(cand, mode, pref)
 
 
 def window_candidates(input_counts: Sequence[int], centre: np.ndarray, size: int | Sequence[int]) -> np.ndarray:

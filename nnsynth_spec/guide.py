@@ -1,14 +1,24 @@
 """NN guidance and the NNSynth loop (the paper's Algorithms 1 and 2).
 
-A small MLP proposes an action per (cell, time step); Project-by-Synth snaps it to the input grid
-and searches only the window of I grid points per input dimension around it (I^m local actions) with
-the engine's local DP. The loop of Algorithm 1 then lifts the synthesized controller back into the
-network (imitation of Ψ_k at every cell centre and t), updates it on the expert data, and projects
-again, until the stopping rule holds or K rounds have run; the best controller is kept.
+An MLP proposes an action per (cell, time step); Project-by-Synth searches only the window of I grid
+points per input dimension around it (I^m local actions) with the engine's local DP, keeping the
+proposal wherever nothing in the window is better by more than the engine's tie tolerance. The loop
+of Algorithm 1 then lifts the synthesized controller back into the network (imitation of Ψ_k at every
+cell centre and t, until the snapped network reproduces it on LIFT_TARGET of them or lift_epochs
+have run), updates it on the expert data, and projects again, until the stopping rule holds or K
+rounds have run; the best controller is kept.
 
-The network reads the normalised state, t/H and, where a layer of the product has several live
-automaton states, a one-hot code of the state; its output is squashed into U by a sigmoid per input.
-Training is seeded and deterministic on the CPU.
+The network reads the normalised state z in [-1, 1]^n and t/H through a fixed Fourier encoding
+(sin and cos of k·π/2 times each, k = 1..FREQUENCIES) and, where a layer of the product has several
+live automaton states, a one-hot code of the state. Its output is one softmax per input dimension
+over that dimension's grid points: the proposal is the most likely grid point, and the continuous
+action (the softmax mean) lies in U by construction. Training is cross-entropy against grid points,
+seeded and deterministic on the CPU.
+
+Why not the paper's plain 10 x 10 regression network: the Lift must memorise a controller that
+changes from cell to cell, and DESIGN.md checks it at 99 %. Measured on the robot's exhaustive
+controller (27200 cell-time pairs), the plain network reaches 10 % (2 x 10) to 41 % (2 x 256, 27 s);
+the encoded 2 x 128 classifier reaches 99 % in about 5 s (docs/guide.md).
 """
 
 from __future__ import annotations
@@ -33,10 +43,13 @@ from .spec import Spec, spec_from_text, format_spec
 
 Progress = Callable[[str, int, int], None]
 
-DEFAULTS = {"hidden": (10, 10), "epochs": 50, "batch_size": 256, "local_actions": 10, "iterations": 5,
-            "learning_rate": 1e-2, "seed": 0, "lift_epochs": 50}
+DEFAULTS = {"hidden": (128, 128), "epochs": 50, "batch_size": 512, "local_actions": 10, "iterations": 5,
+            "learning_rate": 3e-3, "seed": 0, "lift_epochs": 100}
 LIFT_BATCH = 2048  # lifting fits every (cell, t): large batches, far fewer optimiser steps
+LIFT_LEARNING_RATE = 2e-2  # memorisation, decaying to a tenth: measured fastest to 99 % on the robot
 LIFT_TARGET = 0.99  # DESIGN.md: after Lift the snapped network should equal Ψ_k on 99% of (cell, t)
+FREQUENCIES = 12  # Fourier encoding: the highest frequency is 6 periods across the grid
+DTYPE = torch.float32  # the network only proposes actions: single precision trains twice as fast
 
 
 # ---------------------------------------------------------------------------------------------
@@ -44,68 +57,95 @@ LIFT_TARGET = 0.99  # DESIGN.md: after Lift the snapped network should equal Ψ_
 
 
 class PolicyNet(nn.Module):
-    """(normalised x, t/H, one-hot live state) -> u in U."""
+    """(normalised x, t/H, one-hot live state) -> a softmax over each input dimension's grid points."""
 
-    def __init__(self, model: Model, horizon: int, n_modes: int, hidden: Sequence[int]) -> None:
+    def __init__(self, model: Model, horizon: int, n_modes: int, hidden: Sequence[int],
+                 frequencies: int = FREQUENCIES) -> None:
         super().__init__()
-        self.x_lo = torch.tensor([s.lo for s in model.states], dtype=torch.float64)
-        self.x_hi = torch.tensor([s.hi for s in model.states], dtype=torch.float64)
-        self.u_lo = torch.tensor([u.lo for u in model.inputs], dtype=torch.float64)
-        self.u_hi = torch.tensor([u.hi for u in model.inputs], dtype=torch.float64)
+        self.x_lo = torch.tensor([s.lo for s in model.states], dtype=DTYPE)
+        self.x_hi = torch.tensor([s.hi for s in model.states], dtype=DTYPE)
+        self.counts = tuple(model.input_counts)
+        self.points = [torch.as_tensor(model.input_points(j), dtype=DTYPE) for j in range(len(model.inputs))]
         self.horizon = max(1, horizon)
         self.n_modes = n_modes
-        width = len(model.states) + 1 + (n_modes if n_modes > 1 else 0)
+        self.freqs = torch.arange(1, frequencies + 1, dtype=DTYPE) * (math.pi / 2)
+        width = (len(model.states) + 1) * (1 + 2 * frequencies) + (n_modes if n_modes > 1 else 0)
         layers: list[nn.Module] = []
         for h in hidden:
             layers += [nn.Linear(width, h), nn.Tanh()]
             width = h
-        layers.append(nn.Linear(width, len(model.inputs)))
-        self.body = nn.Sequential(*layers).double()
+        layers.append(nn.Linear(width, sum(self.counts)))
+        self.body = nn.Sequential(*layers).to(DTYPE)
 
     def features(self, x: torch.Tensor, t: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
-        z = 2 * (x - self.x_lo) / (self.x_hi - self.x_lo) - 1
-        parts = [z, (t.to(torch.float64) / self.horizon)[:, None]]
+        z = 2 * (torch.as_tensor(x, dtype=DTYPE) - self.x_lo) / (self.x_hi - self.x_lo) - 1
+        zt = torch.cat([z, (torch.as_tensor(t).to(DTYPE) / self.horizon)[:, None]], dim=1)
+        parts = [zt]
+        if self.freqs.numel():
+            angle = zt[:, :, None] * self.freqs
+            parts += [torch.sin(angle).flatten(1), torch.cos(angle).flatten(1)]
         if self.n_modes > 1:
-            m = torch.zeros((x.shape[0], self.n_modes), dtype=torch.float64)
+            m = torch.zeros((z.shape[0], self.n_modes), dtype=DTYPE)
             if mode is not None:
-                m[torch.arange(x.shape[0]), mode] = 1.0
+                m[torch.arange(z.shape[0]), torch.as_tensor(mode)] = 1.0
             parts.append(m)
         return torch.cat(parts, dim=1)
 
-    def forward_unit(self, x: torch.Tensor, t: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
-        """The action scaled to [0, 1] per input."""
-        return torch.sigmoid(self.body(self.features(x, t, mode)))
+    def logits(self, features: torch.Tensor) -> list[torch.Tensor]:
+        """One block of logits per input dimension."""
+        return list(torch.split(self.body(features), self.counts, dim=1))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
-        return self.u_lo + (self.u_hi - self.u_lo) * self.forward_unit(x, t, mode)
+        """The continuous action: per input, the softmax mean of its grid points (inside U)."""
+        return torch.stack([torch.softmax(b, dim=1) @ pts for b, pts in zip(self.logits(self.features(x, t, mode)),
+                                                                        self.points)], dim=1)
+
+    def propose(self, features: torch.Tensor) -> np.ndarray:
+        """Flat input-grid indices of the most likely grid point per input dimension."""
+        with torch.no_grad():
+            idx = [b.argmax(dim=1).numpy() for b in self.logits(features)]
+        return np.ravel_multi_index(tuple(idx), self.counts)
 
 
-def train(net: PolicyNet, x: np.ndarray, t: np.ndarray, u: np.ndarray, mode: np.ndarray | None, *,
-          epochs: int, batch_size: int, learning_rate: float, seed: int) -> float:
-    """Imitation: least squares on actions scaled to [0, 1]; returns the final mean loss."""
-    if epochs <= 0 or len(x) == 0:
-        return float("nan")
+def train(net: PolicyNet, features: torch.Tensor, target: np.ndarray, *, epochs: int, batch_size: int,
+          learning_rate: float, seed: int, stop_at: float | None = None) -> float:
+    """Cross-entropy imitation of flat input-grid indices ``target`` at ``features``; with ``stop_at``,
+    the learning rate decays linearly to a tenth over the epochs and training ends once the proposals
+    equal the targets on that share (checked after each epoch). Returns the final share."""
+    target = np.asarray(target)
+    if len(target) == 0:
+        return 1.0
+    per_dim = torch.as_tensor(np.stack(np.unravel_index(target, net.counts), axis=1))
     gen = torch.Generator().manual_seed(seed)
-    X = torch.as_tensor(x, dtype=torch.float64)
-    T = torch.as_tensor(t, dtype=torch.int64)
-    M = None if mode is None else torch.as_tensor(mode, dtype=torch.int64)
-    target = (torch.as_tensor(u, dtype=torch.float64) - net.u_lo) / (net.u_hi - net.u_lo)
     opt = torch.optim.Adam(net.parameters(), lr=learning_rate)
-    n = X.shape[0]
-    loss_value = float("nan")
+    n = len(target)
+    steps_per_epoch = -(-n // batch_size)
+    total_steps, step = max(1, epochs * steps_per_epoch), 0
+    agreement = float(np.mean(net.propose(features) == target))
     for _ in range(epochs):
+        if stop_at is not None and agreement >= stop_at:
+            break
         order = torch.randperm(n, generator=gen)
-        total = 0.0
         for lo in range(0, n, batch_size):
+            if stop_at is not None:
+                for group in opt.param_groups:
+                    group["lr"] = learning_rate * max(0.1, 1 - step / total_steps)
             b = order[lo:lo + batch_size]
-            pred = net.forward_unit(X[b], T[b], None if M is None else M[b])
-            loss = ((pred - target[b]) ** 2).mean()
+            loss = sum(nn.functional.cross_entropy(block, per_dim[b, j])
+                       for j, block in enumerate(net.logits(features[b])))
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += loss.item() * b.numel()
-        loss_value = total / n
-    return loss_value
+            step += 1
+        agreement = float(np.mean(net.propose(features) == target))
+    return agreement
+
+
+def imitate(net: PolicyNet, model: Model, data: "ExpertData", *, epochs: int, batch_size: int,
+            learning_rate: float, seed: int) -> float:
+    """Update: imitation of the expert actions snapped to the input grid."""
+    return train(net, net.features(data.x, data.t), snap(model, data.u), epochs=epochs,
+                 batch_size=batch_size, learning_rate=learning_rate, seed=seed)
 
 
 def snap(model: Model, u: np.ndarray) -> np.ndarray:
@@ -214,51 +254,44 @@ def _widest_layer(problem: Problem) -> int:
     return max([len(layer) for layer in problem.product.layers] + [1])
 
 
-def project(net: PolicyNet, problem: Problem, local_actions: int) -> np.ndarray:
-    """Candidates (H, cells, K): the windows around the NN's snapped actions at each cell centre and
-    t, one window per live state of the layer (K = I^m times the widest layer's live states)."""
-    H = problem.spec.horizon
-    centres = torch.as_tensor(problem.grid.centres(), dtype=torch.float64)
-    N = centres.shape[0]
-    widest = max([len(layer) for layer in problem.product.layers[:H]] + [1])
-    size = [min(local_actions, c) for c in problem.input_counts]
-    out = []
-    with torch.no_grad():
-        for t in range(H):
-            live = max(1, len(problem.product.layers[t]))
-            parts = []
-            for r in range(widest):
-                mode = torch.full((N,), min(r, live - 1), dtype=torch.int64)
-                u = net(centres, torch.full((N,), t, dtype=torch.int64), mode).numpy()
-                parts.append(window_candidates(problem.input_counts, snap(problem.model, u), size))
-            out.append(np.concatenate(parts, axis=1))
-    return np.stack(out)
-
-
-def lift(net: PolicyNet, problem: Problem, controller: Sequence[np.ndarray], *, epochs: int, batch_size: int,
-         learning_rate: float, seed: int) -> float:
-    """Train the NN to reproduce Ψ at every (cell centre, t, live state); the share of them where the
-    snapped NN action equals Ψ afterwards."""
+def _lattice(problem: Problem, rows: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cell centre, t, live state) for ``rows[t]`` states of each layer t, t-major then state then
+    cell; a state past the layer's live ones reads as its last live one."""
     centres = problem.grid.centres()
     N = centres.shape[0]
-    xs, ts, us, ms = [], [], [], []
-    actions = problem.actions.cpu().numpy()
-    for t, psi in enumerate(controller):
-        for r in range(psi.shape[0]):
+    xs, ts, ms = [], [], []
+    for t, count in enumerate(rows):
+        live = max(1, len(problem.product.layers[t]))
+        for r in range(count):
             xs.append(centres)
             ts.append(np.full(N, t))
-            us.append(actions[psi[r]])
-            ms.append(np.full(N, r))
+            ms.append(np.full(N, min(r, live - 1)))
     if not xs:
-        return 1.0
-    x, t, u, m = np.concatenate(xs), np.concatenate(ts), np.concatenate(us), np.concatenate(ms)
-    train(net, x, t, u, m if net.n_modes > 1 else None, epochs=epochs, batch_size=max(batch_size, LIFT_BATCH),
-          learning_rate=learning_rate, seed=seed)
-    with torch.no_grad():
-        pred = net(torch.as_tensor(x), torch.as_tensor(t),
-                   torch.as_tensor(m) if net.n_modes > 1 else None).numpy()
-    target = np.concatenate([psi[r] for psi in controller for r in range(psi.shape[0])])
-    return float(np.mean(snap(problem.model, pred) == target))
+        return np.zeros((0, centres.shape[1])), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.concatenate(xs), np.concatenate(ts), np.concatenate(ms)
+
+
+def project(net: PolicyNet, problem: Problem, local_actions: int) -> tuple[np.ndarray, np.ndarray]:
+    """Candidates (H, cells, K): the windows around the NN's proposals at each cell centre and t, one
+    window per live state of the layer (K = I^m times the widest layer's live states); and the
+    proposals themselves (H, widest, cells), which the synthesis keeps where they tie."""
+    H, N = problem.spec.horizon, problem.n_cells
+    widest = _widest_layer(problem)
+    x, t, m = _lattice(problem, [widest] * H)
+    proposal = net.propose(net.features(x, t, m if net.n_modes > 1 else None)).reshape(H, widest, N)
+    size = [min(local_actions, c) for c in problem.input_counts]
+    windows = window_candidates(problem.input_counts, proposal, size)  # (H, widest, N, I^m)
+    return np.moveaxis(windows, 1, 2).reshape(H, N, -1), proposal
+
+
+def lift(net: PolicyNet, problem: Problem, controller: Sequence[np.ndarray], *, epochs: int, seed: int,
+         learning_rate: float = LIFT_LEARNING_RATE) -> float:
+    """Train the NN to reproduce Ψ at every (cell centre, t, live state) until its proposals equal Ψ on
+    LIFT_TARGET of them, or for ``epochs``; returns the share reached."""
+    x, t, m = _lattice(problem, [psi.shape[0] for psi in controller])
+    target = np.concatenate([psi.reshape(-1) for psi in controller])
+    return train(net, net.features(x, t, m if net.n_modes > 1 else None), target, epochs=epochs,
+                 batch_size=LIFT_BATCH, learning_rate=learning_rate, seed=seed, stop_at=LIFT_TARGET)
 
 
 def coarsened(model: Model, spec: Spec, factor: int) -> tuple[Model, Spec]:
@@ -302,7 +335,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     t0 = time.perf_counter()
     if expert_path is not None:
         data = load_expert(Path(expert_path), model)
-        train(net, data.x, data.t, data.u, None, epochs=E_, batch_size=B, learning_rate=lr, seed=sd)
+        imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd)
     else:
         data = None
         factor = _bootstrap_factor(model)
@@ -310,7 +343,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         coarse_problem = Problem(coarse_model, coarse_spec, device)
         coarse = synthesize(coarse_model, coarse_spec, "exhaustive", device=device, max_memory=max_memory,
                             problem=coarse_problem)
-        lift(net, coarse_problem, coarse.controller, epochs=lift_e, batch_size=B, learning_rate=lr, seed=sd)
+        lift(net, coarse_problem, coarse.controller, epochs=lift_e, seed=sd)
         bootstrap = (f"no expert data: the network was bootstrapped from an exhaustive solve on the grid "
                      f"coarsened {factor}x per state dimension ({coarse_model.n_cells} cells)")
     train_s = time.perf_counter() - t0
@@ -324,15 +357,15 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     for k in range(K):
         if k > 0:
             t0 = time.perf_counter()
-            agreement = lift(net, problem, previous, epochs=lift_e, batch_size=B, learning_rate=lr, seed=sd + k)
+            agreement = lift(net, problem, previous, epochs=lift_e, seed=sd + k)
             if data is not None:
-                train(net, data.x, data.t, data.u, None, epochs=E_, batch_size=B, learning_rate=lr, seed=sd + k)
+                imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd + k)
             train_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        cand = project(net, problem, I)
+        cand, proposal = project(net, problem, I)
         coverage = None if previous is None else _coverage(previous, cand)
-        result = synthesize(model, spec, "local", candidates=cand, device=device, max_memory=max_memory,
-                            problem=problem)
+        result = synthesize(model, spec, "local", candidates=cand, preferred=proposal, device=device,
+                            max_memory=max_memory, problem=problem)
         rounds.append(Round(k, result.v_avg, time.perf_counter() - t0, agreement, train_s, coverage))
         progress("round", k + 1, K)
         if best is None or result.v_avg > best.v_avg:

@@ -166,6 +166,60 @@ def test_ties_go_to_the_lowest_action_index():
     assert all(np.all(c == 0) for c in result.controller)
 
 
+def test_preferred_actions_are_kept_where_they_tie():
+    model = model_from_text("model flat\nstate x in [0, 3] step 1\ninput u in [0, 1] step 0.5\n"
+                            "dynamics { x' = x }\nnoise gaussian std 0.5\n")
+    spec = spec_from_text("region a = x in [0, 2]\nrequire G[0,2] a\nprobability >= 0.5\n", model)
+    problem = Problem(model, spec)
+    cand = np.broadcast_to(np.arange(3), (spec.horizon, problem.n_cells, 3))
+    preferred = np.random.default_rng(0).integers(0, 3, (spec.horizon, 1, problem.n_cells))
+    result = synthesize(model, spec, "local", candidates=cand, preferred=preferred, problem=problem)
+    assert all(np.array_equal(result.controller[t][0], preferred[t, 0]) for t in range(spec.horizon))
+
+
+@settings(max_examples=25)
+@given(st.integers(1, 4), st.integers(0, 2**31 - 1))
+def test_preferred_actions_cost_at_most_the_tie_tolerance(k, seed):
+    from nnsynth_spec.engine import TIE_TOLERANCE
+
+    model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
+    spec = spec_from_text("region goal = x1 in [2, 3] & x2 in [1, 3]\nregion obst = x1 in [1, 2] & x2 in [0, 1]\n"
+                          "require !obst U[0,3] goal\nprobability >= 0.5\n", model)
+    problem = Problem(model, spec)
+    rng = np.random.default_rng(seed)
+    cand = rng.integers(0, model.n_inputs, size=(spec.horizon, problem.n_cells, k))
+    pick = rng.integers(0, k, size=(spec.horizon, 1, problem.n_cells))
+    preferred = np.take_along_axis(cand, pick.transpose(0, 2, 1), axis=2).transpose(0, 2, 1)
+    plain = synthesize(model, spec, "local", candidates=cand, problem=problem)
+    kept = synthesize(model, spec, "local", candidates=cand, preferred=preferred, problem=problem)
+    H = spec.horizon
+    for t in range(H + 1):
+        assert np.all(kept.values[t] >= plain.values[t] - (H - t) * TIE_TOLERANCE - 1e-15)
+        assert np.all(kept.values[t] <= plain.values[t] + 1e-15)
+    # where the kept controller leaves its preferred action, the action it took is better by more
+    # than the tolerance: evaluating the preferred action there loses more than it
+    for t in range(H):
+        moved = kept.controller[t][0] != preferred[t, 0]
+        trial = [c.copy() for c in kept.controller]
+        trial[t][0][moved] = preferred[t, 0][moved]
+        values, _ = evaluate_policy(problem, trial)
+        assert np.all(values[t][0][moved] < kept.values[t][0][moved] - TIE_TOLERANCE)
+
+
+def test_preferred_actions_are_checked():
+    model = model_from_text(LINE.format(cutoff=""))
+    spec = spec_from_text("region a = x in [3, 4]\nrequire F[0,3] a\nprobability >= 0.5\n", model)
+    problem = Problem(model, spec)
+    cand = np.zeros((spec.horizon, problem.n_cells, 2), dtype=np.int64)
+    cand[..., 1] = 1
+    with pytest.raises(ValueError, match="among its cell's candidates"):
+        synthesize(model, spec, "local", candidates=cand, preferred=np.full((3, 1, 4), 2), problem=problem)
+    with pytest.raises(ValueError, match="shape"):
+        synthesize(model, spec, "local", candidates=cand, preferred=np.zeros((3, 4), dtype=int), problem=problem)
+    with pytest.raises(ValueError, match="need mode='local'"):
+        synthesize(model, spec, preferred=np.zeros((3, 1, 4), dtype=int), problem=problem)
+
+
 @settings(max_examples=25)
 @given(st.integers(1, 3), st.integers(0, 2**31 - 1))
 def test_exhaustive_dominates_any_local_search(k, seed):

@@ -82,7 +82,7 @@ def test_room_margin_by_hand():
     assert mg.measure == pytest.approx(2.4 ** 5)
 
 
-def test_project_windows_around_the_snapped_network_action():
+def test_project_windows_around_the_network_proposal():
     import torch
 
     from nnsynth_spec.engine import Problem
@@ -91,14 +91,58 @@ def test_project_windows_around_the_snapped_network_action():
     m = model_from_text(LINE)
     s = spec_from_text("region goal = x in [3, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n", m)
     problem = Problem(m, s)
+    torch.manual_seed(3)
     net = PolicyNet(m, s.horizon, 1, (4,))
-    cand = project(net, problem, 3)
-    assert cand.shape == (3, 4, 3)
+    cand, proposal = project(net, problem, 3)
+    assert cand.shape == (3, 4, 3) and proposal.shape == (3, 1, 4)
     with torch.no_grad():
-        u = net(torch.as_tensor(problem.grid.centres()), torch.zeros(4, dtype=torch.int64)).numpy()
-    centre = snap(m, u)
+        logits = net.body(net.features(problem.grid.centres(), np.zeros(4, dtype=np.int64)))
+    assert np.array_equal(proposal[0, 0], logits.argmax(dim=1).numpy())  # the most likely grid point
     for q in range(4):
-        assert centre[q] in cand[0, q] and np.all(np.diff(cand[0, q]) == 1)
+        assert proposal[0, 0, q] in cand[0, q] and np.all(np.diff(cand[0, q]) == 1)
+
+
+def test_network_action_lies_in_u_and_follows_the_proposal():
+    import torch
+
+    from nnsynth_spec.guide import PolicyNet
+
+    m = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    torch.manual_seed(0)
+    net = PolicyNet(m, 16, 1, (8,))
+    x = np.random.default_rng(0).uniform(-10, 10, (50, 2))
+    t = np.arange(50) % 16
+    with torch.no_grad():
+        u = net(x, t).numpy()
+    assert np.all(u >= -1 - 1e-6) and np.all(u <= 1 + 1e-6)
+    # a network sure of its grid point acts there
+    with torch.no_grad():
+        net.body[-1].bias.zero_()
+        net.body[-1].weight.zero_()
+        net.body[-1].bias[3] = 50.0  # u1: grid point 3 (-0.7)
+        net.body[-1].bias[21 + 15] = 50.0  # u2: grid point 15 (0.5)
+        u = net(x, t).numpy()
+    assert np.allclose(u, [-0.7, 0.5], atol=1e-5)
+    assert np.all(net.propose(net.features(x, t)) == np.ravel_multi_index((3, 15), (21, 21)))
+
+
+def test_lift_memorises_a_controller():
+    import torch
+
+    from nnsynth_spec.engine import Problem
+    from nnsynth_spec.guide import LIFT_TARGET, PolicyNet, lift, project
+
+    m = model_from_text(LINE)
+    s = spec_from_text("region goal = x in [3, 4]\nrequire F[0,3] goal\nprobability >= 0.5\n", m)
+    problem = Problem(m, s)
+    torch.manual_seed(0)
+    net = PolicyNet(m, s.horizon, 1, (32, 32))
+    rng = np.random.default_rng(1)
+    controller = tuple(rng.integers(0, 5, (1, 4)) for _ in range(s.horizon))  # arbitrary, 12 pairs
+    agreement = lift(net, problem, controller, epochs=400, seed=0)
+    assert agreement >= LIFT_TARGET
+    _, proposal = project(net, problem, 1)
+    assert all(np.array_equal(proposal[t, 0], controller[t][0]) for t in range(s.horizon))
 
 
 def test_coarsened_grid():

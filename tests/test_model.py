@@ -49,8 +49,8 @@ def test_robot_dynamics_and_noise():
     assert m.truncation == ("probability", (1e-3,))
     assert m.input_points(0)[[0, 10, 20]].tolist() == pytest.approx([-1.0, 0.0, 1.0])
     assert m.cell_edges(0)[:3].tolist() == [-10.0, -9.5, -9.0]
-    assert m.guide_settings == {"expert": MODELS / "robot2d" / "expert.csv", "hidden": (10, 10), "epochs": 50,
-                                "iterations": 5, "local_actions": 10}
+    assert m.guide_settings == {"expert": MODELS / "robot2d" / "expert.csv", "hidden": (128, 128), "epochs": 50,
+                                "iterations": 2, "local_actions": 10}
 
 
 def test_paper_robot_takes_variance():
