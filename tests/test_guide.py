@@ -1,4 +1,4 @@
-"""NN guidance (work in progress of the guide issue): snapping, expert data, determinism, margin."""
+"""NN guidance: the network, snapping, expert data, project, lift, the loop, determinism, margin."""
 
 from __future__ import annotations
 
@@ -172,3 +172,15 @@ def test_guided_with_several_live_states_per_layer():
     assert g.result.actions_per_cell == 2 * max(len(layer) for layer in g.result.layers[:-1])
     exhaustive = synthesize(m, s)
     assert np.all(g.result.v_init <= exhaustive.v_init + 1e-12)
+
+
+def test_robot_lift_memorises_the_controller_and_stays_near_the_optimum():
+    # the shipped robot: two rounds, one lift; the exhaustive optimum is V_avg 0.9940 (test_engine)
+    from nnsynth_spec.guide import LIFT_TARGET
+
+    m = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    g = guided_synthesis(m, load_spec_for(m))
+    lifts = [r.lift_agreement for r in g.rounds if r.lift_agreement is not None]
+    assert lifts and min(lifts) >= LIFT_TARGET
+    assert g.summary()["lift_target_met"]
+    assert g.v_avg >= 0.9940 - 0.02
