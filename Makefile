@@ -1,5 +1,5 @@
 # nnsynth — set-up, demo and tests. Each target creates .venv when it is missing.
-#   make demo   set up, then run the main job on the shipped robot benchmark
+#   make demo   set up, then run the main job on the shipped robot benchmark and verify its certificate
 #   make test   set up, then run the test suite
 
 PYTHON ?= python3
@@ -23,6 +23,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/nnsynth-check parse models/robot2d/reach-avoid.ltl --model models/robot2d/robot2d.nnm
 	$(BIN)/nnsynth-check models/robot2d/robot2d.nnm models/robot2d/reach-avoid.ltl
+	$(BIN)/nnsynth-check verify nnsynth-out/robot2d-reach-avoid/certificate.json
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

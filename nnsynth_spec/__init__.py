@@ -18,14 +18,16 @@ from .automaton import Automaton, to_automaton
 from .engine import Problem, SynthesisResult, evaluate_policy
 from .guide import GuidedResult
 from .synthesis import synthesize
+from .certificate import Certificate, certify
+from .verify import Verification, verify
 from .syntax import parse_expression, parse_formula
 
-__version__ = "0.1.0"
+from .version import __version__
 
 __all__ = [
     "Diagnostic", "DiagnosticWarning", "DomainError", "InputFileError", "ModelError", "SpecError",
     "SyntaxDiagnostic", "Model", "Spec", "Region", "Threshold", "load_model", "load_spec",
     "model_from_text", "spec_from_text", "format_model", "format_spec", "parse_expression",
     "parse_formula", "holds", "to_automaton", "Automaton", "synthesize", "evaluate_policy", "Problem",
-    "SynthesisResult", "GuidedResult", "__version__",
+    "SynthesisResult", "GuidedResult", "certify", "Certificate", "verify", "Verification", "__version__",
 ]

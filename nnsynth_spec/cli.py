@@ -1,6 +1,7 @@
 """``nnsynth-check``: the command line. The only module that prints; it owns the exit codes.
 
-Exit codes: 0 success / threshold met · 1 threshold not met · 2 bad input · 3 internal error.
+Exit codes: 0 certified (verify: every check passed and the verdict is certified) · 1 not certified
+(or a failed check) · 2 bad input · 3 internal error.
 """
 
 from __future__ import annotations
@@ -55,6 +56,17 @@ def _parser() -> argparse.ArgumentParser:
     auto.add_argument("--model", metavar="MODEL", help="its model (default: the one .nnm beside it)")
     auto.add_argument("--dot", action="store_true", help="print the automaton as Graphviz DOT")
     auto.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
+    ver = sub.add_parser(
+        "verify", help="re-derive every verdict of a certificate from its files",
+        description="Check certificate.json: the sha256 of the model, spec and controller files, then "
+                    "re-derive V, the margin, the interval bound, the Monte Carlo run and the verdicts "
+                    "by policy evaluation of the stored controller (no synthesis). Exit 0 when every "
+                    "check passes and the controller is certified, 1 otherwise.",
+    )
+    ver.add_argument("certificate", metavar="CERT", help="a certificate.json written by nnsynth-check")
+    ver.add_argument("--json", action="store_true", help="print the checks as JSON")
+    ver.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     return p
 
 
@@ -215,7 +227,7 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
     return "\n".join(head) + format_spec(spec)
 
 
-SUBCOMMANDS = ("parse", "automaton")
+SUBCOMMANDS = ("parse", "automaton", "verify")
 
 
 def _run_parser() -> argparse.ArgumentParser:
@@ -243,6 +255,16 @@ def _run_parser() -> argparse.ArgumentParser:
     g.add_argument("--expert", metavar="CSV", help="expert trajectories (traj,t,<states>,<inputs>)")
     g.add_argument("--lift-epochs", type=int, metavar="E", help="the most epochs of a Lift (it ends earlier "
                    "once the network reproduces 99%% of the controller; default 100)")
+    c = p.add_argument_group("certificate (docs/certificate.md)")
+    c.add_argument("--out", metavar="DIR", help="where certificate.json and controller.npz go "
+                   "(default: nnsynth-out/<model>-<spec>/)")
+    c.add_argument("--refine", type=_refine, default="auto", metavar="K",
+                   help="split each cell K ways per dimension for the interval bound (default auto: the "
+                        "largest K <= 4 that keeps the verification grid within 10000 cells)")
+    c.add_argument("--mc", type=_count, default=10_000, metavar="N", help="Monte Carlo trajectories (default 10000; 0: none)")
+    c.add_argument("--mc-seed", type=int, default=0, metavar="S", help="seed of the Monte Carlo run")
+    c.add_argument("--lipschitz", type=float, metavar="L", help="declare L_f for the margin instead of bounding it "
+                   "(flagged as declared in the certificate)")
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
     p.add_argument("--max-memory", metavar="SIZE", type=parse_size,
@@ -261,6 +283,41 @@ def _widths(text: str) -> tuple[int, ...]:
     if not widths or any(w < 1 for w in widths):
         raise argparse.ArgumentTypeError(f"widths must be positive: {text!r}")
     return widths
+
+
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError("a count is 0 or more")
+    return n
+
+
+def _refine(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number or auto: {text!r}") from None
+    if k < 1:
+        raise argparse.ArgumentTypeError("the refinement is a whole number >= 1")
+    return k
+
+
+def auto_refine(model: Model, budget: int = 10_000, most: int = 4) -> int:
+    """The largest k <= most with cells * k^n <= budget (at least 1)."""
+    n = len(model.states)
+    k = 1
+    while k < most and model.n_cells * (k + 1) ** n <= budget:
+        k += 1
+    return k
+
+
+def default_out(model_path: str, spec_path: str) -> Path:
+    return Path("nnsynth-out") / f"{Path(model_path).stem}-{Path(spec_path).stem}"
 
 
 def parse_size(text: str) -> int:
@@ -307,17 +364,53 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         return EXIT_BAD_INPUT
     if show:
         print(file=err)
+    from .certificate import certify, write
+
+    refine = auto_refine(model) if args.refine == "auto" else int(args.refine)
+    cert = certify(model, spec, result, refine=refine, samples=args.mc, seed=args.mc_seed,
+                   lipschitz_f=args.lipschitz, progress=progress)
+    folder = Path(args.out) if args.out else default_out(args.model, args.spec)
+    extra = {}
+    settings = getattr(result, "settings", {}) or {}
+    if settings.get("expert"):
+        extra["expert"] = Path(settings["expert"])
+    cert_path = write(cert, folder, Path(args.model), Path(args.spec), extra)
+    if show:
+        print(file=err)
     p = spec.threshold.p
     best = getattr(result, "result", result)
     measured = best.v_min if spec.threshold.everywhere else best.v_avg
-    meets = bool(measured >= p)
+    d = cert.data
     summary = {"model": str(args.model), "spec": str(args.spec), **result.summary(),
-               "threshold": p, "everywhere": spec.threshold.everywhere, "meets_threshold": meets}
+               "threshold": p, "everywhere": spec.threshold.everywhere, "meets_threshold": bool(measured >= p),
+               "verdict": d["verdict"], "certified": d["certified"], "reason": d["reason"],
+               "certificate": str(cert_path), "controller": str(cert_path.parent / "controller.npz"),
+               "v_lo_avg": d["interval"]["v_lo_avg"], "v_lo_min": d["interval"]["v_lo_min"],
+               "interval": d["interval"], "margin": d["margin"], "monte_carlo": d["monte_carlo"]}
     if args.json:
         out.write(json.dumps(summary, indent=2) + "\n")
     else:
         out.write(render_run(summary, model, spec))
-    return EXIT_OK if meets else EXIT_NOT_CERTIFIED
+    return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
+
+
+def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    from .verify import verify
+
+    result = verify(args.certificate)
+    if args.json:
+        out.write(json.dumps({"certificate": str(result.path), "ok": result.ok, "certified": result.certified,
+                              "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in result.checks]},
+                             indent=2) + "\n")
+    else:
+        out.write(f"{result.path}: {len(result.checks)} checks\n")
+        for c in result.checks:
+            out.write(f"  {'ok  ' if c.ok else 'FAIL'}  {c.name:<16} {c.detail}\n")
+        if not result.ok:
+            out.write(f"verification FAILED: {len(result.failures)} of {len(result.checks)} checks\n")
+        else:
+            out.write("verified: " + ("certified" if result.certified else "not certified") + "\n")
+    return EXIT_OK if result.ok and result.certified else EXIT_NOT_CERTIFIED
 
 
 def _check_device(device: str) -> None:
@@ -350,8 +443,7 @@ def render_run(s: dict, model: Model, spec: Spec) -> str:
         f"  values      V_avg {s['v_avg']:.6f}   V_min {s['v_min']:.6f}   V_max {s['v_max']:.6f}   "
         f"over {s['init_cells']} init cells",
         f"  truncation  largest dropped mass {s['max_dropped_mass']:.3g} (counted as failure)",
-        f"  threshold   probability >= {s['threshold']:g}: the abstraction's {which} {verdict} it "
-        "(no certificate yet)",
+        f"  threshold   probability >= {s['threshold']:g}: the abstraction's {which} {verdict} it",
         f"  time        {s['seconds']:.2f} s synthesis on {s['device']}",
     ]
     if s["mode"] == "guided":
@@ -369,12 +461,34 @@ def render_run(s: dict, model: Model, spec: Spec) -> str:
             if not s["lift_target_met"]:
                 lines.append(f"              below the {100 * s['lift_target']:.0f}% the design asks of a lift "
                              "within --lift-epochs: the network did not memorise the whole controller")
-        lines.append(f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·"
-                     f"{m['l_tau']:.4g} = {m['value']:.4g}" + ("  (vacuous: above 1, Theorem 1 certifies nothing)"
-                                                              if m["vacuous"] else ""))
         if s["bootstrap"]:
             lines.append(f"  note        {s['bootstrap']}")
+    lines += _certificate_lines(s)
     return "\n".join(lines) + "\n"
+
+
+def _mark(ok: bool) -> str:
+    return "holds" if ok else "fails"
+
+
+def _certificate_lines(s: dict) -> list[str]:
+    m, iv, mc = s["margin"], s["interval"], s["monte_carlo"]
+    lines = [
+        f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·{m['l_tau']:.4g} = "
+        f"{m['value']:.4g}" + (" (L_f declared)" if m["lipschitz_declared"] else "") + f": {_mark(m['verdict'])}",
+        f"              {m['reason']}",
+        f"  bound       sound interval bound: V_lo avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}"
+        + (f" (cells split {iv['refine']} ways)" if iv["refine"] > 1 else "")
+        + f" in {iv['seconds']:.2f} s: {_mark(iv['verdict'])}",
+    ]
+    if mc is not None:
+        lines.append(f"  simulation  {mc['successes']} of {mc['samples']} closed-loop trajectories satisfy the spec: "
+                     f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% Clopper-Pearson), "
+                     f"consistent with V_lo; {mc['seconds']:.2f} s")
+    lines.append(f"  verdict     {s['verdict'].upper()}: {s['reason']}")
+    lines.append(f"  written     {s['certificate']} and {Path(s['controller']).name}; check with "
+                 f"nnsynth-check verify {s['certificate']}")
+    return lines
 
 
 def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: TextIO | None = None) -> int:
@@ -395,6 +509,8 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
             return cmd_parse(args, out, err)
         if args.command == "automaton":
             return cmd_automaton(args, out, err)
+        if args.command == "verify":
+            return cmd_verify(args, out, err)
         raise AssertionError(f"unhandled command {args.command}")
     except Diagnostic as d:
         emit(d, err)

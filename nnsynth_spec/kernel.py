@@ -135,3 +135,78 @@ def pair_bytes(win: Window, dims: Sequence[int]) -> int:
 
 def window_size(win: Window, dims: Sequence[int]) -> int:
     return int(math.prod(int(win.width[i]) for i in dims)) if dims else 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Bounds over an interval of means (the certificate's sound interval bound)
+
+_WIDEN_REL = 1e-12  # outward widening of computed probabilities: several ulps of CDF error and more
+_WIDEN_ABS = 1e-15
+
+
+@dataclass
+class IntervalKernel:
+    """Per dimension, over every mean m_i in [m_lo_i, m_hi_i] of a batch of B pairs: the window of
+    cells any such mean's truncation window meets (``start``, ``valid``), the least and the greatest
+    probability of each of its cells (``lo`` counts a cell as 0 unless every mean's window holds it,
+    as the engine's truncation does), the least and greatest mass inside the box along the dimension,
+    and ``tail``, an upper bound of the mass beyond the radius of the mean."""
+
+    start: torch.Tensor  # (B, n)
+    valid: list[torch.Tensor]  # (B, W_i) bool: the cell lies in the grid and meets some window
+    lo: list[torch.Tensor]
+    hi: list[torch.Tensor]
+    inside_lo: torch.Tensor  # (B, n)
+    inside_hi: torch.Tensor
+    tail: torch.Tensor  # (n,)
+
+
+def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: Window) -> IntervalKernel:
+    """Sound per-dimension probability bounds for means anywhere in the boxes [m_lo, m_hi] (B, n).
+
+    Along a dimension the probability of cell [a, b] as a function of the mean is unimodal with its
+    peak at (a + b) / 2: over an interval its least value is at an end and its greatest at the point
+    of the interval nearest the peak; so is the mass inside the box [L, H]."""
+    starts, valids, los, his, in_lo, in_hi = [], [], [], [], [], []
+    for i in range(win.dim):
+        lo_m, hi_m = m_lo[:, i], m_hi[:, i]
+        L, step, n = float(win.lo[i]), float(win.step[i]), int(win.counts[i])
+        r, sigma = float(win.radius[i]), float(win.sigma[i])
+        a, b = lo_m - r, hi_m + r
+        first = torch.floor((a - L) / step)
+        first = torch.where(L + first * step > a, first - 1, first)
+        first = torch.where(L + (first + 1) * step <= a, first + 1, first)
+        first = torch.clamp(first, 0, n).to(torch.int64)
+        span = float((b - a).max()) if b.numel() else 0.0
+        w = int(min(n, math.floor(span / step) + 2)) if math.isfinite(span) else n
+        j = first[:, None] + torch.arange(w, device=m_lo.device)[None, :]
+        left = L + j.to(m_lo.dtype) * step
+        right = L + (j + 1).to(m_lo.dtype) * step
+        valid = (j < n) & (right > a[:, None]) & (left < b[:, None])
+
+        def p(m: torch.Tensor) -> torch.Tensor:
+            return _phi_diff((left - m) / sigma, (right - m) / sigma)
+
+        ends = torch.minimum(p(lo_m[:, None]), p(hi_m[:, None]))
+        held = (lo_m[:, None] > left - r) & (hi_m[:, None] < right + r)  # every mean's window meets it
+        peak = torch.clamp((left + right) / 2, lo_m[:, None], hi_m[:, None])
+        zero = torch.zeros((), dtype=m_lo.dtype, device=m_lo.device)
+        lo_p = torch.where(valid & held, ends * (1 - _WIDEN_REL) - _WIDEN_ABS, zero).clamp_(min=0.0)
+        hi_p = torch.where(valid, p(peak) * (1 + _WIDEN_REL) + _WIDEN_ABS, zero).clamp_(max=1.0)
+        H = L + n * step
+
+        def inside(m: torch.Tensor) -> torch.Tensor:
+            return _phi_diff((L - m) / sigma, (H - m) / sigma)
+
+        centre = torch.clamp(torch.full_like(lo_m, (L + H) / 2), lo_m, hi_m)
+        in_lo.append((torch.minimum(inside(lo_m), inside(hi_m)) * (1 - _WIDEN_REL) - _WIDEN_ABS).clamp(min=0.0))
+        in_hi.append((inside(centre) * (1 + _WIDEN_REL) + _WIDEN_ABS).clamp(max=1.0))
+        starts.append(first)
+        valids.append(valid)
+        los.append(lo_p)
+        his.append(hi_p)
+    tail = torch.tensor([min(1.0, 2 * float(torch.special.ndtr(torch.tensor(-float(win.radius[i]) / float(win.sigma[i]),
+                                                                              dtype=torch.float64)))
+                             * (1 + _WIDEN_REL) + _WIDEN_ABS) for i in range(win.dim)], dtype=m_lo.dtype)
+    return IntervalKernel(torch.stack(starts, dim=1), valids, los, his, torch.stack(in_lo, dim=1),
+                          torch.stack(in_hi, dim=1), tail)

@@ -1,10 +1,11 @@
-"""nnsynth-check parse: output parses back, sizes, exit codes, no tracebacks."""
+"""nnsynth-check: parse output parses back, sizes, runs and their certificates, exit codes, no tracebacks."""
 
 from __future__ import annotations
 
 import io
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -12,6 +13,12 @@ from nnsynth_spec import model_from_text, spec_from_text
 from nnsynth_spec.cli import main
 
 from .conftest import DATA, MODELS
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path, monkeypatch):
+    # runs write nnsynth-out/<model>-<spec>/ into the working folder
+    monkeypatch.chdir(tmp_path)
 
 
 def run(*args):
@@ -135,6 +142,9 @@ def test_run_exhaustive_json(tmp_path):
     assert (s["mode"], s["cells"], s["actions"], s["actions_per_cell"]) == ("exhaustive", 4, 3, 3)
     assert 0.5 <= s["v_min"] <= s["v_avg"] <= s["v_max"] <= 1
     assert s["meets_threshold"] is True
+    written = tmp_path / "nnsynth-out" / "line-reach" / "certificate.json"
+    assert s["certificate"] == str(Path("nnsynth-out") / "line-reach" / "certificate.json") and written.is_file()
+    assert s["certified"] is (s["interval"]["verdict"] or s["margin"]["verdict"])
 
 
 def test_run_table_and_exit_1_below_threshold(tmp_path):

@@ -32,3 +32,11 @@ def test_every_error_code_is_documented():
 
 def test_grammars_are_lark_files_in_grammars():
     assert sorted(p.name for p in (ROOT / "grammars").glob("*.lark")) == ["expr.lark", "ltl.lark", "nnm.lark"]
+
+
+def test_the_checker_shares_no_synthesis_code():
+    # STYLE.md: the certificate's checker shares only the schema and the kernel with the synthesis
+    banned = re.compile(r"from \.(engine|guide|synthesis)\b|import nnsynth_spec\.(engine|guide|synthesis)")
+    for name in ("bound.py", "montecarlo.py", "certificate.py", "verify.py"):
+        text = (PACKAGE / name).read_text(encoding="utf-8")
+        assert not banned.search(text), name

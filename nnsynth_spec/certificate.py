@@ -1,0 +1,225 @@
+"""Certificates: the paper's margin check, the sound interval bound and Monte Carlo, written as
+``certificate.json`` and ``controller.npz`` (schema: docs/certificate.md).
+
+:func:`certify` takes a synthesis result (anything with ``controller``, ``v_init``, ``init_mask``,
+``layers``; a guided result is unwrapped) and derives three verdicts:
+
+- ``margin``: Theorem 1, V_avg >= p + ς (V_min for ``everywhere``), ς = λ·H·𝒜·L_τ;
+- ``interval``: the sound bound, the mean (or least) V_lo over init >= p;
+- ``monte_carlo``: a 99% Clopper–Pearson interval of the continuous closed loop; not a verdict but a
+  consistency check (its upper end may not lie below the bound).
+
+The certificate is ``certified`` when the margin or the interval verdict holds. :func:`write` puts
+both files in a folder atomically (temporary file, then rename; the JSON last).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .bound import Abstraction, interval_bound
+from .margin import Margin, margin
+from .model import Model
+from .montecarlo import simulate
+from .spec import Spec
+from .version import __version__
+
+Progress = Callable[[str, int, int], None]
+
+SCHEMA = "nnsynth-certificate"
+SCHEMA_VERSION = 1
+DEFAULT_SAMPLES = 10_000
+CERTIFICATE_FILE = "certificate.json"
+CONTROLLER_FILE = "controller.npz"
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The JSON document (``data``) and the arrays of controller.npz."""
+
+    data: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.data["certified"])
+
+    @property
+    def verdict(self) -> str:
+        return str(self.data["verdict"])
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def pack_controller(controller, layers) -> tuple[np.ndarray, np.ndarray]:
+    """(H, S, N) action indices padded with -1, and (H + 1, S) live automaton states padded with -1."""
+    H = len(controller)
+    N = controller[0].shape[1] if H else 0
+    widest = max([len(layer) for layer in layers] + [1])
+    psi = np.full((H, widest, N), -1, dtype=np.int32)
+    for t, rows in enumerate(controller):
+        psi[t, :rows.shape[0]] = rows
+    live = np.full((len(layers), widest), -1, dtype=np.int64)
+    for t, layer in enumerate(layers):
+        live[t, :len(layer)] = layer
+    return psi, live
+
+
+def unpack_controller(psi: np.ndarray, live: np.ndarray) -> tuple[tuple[np.ndarray, ...], tuple[tuple[int, ...], ...]]:
+    layers = tuple(tuple(int(s) for s in row if s >= 0) for row in live)
+    controller = tuple(psi[t, :len(layers[t])].astype(np.int64) for t in range(psi.shape[0]))
+    return controller, layers
+
+
+def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: bool, seconds: float) -> dict:
+    holds = mg.holds(v, p)
+    which = "V_min" if everywhere else "V_avg"
+    lam = mg.needed_diameter(v, p)
+    cells = mg.needed_cells(v, p, model)
+    if holds:
+        reason = f"{which} {v:.6f} >= p + ς = {p:g} + {mg.value:.4g}"
+    elif v <= p:
+        reason = f"{which} {v:.6f} does not exceed p = {p:g}: no margin can hold"
+    else:
+        reason = (f"{which} {v:.6f} < p + ς = {p:g} + {mg.value:.4g}" + (" (ς >= 1: vacuous)" if mg.vacuous else "")
+                  + f"; it would need λ <= {lam:.3g}, about {cells:.3g} cells")
+    return {"lambda": mg.cell_diameter, "horizon": mg.horizon, "measure": mg.measure,
+            "lipschitz_f": mg.lipschitz_f, "lipschitz_declared": mg.lipschitz_declared, "l_tau": mg.l_tau,
+            "value": mg.value, "vacuous": mg.vacuous, "compared": which, "needed_lambda": lam,
+            "needed_cells": None if math.isinf(cells) else cells, "verdict": bool(holds), "reason": reason,
+            "seconds": seconds}
+
+
+def interval_section(v_lo: np.ndarray, plain: np.ndarray, init_mask: np.ndarray, p: float, everywhere: bool,
+                     refine: int, seconds: float) -> dict:
+    avg, low = float(v_lo[init_mask].mean()), float(v_lo[init_mask].min())
+    measured, which = (low, "V_lo min") if everywhere else (avg, "V_lo avg")
+    holds = measured >= p
+    reason = f"{which} {measured:.6f} {'>=' if holds else '<'} p = {p:g}" + (
+        f" (each cell split {refine} ways per dimension)" if refine > 1 else "")
+    return {"refine": refine, "v_lo_avg": avg, "v_lo_min": low, "plain_avg": float(plain[init_mask].mean()),
+            "compared": which, "verdict": bool(holds), "reason": reason, "seconds": seconds}
+
+
+def overall(margin_s: dict, interval_s: dict) -> tuple[bool, str]:
+    if interval_s["verdict"]:
+        return True, "the sound interval bound: " + interval_s["reason"]
+    if margin_s["verdict"]:
+        return True, "Theorem 1's margin: " + margin_s["reason"]
+    return False, f"neither holds: interval bound {interval_s['reason']}; margin {margin_s['reason']}"
+
+
+def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: int = DEFAULT_SAMPLES,
+            seed: int = 0, lipschitz_f: float | None = None, progress: Progress | None = None) -> Certificate:
+    """The certificate of a synthesized controller (see the module docstring)."""
+    best = getattr(result, "result", result)
+    p, everywhere = spec.threshold.p, spec.threshold.everywhere
+    ab = Abstraction.build(model, spec)
+    if tuple(best.layers) != tuple(ab.product.layers):
+        raise ValueError("certify: the result's product layers differ from the model's and the spec's")
+    mask = np.asarray(best.init_mask, dtype=bool)
+    v_init = np.asarray(best.v_init, dtype=np.float64)
+    v = float(v_init[mask].min() if everywhere else v_init[mask].mean())
+
+    t0 = time.perf_counter()
+    mg = margin(model, spec.horizon, lipschitz_f)
+    margin_s = margin_section(mg, v, p, model, everywhere, time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    v_lo, plain = interval_bound(model, spec, best.controller, refine, ab, progress)
+    if np.any(plain > v_lo + 1e-15):
+        raise AssertionError("certify: the plain bound exceeds the ordering algorithm's: a bug in nnsynth")
+    interval_s = interval_section(v_lo, plain, mask, p, everywhere, refine, time.perf_counter() - t0)
+
+    mc = simulate(model, spec, ab.automaton, ab.product.layers, best.controller, mask, samples=samples,
+                  seed=seed, v_lo=v_lo, progress=progress) if samples > 0 else None
+    certified, reason = overall(margin_s, interval_s)
+    psi, live = pack_controller(best.controller, best.layers)
+    summary = result.summary() if hasattr(result, "summary") else {}
+    data = {
+        "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
+        "tool": {"name": "nnsynth", "version": __version__},
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "files": {},
+        "system": {
+            "model": model.name, "states": list(model.state_names), "inputs": list(model.input_names),
+            "cell_counts": list(model.cell_counts), "state_steps": list(model.state_steps),
+            "cells": int(model.n_cells), "input_counts": list(model.input_counts), "actions": int(model.n_inputs),
+            "horizon": spec.horizon, "live_states_per_layer": [len(layer) for layer in ab.product.layers],
+            "init_cells": int(mask.sum()),
+        },
+        "threshold": {"probability": p, "everywhere": everywhere},
+        "synthesis": {
+            "mode": summary.get("mode", getattr(best, "mode", None)),
+            "actions_per_cell": summary.get("actions_per_cell"),
+            "settings": summary.get("settings", {}),
+            "seconds": summary.get("seconds"),
+            "rounds": [r["v_avg"] for r in summary.get("rounds", [])],
+        },
+        "v_avg": float(v_init[mask].mean()), "v_min": float(v_init[mask].min()), "v_max": float(v_init[mask].max()),
+        "margin": margin_s,
+        "interval": interval_s,
+        "monte_carlo": None if mc is None else {
+            "samples": mc.samples, "successes": mc.successes, "seed": mc.seed, "confidence": mc.confidence,
+            "ci_low": mc.ci_low, "ci_high": mc.ci_high, "v_lo_sample_mean": mc.v_lo_sample_mean,
+            "consistent": True, "supports_threshold": bool(mc.ci_low >= p), "seconds": mc.seconds},
+        "certified": certified,
+        "verdict": "certified" if certified else "not certified",
+        "reason": reason,
+    }
+    arrays = {"controller": psi, "layers": live, "v_init": v_init, "v_lo": v_lo, "init_mask": mask}
+    return Certificate(data, arrays)
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None], binary: bool) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _relative(target: Path, folder: Path) -> str:
+    try:
+        return os.path.relpath(target.resolve(), folder.resolve())
+    except ValueError:  # another drive
+        return str(target.resolve())
+
+
+def write(cert: Certificate, folder: Path | str, model_path: Path | str, spec_path: Path | str,
+          extra_files: dict[str, Path] | None = None) -> Path:
+    """Write controller.npz, then certificate.json (with the files' sha256), into ``folder``; returns
+    the certificate's path. A reader never sees a half-written file under either name."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ctrl = folder / CONTROLLER_FILE
+    _atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **cert.arrays), binary=True)
+    files = {"model": Path(model_path), "spec": Path(spec_path), **(extra_files or {})}
+    data = dict(cert.data)
+    data["files"] = {name: {"path": _relative(p, folder), "sha256": sha256(p)} for name, p in files.items()}
+    data["files"]["controller"] = {"path": CONTROLLER_FILE, "sha256": sha256(ctrl)}
+    out = folder / CERTIFICATE_FILE
+    _atomic_write(out, lambda fh: fh.write(json.dumps(data, indent=2) + "\n"), binary=False)
+    return out

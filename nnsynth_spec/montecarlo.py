@@ -1,0 +1,184 @@
+"""Monte Carlo of the continuous closed loop (DESIGN.md, "Certificates", 3).
+
+Trajectories start uniformly in init (a uniform init cell, a uniform point in it, kept when the
+point satisfies init), run ``x_{t+1} = f(x_t, u_t) + N(0, diag σ²)`` with the true dynamics and
+untruncated noise, and act by ``u_t = Ψ(t, s_t, cell(x_t))`` where s_t is the automaton state after
+the exact labels of x_0 .. x_t. A trajectory is judged by the reference semantics
+(:func:`semantics.holds`) on the exact labels of x_0 .. x_H — except one that leaves the state box
+while its automaton state is not yet accepting for good, which fails (the outside sink of DESIGN.md).
+Trajectories whose automaton has already decided keep moving under the first input grid point; the
+verdict no longer depends on it. The automaton's verdict is checked against the reference semantics
+on every trajectory that stays in the box: a disagreement is a bug and raises.
+
+The 99% Clopper–Pearson interval of the success rate is reported; its upper end must not fall below
+the interval bound's mean over the sampled initial cells (a soundness bug otherwise: raise).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+from scipy import stats
+
+from .abstraction import UniformGrid
+from .automaton import Automaton
+from .model import Model
+from .semantics import holds
+from .spec import Spec
+
+Progress = Callable[[str, int, int], None]
+CONFIDENCE = 0.99
+
+
+class MonteCarloInconsistent(AssertionError):
+    """The simulation contradicts a bound or the automaton: a bug in nnsynth, never in the input."""
+
+
+@dataclass(frozen=True)
+class MonteCarlo:
+    samples: int
+    successes: int
+    seed: int
+    confidence: float
+    ci_low: float
+    ci_high: float
+    v_lo_sample_mean: float | None  # the interval bound's mean over the sampled initial cells
+    seconds: float
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.samples if self.samples else float("nan")
+
+
+def clopper_pearson(successes: int, samples: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """The exact (Clopper–Pearson) two-sided interval of a binomial proportion."""
+    if samples <= 0:
+        return 0.0, 1.0
+    alpha = 1 - confidence
+    k, n = successes, samples
+    low = 0.0 if k == 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
+    high = 1.0 if k == n else float(stats.beta.ppf(1 - alpha / 2, k + 1, n - k))
+    return low, high
+
+
+def _masks(spec: Spec, x: np.ndarray) -> np.ndarray:
+    """Bitmask (bit i: region i) of the regions that contain each point."""
+    out = np.zeros(x.shape[0], dtype=np.int64)
+    for i, region in enumerate(spec.regions):
+        out |= region.contains(x).astype(np.int64) << i
+    return out
+
+
+def _init_ok(spec: Spec, masks: np.ndarray) -> np.ndarray:
+    if spec.init is None:
+        return np.ones(masks.shape[0], dtype=bool)
+    names = [r.name for r in spec.regions]
+    cache: dict[int, bool] = {}
+    for m in np.unique(masks).tolist():
+        cache[m] = holds(spec.init, [frozenset(n for i, n in enumerate(names) if m >> i & 1)])
+    return np.array([cache[m] for m in masks.tolist()], dtype=bool)
+
+
+def initial_states(model: Model, spec: Spec, grid: UniformGrid, init_mask: np.ndarray, samples: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Uniform points of init: uniform init cells, uniform points in them, kept where init holds."""
+    cells = np.flatnonzero(init_mask)
+    if cells.size == 0:
+        raise ValueError("initial_states: no cell meets init")
+    lo, hi = grid.bounds()
+    out: list[np.ndarray] = []
+    have = 0
+    for _ in range(1000):
+        pick = cells[rng.integers(0, cells.size, size=samples)]
+        x = lo[pick] + (hi[pick] - lo[pick]) * rng.random((samples, grid.dim))
+        x = x[_init_ok(spec, _masks(spec, x))]
+        out.append(x)
+        have += x.shape[0]
+        if have >= samples:
+            break
+    else:
+        raise ValueError("initial_states: init has almost no volume in its cells")
+    return np.concatenate(out)[:samples]
+
+
+def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
+             controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int,
+             v_lo: np.ndarray | None = None, progress: Progress | None = None) -> MonteCarlo:
+    """Run the closed loop from ``samples`` initial states; raise :class:`MonteCarloInconsistent` when
+    the Clopper–Pearson upper end lies below the mean of ``v_lo`` over the sampled initial cells."""
+    t0 = time.perf_counter()
+    progress = progress or (lambda what, done, total: None)
+    rng = np.random.default_rng(seed)
+    grid = UniformGrid.of(model)
+    H = spec.horizon
+    f = model.dynamics_numpy()
+    sigma = np.array(model.std, dtype=np.float64)
+    axes = [model.input_points(j) for j in range(len(model.inputs))]
+    actions = np.stack([g.reshape(-1) for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+    names = [r.name for r in spec.regions]
+    region_bits = {n: i for i, n in enumerate(names)}
+
+    x = initial_states(model, spec, grid, init_mask, samples, rng)
+    n = x.shape[0]
+    start_cells = grid.locate(x)
+    masks = np.zeros((H + 1, n), dtype=np.int64)
+    masks[0] = _masks(spec, x)
+    state = _step_all(automaton, np.full(n, automaton.initial), masks[0], region_bits)
+    left_at = np.full(n, -1)  # the step at which the trajectory left the box, -1 if never
+    decided_before_leaving = np.zeros(n, dtype=bool)
+    for t in range(H):
+        inside = left_at < 0
+        cells = grid.locate(x)
+        act = np.zeros(n, dtype=np.int64)
+        live_rows = {s: r for r, s in enumerate(layers[t])}
+        for s, r in live_rows.items():
+            sel = inside & (state == s)
+            act[sel] = np.asarray(controller[t])[r, cells[sel]]
+        u = actions[act]
+        x = np.where(inside[:, None], f(x, u) + sigma * rng.standard_normal(x.shape), x)
+        out = inside & (grid.locate(x) < 0)
+        left_at[out] = t + 1
+        decided_before_leaving[out] = state[out] == automaton.accept_sink
+        still = left_at < 0
+        masks[t + 1] = np.where(still, _masks(spec, x), 0)
+        state = np.where(still, _step_all(automaton, state, masks[t + 1], region_bits), state)
+        progress("Monte Carlo step", t + 1, H)
+
+    success = np.zeros(n, dtype=bool)
+    gone = left_at >= 0
+    success[gone] = decided_before_leaving[gone]
+    stayed = np.flatnonzero(~gone)
+    cache: dict[bytes, bool] = {}
+    automaton_says = np.array([bool(automaton.accepting[s]) for s in state], dtype=bool)
+    for i in stayed.tolist():
+        key = masks[:, i].tobytes()
+        if key not in cache:
+            trace = [frozenset(nm for j, nm in enumerate(names) if m >> j & 1) for m in masks[:, i].tolist()]
+            cache[key] = holds(spec.formula, trace)
+        success[i] = cache[key]
+    disagree = stayed[success[stayed] != automaton_says[stayed]]
+    if disagree.size:
+        raise MonteCarloInconsistent(
+            f"the automaton and the reference semantics disagree on {disagree.size} simulated trajectories")
+    k = int(success.sum())
+    low, high = clopper_pearson(k, n)
+    comparand = None
+    if v_lo is not None:
+        comparand = float(np.mean(np.asarray(v_lo)[start_cells]))
+        if high < comparand:
+            raise MonteCarloInconsistent(
+                f"Monte Carlo's {100 * CONFIDENCE:.0f}% interval [{low:.4f}, {high:.4f}] lies below the sound "
+                f"bound's mean {comparand:.4f} over the same initial cells: the bound is wrong")
+    return MonteCarlo(n, k, seed, CONFIDENCE, low, high, comparand, time.perf_counter() - t0)
+
+
+def _step_all(automaton: Automaton, state: np.ndarray, masks: np.ndarray, region_bits: dict[str, int]) -> np.ndarray:
+    """The automaton's next state for every trajectory, grouped by current state."""
+    out = state.copy()
+    for s in np.unique(state).tolist():
+        sel = state == s
+        out[sel] = automaton.step_masks(int(s), masks[sel])
+    return out

@@ -1,0 +1,67 @@
+"""Monte Carlo: the Clopper–Pearson interval, initial states in init, and the loud failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from nnsynth_spec import model_from_text, spec_from_text
+from nnsynth_spec.abstraction import UniformGrid
+from nnsynth_spec.bound import Abstraction
+from nnsynth_spec.engine import synthesize
+from nnsynth_spec.montecarlo import MonteCarloInconsistent, clopper_pearson, initial_states, simulate
+
+from .test_engine import LINE, PLANE
+
+
+@pytest.mark.parametrize("k, n", [(0, 10), (10, 10), (3, 10), (981, 1000), (5000, 10000)])
+def test_clopper_pearson_is_scipys_exact_interval(k, n):
+    ci = stats.binomtest(k, n).proportion_ci(confidence_level=0.99, method="exact")
+    assert clopper_pearson(k, n) == pytest.approx((ci.low, ci.high), abs=1e-12)
+
+
+def test_initial_states_lie_in_init():
+    model = model_from_text(PLANE.format(cutoff=""))
+    spec = spec_from_text("region a = x1 + x2 <= 1.5\nregion b = x2 in [2, 3]\ninit a & !b\n"
+                          "require F[0,2] b\nprobability >= 0.5\n", model)
+    ab = Abstraction.build(model, spec)
+    x = initial_states(model, spec, UniformGrid.of(model), ab.init_mask, 3000, np.random.default_rng(0))
+    assert x.shape == (3000, 2)
+    assert np.all(x[:, 0] + x[:, 1] <= 1.5) and not np.any((x[:, 1] >= 2) & (x[:, 1] <= 3))
+    assert x[:, 0].min() < 0.2 and x[:, 0].max() > 1.3  # spread over the init set
+
+
+def _line():
+    model = model_from_text(LINE.format(cutoff="cutoff probability 1e-6"))
+    spec = spec_from_text("region a = x in [3, 4]\nrequire F[0,3] a\nprobability >= 0.5\n", model)
+    return model, spec, Abstraction.build(model, spec), synthesize(model, spec)
+
+
+def test_same_seed_same_run():
+    model, spec, ab, r = _line()
+    runs = [simulate(model, spec, ab.automaton, ab.product.layers, r.controller, ab.init_mask, samples=500, seed=4)
+            for _ in range(2)]
+    assert runs[0].successes == runs[1].successes and runs[0].samples == 500
+
+
+def test_an_interval_below_the_bound_fails_loudly():
+    model, spec, ab, r = _line()
+    with pytest.raises(MonteCarloInconsistent, match="lies below the sound bound"):
+        simulate(model, spec, ab.automaton, ab.product.layers, r.controller, ab.init_mask, samples=500, seed=4,
+                 v_lo=np.ones(ab.n_cells))
+
+
+def test_leaving_the_box_fails_unless_already_accepted():
+    # x' = x + 3: from [0, 1] the next state leaves [0, 4] only from x > 1; "F[0,1] a" with a = [0, 1]
+    # is accepted at x_0 in a, before leaving
+    model = model_from_text("model jump\nstate x in [0, 4] step 1\ninput u in [0, 1] step 1\n"
+                            "dynamics { x' = x + 3 + u }\nnoise gaussian std 0.01\n")
+    spec = spec_from_text("region a = x in [0, 1]\nregion b = x in [1, 4]\nrequire F[0,1] a | G[0,1] b\n"
+                          "probability >= 0.5\n", model)
+    ab = Abstraction.build(model, spec)
+    r = synthesize(model, spec)
+    mc = simulate(model, spec, ab.automaton, ab.product.layers, r.controller, ab.init_mask, samples=4000, seed=0)
+    # x_0 in [0, 1): accepted at once (a); x_0 in [1, 4]: b holds at x_0 but x_1 = x_0 + 3 (+ u) > 4 leaves
+    # the box before G[0,1] b is decided: failure. So the rate is the share of [0, 1] in [0, 4]
+    assert mc.ci_low <= 0.25 <= mc.ci_high
