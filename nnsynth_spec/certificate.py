@@ -201,6 +201,12 @@ def _atomic_write(path: Path, write: Callable[[Any], None], binary: bool) -> Non
         raise
 
 
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a text file whole or not at all."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(path, lambda fh: fh.write(text), binary=False)
+
+
 def _relative(target: Path, folder: Path) -> str:
     try:
         return os.path.relpath(target.resolve(), folder.resolve())
@@ -214,12 +220,15 @@ def write(cert: Certificate, folder: Path | str, model_path: Path | str, spec_pa
     the certificate's path. A reader never sees a half-written file under either name."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    out = folder / CERTIFICATE_FILE
+    # an earlier certificate here would name the controller about to be replaced: it goes first, so
+    # that an interruption leaves no certificate rather than a wrong one
+    out.unlink(missing_ok=True)
     ctrl = folder / CONTROLLER_FILE
     _atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **cert.arrays), binary=True)
     files = {"model": Path(model_path), "spec": Path(spec_path), **(extra_files or {})}
     data = dict(cert.data)
     data["files"] = {name: {"path": _relative(p, folder), "sha256": sha256(p)} for name, p in files.items()}
     data["files"]["controller"] = {"path": CONTROLLER_FILE, "sha256": sha256(ctrl)}
-    out = folder / CERTIFICATE_FILE
     _atomic_write(out, lambda fh: fh.write(json.dumps(data, indent=2) + "\n"), binary=False)
     return out

@@ -10,6 +10,7 @@ import argparse
 import json
 import os
 import sys
+import time
 import traceback
 from pathlib import Path
 from typing import Sequence, TextIO
@@ -67,6 +68,24 @@ def _parser() -> argparse.ArgumentParser:
     ver.add_argument("certificate", metavar="CERT", help="a certificate.json written by nnsynth-check")
     ver.add_argument("--json", action="store_true", help="print the checks as JSON")
     ver.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
+    rep = sub.add_parser(
+        "report", help="write a certificate's report: self-contained HTML, or Markdown for CI logs",
+        description="Lay out a certificate for people: inputs and parameters, each verdict and its "
+                    "derivation, the V_avg history, heat maps of V and V_lo, closed-loop trajectories and "
+                    "the automaton. HTML with the plots embedded (default: report.html beside the "
+                    "certificate), or --markdown (default: on standard output).",
+    )
+    rep.add_argument("certificate", metavar="CERT", help="a certificate.json written by nnsynth-check")
+    rep.add_argument("-o", "--output", metavar="FILE", help="where to write the report")
+    rep.add_argument("--markdown", action="store_true", help="Markdown (text tables, no plots) instead of HTML")
+    rep.add_argument("--slice", metavar="A,B", help="the one or two states the plots show (default: the first two)")
+    rep.add_argument("--at", metavar="NAME=VALUE,...", help="where the other states are held (default: their "
+                     "middle cell), e.g. --at T3=20,T4=20")
+    rep.add_argument("--trajectories", type=_count, default=30, metavar="N",
+                     help="closed-loop trajectories drawn (default 30)")
+    rep.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the drawn trajectories")
+    rep.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     return p
 
 
@@ -227,16 +246,17 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
     return "\n".join(head) + format_spec(spec)
 
 
-SUBCOMMANDS = ("parse", "automaton", "verify")
+SUBCOMMANDS = ("parse", "automaton", "verify", "report")
 
 
 def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="nnsynth-check",
-        usage="nnsynth-check MODEL SPEC [options]\n       nnsynth-check {parse,automaton} ...",
+        usage="nnsynth-check MODEL SPEC [options]\n       nnsynth-check {parse,automaton,verify,report} ...",
         description="Synthesize a controller for MODEL (.nnm) that maximises the probability of SPEC "
-                    "(.ltl), and report the values. Subcommands: parse (validate a file), automaton "
-                    "(show the spec's automaton and product).",
+                    "(.ltl), certify it and write certificate.json, controller.npz and report.html. "
+                    "Subcommands: parse (validate a file), automaton (show the spec's automaton and "
+                    "product), verify (re-check a certificate), report (lay one out).",
     )
     p.add_argument("model", metavar="MODEL", help="the model (.nnm)")
     p.add_argument("spec", metavar="SPEC", help="the specification (.ltl)")
@@ -265,7 +285,9 @@ def _run_parser() -> argparse.ArgumentParser:
     c.add_argument("--mc-seed", type=int, default=0, metavar="S", help="seed of the Monte Carlo run")
     c.add_argument("--lipschitz", type=float, metavar="L", help="declare L_f for the margin instead of bounding it "
                    "(flagged as declared in the certificate)")
+    c.add_argument("--no-report", action="store_true", help="do not write report.html beside the certificate")
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
+    p.add_argument("--junit", metavar="FILE", help="write the verdicts as JUnit XML (docs/ci.md)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
     p.add_argument("--max-memory", metavar="SIZE", type=parse_size,
                    help="memory budget, e.g. 8G or 512M (default: half of the available memory)")
@@ -335,48 +357,83 @@ def parse_size(text: str) -> int:
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .engine import NonFiniteDynamics, Problem, ProblemTooLarge
+    from .console import Reporter
+    from .engine import NonFiniteDynamics, ProblemTooLarge
+
+    reporter = Reporter.for_stream(err, args.quiet or args.json)
+    try:
+        return _run(args, out, err, reporter)
+    except (ProblemTooLarge, NonFiniteDynamics) as exc:
+        _junit_error(args, str(exc))
+        print(f"error: {exc}", file=err)
+        return EXIT_BAD_INPUT
+    except Diagnostic as d:
+        _junit_error(args, d.render())
+        raise
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc:
+        _junit_error(args, f"internal error: {type(exc).__name__}: {exc}")
+        raise
+    finally:
+        reporter.close()
+
+
+def _junit_error(args: argparse.Namespace, message: str) -> None:
+    if getattr(args, "junit", None):
+        from .certificate import atomic_write_text
+        from .junit import error_junit
+
+        atomic_write_text(Path(args.junit), error_junit(args.model, args.spec, message))
+
+
+def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
+    from .certificate import CERTIFICATE_FILE, atomic_write_text, certify, write
+    from .console import render_run, render_summary
+    from .engine import Problem
     from .synthesis import synthesize
 
-    _check_device(args.device)
-    model = load_model(args.model)
-    spec = load_spec(args.spec, model)
-    _print_warnings(model.warnings + spec.warnings, err)
-    show = not args.quiet and not args.json and hasattr(err, "isatty") and err.isatty()
-    progress = (lambda what, done, total: print(f"\r  {what} {done}/{total}   ", end="", file=err, flush=True)) \
-        if show else None
-    try:
+    t_start = time.perf_counter()
+    progress = reporter.progress
+    with reporter.phase("parse"):
+        _check_device(args.device)
+        model = load_model(args.model)
+        spec = load_spec(args.spec, model)
+        _print_warnings(model.warnings + spec.warnings, err)
+        expert = Path(args.expert) if args.expert else None
+        if expert is not None and not expert.is_file():
+            raise InputFileError(f"no such file: {expert}", hint="check the path", code="E001")
+    with reporter.phase("abstraction and automaton"):
         problem = Problem(model, spec, args.device)
         _print_warnings(problem.labelling.warnings, err)  # unaligned regions
-        common = {"device": args.device, "max_memory": args.max_memory, "progress": progress, "problem": problem}
+    common = {"device": args.device, "max_memory": args.max_memory, "progress": progress, "problem": problem}
+    with reporter.phase("synthesis"):
         if args.exhaustive:
             result = synthesize(model, spec, "exhaustive", **common)
         else:
-            expert = Path(args.expert) if args.expert else None
-            if expert is not None and not expert.is_file():
-                raise InputFileError(f"no such file: {expert}", hint="check the path", code="E001")
             result = synthesize(model, spec, "guided", local_actions=args.local_actions,
                                 iterations=args.iterations, epochs=args.epochs, hidden=args.hidden,
                                 batch_size=args.batch_size, lift_epochs=args.lift_epochs,
                                 learning_rate=args.learning_rate, seed=args.seed, expert=expert, **common)
-    except (ProblemTooLarge, NonFiniteDynamics) as exc:
-        print(f"error: {exc}", file=err)
-        return EXIT_BAD_INPUT
-    if show:
-        print(file=err)
-    from .certificate import certify, write
-
     refine = auto_refine(model) if args.refine == "auto" else int(args.refine)
-    cert = certify(model, spec, result, refine=refine, samples=args.mc, seed=args.mc_seed,
-                   lipschitz_f=args.lipschitz, progress=progress)
+    with reporter.phase("certificate (margin, interval bound, Monte Carlo)"):
+        cert = certify(model, spec, result, refine=refine, samples=args.mc, seed=args.mc_seed,
+                       lipschitz_f=args.lipschitz, progress=progress)
     folder = Path(args.out) if args.out else default_out(args.model, args.spec)
-    extra = {}
-    settings = getattr(result, "settings", {}) or {}
-    if settings.get("expert"):
-        extra["expert"] = Path(settings["expert"])
-    cert_path = write(cert, folder, Path(args.model), Path(args.spec), extra)
-    if show:
-        print(file=err)
+    report_path = folder / "report.html"
+    with reporter.phase("writing"):
+        # what an earlier run left here no longer matches: a report must not outlive its certificate
+        report_path.unlink(missing_ok=True)
+        extra = {}
+        settings = getattr(result, "settings", {}) or {}
+        if settings.get("expert"):
+            extra["expert"] = Path(settings["expert"])
+        cert_path = write(cert, folder, Path(args.model), Path(args.spec), extra)
+    if not args.no_report:
+        from .report import build, to_html
+
+        with reporter.phase("report"):
+            atomic_write_text(report_path, to_html(build(cert_path, trajectories=30, seed=args.mc_seed)))
     p = spec.threshold.p
     best = getattr(result, "result", result)
     measured = best.v_min if spec.threshold.everywhere else best.v_avg
@@ -385,12 +442,21 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
                "threshold": p, "everywhere": spec.threshold.everywhere, "meets_threshold": bool(measured >= p),
                "verdict": d["verdict"], "certified": d["certified"], "reason": d["reason"],
                "certificate": str(cert_path), "controller": str(cert_path.parent / "controller.npz"),
+               "report": None if args.no_report else str(report_path), "junit": args.junit,
                "v_lo_avg": d["interval"]["v_lo_avg"], "v_lo_min": d["interval"]["v_lo_min"],
-               "interval": d["interval"], "margin": d["margin"], "monte_carlo": d["monte_carlo"]}
+               "interval": d["interval"], "margin": d["margin"], "monte_carlo": d["monte_carlo"],
+               "phase_seconds": dict(reporter.times), "total_seconds": time.perf_counter() - t_start}
+    if args.junit:
+        from .junit import run_junit
+
+        atomic_write_text(Path(args.junit), run_junit(summary))
+    reporter.close()
     if args.json:
         out.write(json.dumps(summary, indent=2) + "\n")
     else:
-        out.write(render_run(summary, model, spec))
+        out.write(render_run(summary))
+        render_summary(summary, out)
+    assert cert_path.name == CERTIFICATE_FILE
     return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
 
 
@@ -413,6 +479,42 @@ def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     return EXIT_OK if result.ok and result.certified else EXIT_NOT_CERTIFIED
 
 
+def _held(text: str | None) -> dict[str, float] | None:
+    if not text:
+        return None
+    out = {}
+    for part in text.split(","):
+        name, _, value = part.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise InputFileError(f"--at {text!r}: {part!r} is not NAME=VALUE", code="E006",
+                                 hint="for example --at T3=20,T4=20") from None
+    return out
+
+
+def cmd_report(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    from .certificate import atomic_write_text
+    from .report import build, to_html, to_markdown
+
+    dims = [d.strip() for d in args.slice.split(",")] if args.slice else None
+    report = build(args.certificate, slice_dims=dims, at=_held(args.at), trajectories=args.trajectories,
+                   seed=args.seed, figures=not args.markdown)
+    for w in report.warnings:
+        print(f"warning: {w}", file=err)
+    if args.markdown:
+        text = to_markdown(report)
+        if args.output:
+            atomic_write_text(Path(args.output), text)
+        else:
+            out.write(text)
+        return EXIT_OK
+    target = Path(args.output) if args.output else Path(args.certificate).parent / "report.html"
+    atomic_write_text(target, to_html(report))
+    out.write(f"{target}: {len(report.figures)} plots, verdict {report.verdict}\n")
+    return EXIT_OK
+
+
 def _check_device(device: str) -> None:
     import torch
 
@@ -424,71 +526,6 @@ def _check_device(device: str) -> None:
         raise InputFileError("no CUDA device is available to torch here", hint="use --device cpu", code="E005")
     if dev.type not in ("cpu", "cuda"):
         raise InputFileError(f"device {device!r} is not supported", hint="use cpu or cuda", code="E005")
-
-
-def _share_range(shares: list[float]) -> str:
-    lo, hi = f"{100 * min(shares):.1f}%", f"{100 * max(shares):.1f}%"
-    return lo if lo == hi else f"{lo} to {hi}"
-
-
-def render_run(s: dict, model: Model, spec: Spec) -> str:
-    layers = " ".join(str(n) for n in s["live_states_per_layer"])
-    which = "V_min (everywhere)" if s["everywhere"] else "V_avg"
-    verdict = "meets" if s["meets_threshold"] else "does NOT meet"
-    lines = [
-        f"{s['model']} / {s['spec']}: {s['mode']} synthesis",
-        f"  grid        {s['cells']} cells x {s['actions']} inputs ({s['actions_per_cell']} searched per cell), "
-        f"horizon {s['horizon']}",
-        f"  product     live automaton states per layer: {layers}",
-        f"  values      V_avg {s['v_avg']:.6f}   V_min {s['v_min']:.6f}   V_max {s['v_max']:.6f}   "
-        f"over {s['init_cells']} init cells",
-        f"  truncation  largest dropped mass {s['max_dropped_mass']:.3g} (counted as failure)",
-        f"  threshold   probability >= {s['threshold']:g}: the abstraction's {which} {verdict} it",
-        f"  time        {s['seconds']:.2f} s synthesis on {s['device']}",
-    ]
-    if s["mode"] == "guided":
-        history = ", ".join(f"{r['v_avg']:.4f}" for r in s["rounds"])
-        agreement = [r["lift_agreement"] for r in s["rounds"] if r["lift_agreement"] is not None]
-        m = s["margin"]
-        lines[-1] = (f"  time        {s['seconds']:.2f} s end to end on {s['device']} "
-                     f"({s['training_seconds']:.2f} s training, {s['synthesis_seconds']:.2f} s synthesis)")
-        lines += [f"  rounds      V_avg per round {history}; best round {s['best_round']}; stopped by {s['stopped_by']}"]
-        if agreement:
-            coverage = [r["lift_coverage"] for r in s["rounds"] if r["lift_coverage"] is not None]
-            lines.append(f"  lift        the network's proposals reproduced the previous controller on "
-                         f"{_share_range(agreement)} of (cell, t); the next windows held it on "
-                         f"{_share_range(coverage)}")
-            if not s["lift_target_met"]:
-                lines.append(f"              below the {100 * s['lift_target']:.0f}% the design asks of a lift "
-                             "within --lift-epochs: the network did not memorise the whole controller")
-        if s["bootstrap"]:
-            lines.append(f"  note        {s['bootstrap']}")
-    lines += _certificate_lines(s)
-    return "\n".join(lines) + "\n"
-
-
-def _mark(ok: bool) -> str:
-    return "holds" if ok else "fails"
-
-
-def _certificate_lines(s: dict) -> list[str]:
-    m, iv, mc = s["margin"], s["interval"], s["monte_carlo"]
-    lines = [
-        f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·{m['l_tau']:.4g} = "
-        f"{m['value']:.4g}" + (" (L_f declared)" if m["lipschitz_declared"] else "") + f": {_mark(m['verdict'])}",
-        f"              {m['reason']}",
-        f"  bound       sound interval bound: V_lo avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}"
-        + (f" (cells split {iv['refine']} ways)" if iv["refine"] > 1 else "")
-        + f" in {iv['seconds']:.2f} s: {_mark(iv['verdict'])}",
-    ]
-    if mc is not None:
-        lines.append(f"  simulation  {mc['successes']} of {mc['samples']} closed-loop trajectories satisfy the spec: "
-                     f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% Clopper-Pearson), "
-                     f"consistent with V_lo; {mc['seconds']:.2f} s")
-    lines.append(f"  verdict     {s['verdict'].upper()}: {s['reason']}")
-    lines.append(f"  written     {s['certificate']} and {Path(s['controller']).name}; check with "
-                 f"nnsynth-check verify {s['certificate']}")
-    return lines
 
 
 def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: TextIO | None = None) -> int:
@@ -511,12 +548,15 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
             return cmd_automaton(args, out, err)
         if args.command == "verify":
             return cmd_verify(args, out, err)
+        if args.command == "report":
+            return cmd_report(args, out, err)
         raise AssertionError(f"unhandled command {args.command}")
     except Diagnostic as d:
         emit(d, err)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print("interrupted", file=err)
+        print("interrupted: stopped cleanly. Files are written whole or not at all; a certificate.json in "
+              "the output folder exists only once everything it names is complete.", file=err)
         return 130
     except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
         if debug:

@@ -108,7 +108,8 @@ class PolicyNet(nn.Module):
 
 
 def train(net: PolicyNet, features: torch.Tensor, target: np.ndarray, *, epochs: int, batch_size: int,
-          learning_rate: float, seed: int, stop_at: float | None = None) -> float:
+          learning_rate: float, seed: int, stop_at: float | None = None, progress: Progress | None = None,
+          label: str = "training epoch") -> float:
     """Cross-entropy imitation of flat input-grid indices ``target`` at ``features``; with ``stop_at``,
     the learning rate decays linearly to a tenth over the epochs and training ends once the proposals
     equal the targets on that share (checked after each epoch). Returns the final share."""
@@ -122,7 +123,7 @@ def train(net: PolicyNet, features: torch.Tensor, target: np.ndarray, *, epochs:
     steps_per_epoch = -(-n // batch_size)
     total_steps, step = max(1, epochs * steps_per_epoch), 0
     agreement = float(np.mean(net.propose(features) == target))
-    for _ in range(epochs):
+    for epoch in range(epochs):
         if stop_at is not None and agreement >= stop_at:
             break
         order = torch.randperm(n, generator=gen)
@@ -138,14 +139,17 @@ def train(net: PolicyNet, features: torch.Tensor, target: np.ndarray, *, epochs:
             opt.step()
             step += 1
         agreement = float(np.mean(net.propose(features) == target))
+        if progress is not None:
+            progress(label, epoch + 1, epochs)
     return agreement
 
 
 def imitate(net: PolicyNet, model: Model, data: "ExpertData", *, epochs: int, batch_size: int,
-            learning_rate: float, seed: int) -> float:
+            learning_rate: float, seed: int, progress: Progress | None = None) -> float:
     """Update: imitation of the expert actions snapped to the input grid."""
     return train(net, net.features(data.x, data.t), snap(model, data.u), epochs=epochs,
-                 batch_size=batch_size, learning_rate=learning_rate, seed=seed)
+                 batch_size=batch_size, learning_rate=learning_rate, seed=seed, progress=progress,
+                 label="imitation epoch")
 
 
 def snap(model: Model, u: np.ndarray) -> np.ndarray:
@@ -285,13 +289,14 @@ def project(net: PolicyNet, problem: Problem, local_actions: int) -> tuple[np.nd
 
 
 def lift(net: PolicyNet, problem: Problem, controller: Sequence[np.ndarray], *, epochs: int, seed: int,
-         learning_rate: float = LIFT_LEARNING_RATE) -> float:
+         learning_rate: float = LIFT_LEARNING_RATE, progress: Progress | None = None) -> float:
     """Train the NN to reproduce Ψ at every (cell centre, t, live state) until its proposals equal Ψ on
     LIFT_TARGET of them, or for ``epochs``; returns the share reached."""
     x, t, m = _lattice(problem, [psi.shape[0] for psi in controller])
     target = np.concatenate([psi.reshape(-1) for psi in controller])
     return train(net, net.features(x, t, m if net.n_modes > 1 else None), target, epochs=epochs,
-                 batch_size=LIFT_BATCH, learning_rate=learning_rate, seed=seed, stop_at=LIFT_TARGET)
+                 batch_size=LIFT_BATCH, learning_rate=learning_rate, seed=seed, stop_at=LIFT_TARGET,
+                 progress=progress, label="lift epoch")
 
 
 def coarsened(model: Model, spec: Spec, factor: int) -> tuple[Model, Spec]:
@@ -335,15 +340,15 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     t0 = time.perf_counter()
     if expert_path is not None:
         data = load_expert(Path(expert_path), model)
-        imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd)
+        imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd, progress=progress)
     else:
         data = None
         factor = _bootstrap_factor(model)
         coarse_model, coarse_spec = coarsened(model, spec, factor)
         coarse_problem = Problem(coarse_model, coarse_spec, device)
         coarse = synthesize(coarse_model, coarse_spec, "exhaustive", device=device, max_memory=max_memory,
-                            problem=coarse_problem)
-        lift(net, coarse_problem, coarse.controller, epochs=lift_e, seed=sd)
+                            problem=coarse_problem, progress=progress)
+        lift(net, coarse_problem, coarse.controller, epochs=lift_e, seed=sd, progress=progress)
         bootstrap = (f"no expert data: the network was bootstrapped from an exhaustive solve on the grid "
                      f"coarsened {factor}x per state dimension ({coarse_model.n_cells} cells)")
     train_s = time.perf_counter() - t0
@@ -357,15 +362,15 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     for k in range(K):
         if k > 0:
             t0 = time.perf_counter()
-            agreement = lift(net, problem, previous, epochs=lift_e, seed=sd + k)
+            agreement = lift(net, problem, previous, epochs=lift_e, seed=sd + k, progress=progress)
             if data is not None:
-                imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd + k)
+                imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd + k, progress=progress)
             train_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         cand, proposal = project(net, problem, I)
         coverage = None if previous is None else _coverage(previous, cand)
         result = synthesize(model, spec, "local", candidates=cand, preferred=proposal, device=device,
-                            max_memory=max_memory, problem=problem)
+                            max_memory=max_memory, problem=problem, progress=progress)
         rounds.append(Round(k, result.v_avg, time.perf_counter() - t0, agreement, train_s, coverage))
         progress("round", k + 1, K)
         if best is None or result.v_avg > best.v_avg:

@@ -104,59 +104,83 @@ def initial_states(model: Model, spec: Spec, grid: UniformGrid, init_mask: np.nd
     return np.concatenate(out)[:samples]
 
 
-def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
-             controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int,
-             v_lo: np.ndarray | None = None, progress: Progress | None = None) -> MonteCarlo:
-    """Run the closed loop from ``samples`` initial states; raise :class:`MonteCarloInconsistent` when
-    the Clopper–Pearson upper end lies below the mean of ``v_lo`` over the sampled initial cells."""
-    t0 = time.perf_counter()
+@dataclass(frozen=True)
+class Rollout:
+    """Simulated closed-loop trajectories: ``x`` (n, H + 1, dims) (frozen after leaving the box),
+    ``masks`` (H + 1, n) the region bitmasks of each point, ``state`` the automaton state after the
+    last point in the box, ``left_at`` the step that left the box (-1: never), and whether the
+    automaton had accepted for good before that."""
+
+    x: np.ndarray
+    masks: np.ndarray
+    state: np.ndarray
+    left_at: np.ndarray
+    decided_before_leaving: np.ndarray
+    start_cells: np.ndarray
+
+
+def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
+            controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int,
+            rng: np.random.Generator, progress: Progress | None = None) -> Rollout:
+    """Trajectories of the continuous closed loop from uniform initial states of init."""
     progress = progress or (lambda what, done, total: None)
-    rng = np.random.default_rng(seed)
     grid = UniformGrid.of(model)
     H = spec.horizon
     f = model.dynamics_numpy()
     sigma = np.array(model.std, dtype=np.float64)
     axes = [model.input_points(j) for j in range(len(model.inputs))]
     actions = np.stack([g.reshape(-1) for g in np.meshgrid(*axes, indexing="ij")], axis=1)
-    names = [r.name for r in spec.regions]
-    region_bits = {n: i for i, n in enumerate(names)}
 
     x = initial_states(model, spec, grid, init_mask, samples, rng)
     n = x.shape[0]
+    path = np.empty((n, H + 1, grid.dim))
+    path[:, 0] = x
     start_cells = grid.locate(x)
     masks = np.zeros((H + 1, n), dtype=np.int64)
     masks[0] = _masks(spec, x)
-    state = _step_all(automaton, np.full(n, automaton.initial), masks[0], region_bits)
-    left_at = np.full(n, -1)  # the step at which the trajectory left the box, -1 if never
+    state = _step_all(automaton, np.full(n, automaton.initial), masks[0])
+    left_at = np.full(n, -1)
     decided_before_leaving = np.zeros(n, dtype=bool)
     for t in range(H):
         inside = left_at < 0
         cells = grid.locate(x)
         act = np.zeros(n, dtype=np.int64)
-        live_rows = {s: r for r, s in enumerate(layers[t])}
-        for s, r in live_rows.items():
+        for r, s in enumerate(layers[t]):
             sel = inside & (state == s)
             act[sel] = np.asarray(controller[t])[r, cells[sel]]
-        u = actions[act]
-        x = np.where(inside[:, None], f(x, u) + sigma * rng.standard_normal(x.shape), x)
+        x = np.where(inside[:, None], f(x, actions[act]) + sigma * rng.standard_normal(x.shape), x)
+        path[:, t + 1] = x
         out = inside & (grid.locate(x) < 0)
         left_at[out] = t + 1
         decided_before_leaving[out] = state[out] == automaton.accept_sink
         still = left_at < 0
         masks[t + 1] = np.where(still, _masks(spec, x), 0)
-        state = np.where(still, _step_all(automaton, state, masks[t + 1], region_bits), state)
+        state = np.where(still, _step_all(automaton, state, masks[t + 1]), state)
         progress("Monte Carlo step", t + 1, H)
+    return Rollout(path, masks, state, left_at, decided_before_leaving, start_cells)
 
+
+def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
+             controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int,
+             v_lo: np.ndarray | None = None, progress: Progress | None = None) -> MonteCarlo:
+    """Run the closed loop from ``samples`` initial states; raise :class:`MonteCarloInconsistent` when
+    the Clopper–Pearson upper end lies below the mean of ``v_lo`` over the sampled initial cells."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    ro = rollout(model, spec, automaton, layers, controller, init_mask, samples=samples, rng=rng,
+                 progress=progress)
+    names = [r.name for r in spec.regions]
+    n = ro.x.shape[0]
     success = np.zeros(n, dtype=bool)
-    gone = left_at >= 0
-    success[gone] = decided_before_leaving[gone]
+    gone = ro.left_at >= 0
+    success[gone] = ro.decided_before_leaving[gone]
     stayed = np.flatnonzero(~gone)
     cache: dict[bytes, bool] = {}
-    automaton_says = np.array([bool(automaton.accepting[s]) for s in state], dtype=bool)
+    automaton_says = automaton.accepting[ro.state].astype(bool)
     for i in stayed.tolist():
-        key = masks[:, i].tobytes()
+        key = ro.masks[:, i].tobytes()
         if key not in cache:
-            trace = [frozenset(nm for j, nm in enumerate(names) if m >> j & 1) for m in masks[:, i].tolist()]
+            trace = [frozenset(nm for j, nm in enumerate(names) if m >> j & 1) for m in ro.masks[:, i].tolist()]
             cache[key] = holds(spec.formula, trace)
         success[i] = cache[key]
     disagree = stayed[success[stayed] != automaton_says[stayed]]
@@ -167,7 +191,7 @@ def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Se
     low, high = clopper_pearson(k, n)
     comparand = None
     if v_lo is not None:
-        comparand = float(np.mean(np.asarray(v_lo)[start_cells]))
+        comparand = float(np.mean(np.asarray(v_lo)[ro.start_cells]))
         if high < comparand:
             raise MonteCarloInconsistent(
                 f"Monte Carlo's {100 * CONFIDENCE:.0f}% interval [{low:.4f}, {high:.4f}] lies below the sound "
@@ -175,7 +199,7 @@ def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Se
     return MonteCarlo(n, k, seed, CONFIDENCE, low, high, comparand, time.perf_counter() - t0)
 
 
-def _step_all(automaton: Automaton, state: np.ndarray, masks: np.ndarray, region_bits: dict[str, int]) -> np.ndarray:
+def _step_all(automaton: Automaton, state: np.ndarray, masks: np.ndarray) -> np.ndarray:
     """The automaton's next state for every trajectory, grouped by current state."""
     out = state.copy()
     for s in np.unique(state).tolist():

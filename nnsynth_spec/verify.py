@@ -62,7 +62,8 @@ class Verification:
         return bool(ok)
 
 
-def _load_json(path: Path) -> dict[str, Any]:
+def read_certificate(path: Path) -> dict[str, Any]:
+    """The certificate's JSON, schema-checked; an InputFileError (E501, E502) when it is not one."""
     source = Source.read(path)
     try:
         data = json.loads(source.text)
@@ -113,7 +114,7 @@ def _compare(v: Verification, section: str, stored: Any, derived: dict, tol: flo
 def verify(path: Path | str, progress: Progress | None = None) -> Verification:
     """Re-derive every verdict of the certificate at ``path`` (see the module docstring)."""
     path = Path(path)
-    data = _load_json(path)
+    data = read_certificate(path)
     v = Verification(path)
     folder = path.parent
     files = data["files"]

@@ -29,3 +29,6 @@ def robot():
     from nnsynth_spec import load_model
 
     return load_model(MODELS / "robot2d" / "robot2d.nnm")
+
+
+pytest_plugins = ["pytester"]  # tests/test_ci.py runs pytest with the nnsynth plugin

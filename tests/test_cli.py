@@ -213,3 +213,44 @@ def test_run_with_an_unusable_device(tmp_path):
     if not torch.cuda.is_available():
         code, _, err = run(str(model), str(spec), "--exhaustive", "--device", "cuda")
         assert code == 2 and "no CUDA device" in err
+
+
+def test_run_shows_phases_on_a_log_and_nothing_when_quiet(tmp_path):
+    model, spec = _tiny(tmp_path)
+    code, out, err = run(str(model), str(spec), "--exhaustive", "--mc", "200", "--no-report")
+    assert code == 0
+    for phase in ("parse", "abstraction and automaton", "synthesis", "certificate (margin, interval bound, Monte Carlo)",
+                  "writing"):
+        assert f"] {phase}: done in " in err
+    assert "time step 3/3" in err
+    # the closing table
+    assert "V_lo avg (sound bound)" in out and "CERTIFIED" in out and "check it again: nnsynth-check verify" in out
+    code, _, quiet = run(str(model), str(spec), "--exhaustive", "--mc", "200", "--no-report", "--quiet")
+    assert code == 0 and quiet == ""
+
+
+def test_interrupted_run_leaves_no_certificate_that_looks_complete(tmp_path, monkeypatch):
+    import nnsynth_spec.certificate as certificate
+
+    model, spec = _tiny(tmp_path)
+    folder = tmp_path / "out"
+    assert run(str(model), str(spec), "--exhaustive", "--mc", "200", "--out", str(folder))[0] == 0
+    assert (folder / "certificate.json").is_file() and (folder / "report.html").is_file()
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    # Ctrl-C while the controller file is being written: the earlier certificate (which named the earlier
+    # controller) is gone, no temporary file is left, and the report went with it
+    monkeypatch.setattr(certificate.np, "savez_compressed", interrupted)
+    code, _, err = run(str(model), str(spec), "--exhaustive", "--mc", "200", "--out", str(folder))
+    assert code == 130 and "interrupted" in err and "Traceback" not in err
+    assert sorted(p.name for p in folder.iterdir()) == ["controller.npz"]
+    monkeypatch.undo()
+    # Ctrl-C during the synthesis: nothing is touched
+    assert run(str(model), str(spec), "--exhaustive", "--mc", "200", "--out", str(folder))[0] == 0
+    before = {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}
+    monkeypatch.setattr("nnsynth_spec.synthesis.synthesize", interrupted)
+    code, _, err = run(str(model), str(spec), "--exhaustive", "--out", str(folder))
+    assert code == 130 and "synthesis: interrupted" in err
+    assert {p.name: p.stat().st_mtime_ns for p in folder.iterdir()} == before

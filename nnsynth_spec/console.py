@@ -1,0 +1,207 @@
+"""What ``nnsynth-check`` shows while and after it runs: phase progress (rich on a terminal, plain
+lines otherwise, nothing with --quiet) and the run's text summary. Part of the command line: the core
+modules only call the ``progress(what, done, total)`` callbacks this module provides."""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, TextIO
+
+
+class Reporter:
+    """Phases of a run and their progress, on ``stream`` (standard error)."""
+
+    def __init__(self, stream: TextIO, mode: str) -> None:
+        if mode not in ("rich", "plain", "quiet"):
+            raise ValueError(f"Reporter: mode is rich, plain or quiet, not {mode!r}")
+        self.stream, self.mode = stream, mode
+        self.times: dict[str, float] = {}
+        self.started = time.perf_counter()
+        self._phase: str | None = None
+        self._tasks: dict[str, int] = {}
+        self._last: dict[str, tuple[int, int]] = {}
+        self._progress = None
+        if mode == "rich":
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+            self._console = Console(file=stream)
+            self._progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                                      MofNCompleteColumn(), TimeElapsedColumn(), console=self._console,
+                                      transient=True)
+
+    @classmethod
+    def for_stream(cls, stream: TextIO, quiet: bool) -> "Reporter":
+        if quiet:
+            return cls(stream, "quiet")
+        tty = hasattr(stream, "isatty") and stream.isatty()
+        return cls(stream, "rich" if tty else "plain")
+
+    def _line(self, text: str) -> None:
+        if self.mode == "rich":
+            self._console.print(text, highlight=False)
+        elif self.mode == "plain":
+            print(text, file=self.stream, flush=True)
+
+    @contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        """Time a phase; say when it ends (and that it was interrupted, if it was)."""
+        self._phase = name
+        self._tasks.clear()
+        self._last.clear()
+        t0 = time.perf_counter()
+        if self._progress is not None and not self._progress.live.is_started:
+            self._progress.start()
+        if self.mode == "plain":
+            self._line(f"[{self._clock()}] {name} ...")
+        try:
+            yield
+        except KeyboardInterrupt:
+            self._stop()
+            self._line(f"[{self._clock()}] {name}: interrupted")
+            raise
+        finally:
+            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+            if self._progress is not None:
+                for task in self._tasks.values():
+                    self._progress.remove_task(task)
+            self._tasks.clear()
+        self._line(f"[{self._clock()}] {name}: done in {_seconds(self.times[name])}")
+
+    def progress(self, what: str, done: int, total: int) -> None:
+        """The core's callback: ``done`` of ``total`` units of ``what`` in the current phase."""
+        if self.mode == "quiet":
+            return
+        label = f"{self._phase}: {what}" if self._phase else what
+        if self._progress is not None:
+            task = self._tasks.get(what)
+            if task is None:
+                task = self._tasks[what] = self._progress.add_task(label, total=total)
+            self._progress.update(task, completed=done, total=total)
+            return
+        # plain (a CI log): a line per round, and one when an inner loop finishes
+        if (what == "round" or done == total) and self._last.get(what) != (done, total):
+            self._last[what] = (done, total)
+            self._line(f"[{self._clock()}]   {label} {done}/{total}")
+
+    def _clock(self) -> str:
+        return f"{time.perf_counter() - self.started:6.1f} s"
+
+    def _stop(self) -> None:
+        if self._progress is not None and self._progress.live.is_started:
+            self._progress.stop()
+
+    def close(self) -> None:
+        self._stop()
+
+
+def _seconds(s: float) -> str:
+    return f"{s * 1000:.0f} ms" if s < 1 else f"{s:.2f} s"
+
+
+def share_range(shares: list[float]) -> str:
+    lo, hi = f"{100 * min(shares):.1f}%", f"{100 * max(shares):.1f}%"
+    return lo if lo == hi else f"{lo} to {hi}"
+
+
+def _mark(ok: bool) -> str:
+    return "holds" if ok else "fails"
+
+
+def render_run(s: dict) -> str:
+    """The run's text output (the JSON summary ``s`` of docs/cli.md, as lines)."""
+    layers = " ".join(str(n) for n in s["live_states_per_layer"])
+    which = "V_min (everywhere)" if s["everywhere"] else "V_avg"
+    verdict = "meets" if s["meets_threshold"] else "does NOT meet"
+    lines = [
+        f"{s['model']} / {s['spec']}: {s['mode']} synthesis",
+        f"  grid        {s['cells']} cells x {s['actions']} inputs ({s['actions_per_cell']} searched per cell), "
+        f"horizon {s['horizon']}",
+        f"  product     live automaton states per layer: {layers}",
+        f"  values      V_avg {s['v_avg']:.6f}   V_min {s['v_min']:.6f}   V_max {s['v_max']:.6f}   "
+        f"over {s['init_cells']} init cells",
+        f"  truncation  largest dropped mass {s['max_dropped_mass']:.3g} (counted as failure)",
+        f"  threshold   probability >= {s['threshold']:g}: the abstraction's {which} {verdict} it "
+        "(a value of the abstraction, not a certificate)",
+        f"  time        {s['seconds']:.2f} s synthesis on {s['device']}",
+    ]
+    if s["mode"] == "guided":
+        history = ", ".join(f"{r['v_avg']:.4f}" for r in s["rounds"])
+        agreement = [r["lift_agreement"] for r in s["rounds"] if r["lift_agreement"] is not None]
+        lines[-1] = (f"  time        {s['seconds']:.2f} s end to end on {s['device']} "
+                     f"({s['training_seconds']:.2f} s training, {s['synthesis_seconds']:.2f} s synthesis)")
+        lines += [f"  rounds      V_avg per round {history}; best round {s['best_round']}; stopped by {s['stopped_by']}"]
+        if agreement:
+            coverage = [r["lift_coverage"] for r in s["rounds"] if r["lift_coverage"] is not None]
+            lines.append(f"  lift        the network's proposals reproduced the previous controller on "
+                         f"{share_range(agreement)} of (cell, t); the next windows held it on {share_range(coverage)}")
+            if not s["lift_target_met"]:
+                lines.append(f"              below the {100 * s['lift_target']:.0f}% the design asks of a lift "
+                             "within --lift-epochs: the network did not memorise the whole controller")
+        if s["bootstrap"]:
+            lines.append(f"  note        {s['bootstrap']}")
+    m, iv, mc = s["margin"], s["interval"], s["monte_carlo"]
+    lines += [
+        f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·{m['l_tau']:.4g} = "
+        f"{m['value']:.4g}" + (" (L_f declared)" if m["lipschitz_declared"] else "") + f": {_mark(m['verdict'])}",
+        f"              {m['reason']}",
+        f"  bound       sound interval bound: V_lo avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}"
+        + (f" (cells split {iv['refine']} ways)" if iv["refine"] > 1 else "") + f": {_mark(iv['verdict'])}",
+    ]
+    if mc is not None:
+        lines.append(f"  simulation  {mc['successes']} of {mc['samples']} closed-loop trajectories satisfy the spec: "
+                     f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% Clopper-Pearson), "
+                     "consistent with V_lo")
+    return "\n".join(lines) + "\n"
+
+
+def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
+    """(quantity, value, verdict, time) rows of the closing table."""
+    m, iv, mc = s["margin"], s["interval"], s["monte_carlo"]
+    t = s.get("phase_seconds", {})
+    rows = [
+        ("V_avg (abstraction)", f"{s['v_avg']:.6f}", "meets p" if s["meets_threshold"] else "below p",
+         _seconds(t.get("synthesis", s["seconds"]))),
+        ("ς (Theorem 1)", f"{m['value']:.4g}", _mark(m["verdict"]) + (" (vacuous)" if m["vacuous"] else ""),
+         _seconds(m["seconds"])),
+        ("V_lo avg (sound bound)", f"{iv['v_lo_avg']:.6f}", _mark(iv["verdict"]), _seconds(iv["seconds"])),
+    ]
+    if mc is not None:
+        rows.append(("Monte Carlo 99%", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}]", "consistent",
+                     _seconds(mc["seconds"])))
+    rows.append(("verdict", s["verdict"].upper(), "", _seconds(s.get("total_seconds", 0.0))))
+    rows.append(("certificate", s["certificate"], "", ""))
+    if s.get("report"):
+        rows.append(("report", s["report"], "", _seconds(t.get("report", 0.0))))
+    if s.get("junit"):
+        rows.append(("JUnit", s["junit"], "", ""))
+    return rows
+
+
+def render_summary(s: dict, out: TextIO) -> None:
+    """The closing table: rich on a terminal, aligned text otherwise."""
+    rows = summary_rows(s)
+    head = ("", "value", "verdict", "time")
+    if hasattr(out, "isatty") and out.isatty():
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"nnsynth: {Path(s['model']).name} / {Path(s['spec']).name}", title_justify="left")
+        for h in head:
+            table.add_column(h, overflow="fold")
+        for q, v, verdict, t in rows:
+            style = None
+            if q == "verdict":
+                style = "bold green" if s["certified"] else "bold red"
+            table.add_row(q, v, verdict, t, style=style)
+        console = Console(file=out)
+        console.print(table)
+        console.print(f"check it again: nnsynth-check verify {s['certificate']}", highlight=False)
+        return
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(4)]
+    out.write("  " + "  ".join(h.ljust(w) for h, w in zip(head, widths)).rstrip() + "\n")
+    for r in rows:
+        out.write("  " + "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() + "\n")
+    out.write(f"  check it again: nnsynth-check verify {s['certificate']}\n")

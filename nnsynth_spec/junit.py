@@ -1,0 +1,76 @@
+"""JUnit XML of a run's verdicts, for CI systems that show test reports.
+
+One ``testsuite`` with one ``testcase`` per verdict — Theorem 1's margin, the sound interval bound,
+Monte Carlo's consistency with the bound, and the overall certification — each carrying its reason.
+A verdict that fails is a ``failure``, unless the controller is certified by the other verdict: then
+the case is ``skipped`` with the reason (it did not hold, and was not needed). A run that stopped on
+bad input or an internal error is a single ``error`` case.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+
+def _case(suite: ET.Element, classname: str, name: str, seconds: float, *, failure: str | None = None,
+          skipped: str | None = None, error: str | None = None, detail: str = "") -> None:
+    case = ET.SubElement(suite, "testcase", classname=classname, name=name, time=f"{max(0.0, seconds):.3f}")
+    if failure is not None:
+        ET.SubElement(case, "failure", message=failure, type="NotCertified").text = detail or failure
+    elif skipped is not None:
+        ET.SubElement(case, "skipped", message=skipped)
+    elif error is not None:
+        ET.SubElement(case, "error", message=error, type="RunError").text = detail or error
+    if detail and failure is None and error is None:
+        ET.SubElement(case, "system-out").text = detail
+
+
+def _document(suite: ET.Element, seconds: float | None = None) -> str:
+    cases = suite.findall("testcase")
+    suite.set("tests", str(len(cases)))
+    suite.set("failures", str(sum(c.find("failure") is not None for c in cases)))
+    suite.set("errors", str(sum(c.find("error") is not None for c in cases)))
+    suite.set("skipped", str(sum(c.find("skipped") is not None for c in cases)))
+    total = seconds if seconds is not None else sum(float(c.get("time", 0)) for c in cases)
+    suite.set("time", f"{total:.3f}")
+    root = ET.Element("testsuites")
+    root.append(suite)
+    ET.indent(root)
+    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _classname(model: str, spec: str) -> str:
+    return f"nnsynth.{Path(model).stem}.{Path(spec).stem}"
+
+
+def run_junit(summary: dict) -> str:
+    """The verdicts of a finished run (its JSON summary, docs/cli.md)."""
+    cls = _classname(summary["model"], summary["spec"])
+    suite = ET.Element("testsuite", name=f"nnsynth {Path(summary['model']).name} {Path(summary['spec']).name}")
+    certified = bool(summary["certified"])
+    for name, section in (("margin (Theorem 1)", summary["margin"]), ("sound interval bound", summary["interval"])):
+        if section["verdict"]:
+            _case(suite, cls, name, section["seconds"], detail=section["reason"])
+        elif certified:
+            _case(suite, cls, name, section["seconds"], skipped=f"did not hold, not needed: {section['reason']}")
+        else:
+            _case(suite, cls, name, section["seconds"], failure=section["reason"])
+    mc = summary["monte_carlo"]
+    if mc is not None:
+        _case(suite, cls, "Monte Carlo consistency", mc["seconds"],
+              detail=f"{mc['successes']} of {mc['samples']} trajectories: [{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] "
+                     f"at {100 * mc['confidence']:.0f}%, not below the bound's {mc['v_lo_sample_mean']:.4f}")
+    if certified:
+        _case(suite, cls, "certified", summary.get("total_seconds", 0.0), detail=summary["reason"])
+    else:
+        _case(suite, cls, "certified", summary.get("total_seconds", 0.0), failure=summary["reason"])
+    return _document(suite, summary.get("total_seconds"))
+
+
+def error_junit(model: str, spec: str, message: str) -> str:
+    """A run that could not finish: one error case with the message."""
+    suite = ET.Element("testsuite", name=f"nnsynth {Path(model).name} {Path(spec).name}")
+    _case(suite, _classname(model, spec), "run", 0.0, error=message.splitlines()[0] if message else "error",
+          detail=message)
+    return _document(suite)

@@ -1,0 +1,458 @@
+"""The certificate report: a self-contained HTML page (plots embedded as PNG) or Markdown for CI logs.
+
+``build(path)`` reads a certificate (schema-checked by :mod:`verify`'s reader), its controller file,
+model and spec, and lays out: the inputs and parameters; each verdict with its derivation (the
+margin's parts, the interval bound, Monte Carlo); the V_avg history over the loop's rounds; heat maps
+of V and V_lo (the 2-d grid itself, or a 2-d slice of a higher-dimensional one); closed-loop
+trajectories from sampled initial states, in the slice plane and over time (the paper's Figures 2
+and 3); and the automaton. Nothing here synthesizes: trajectories come from :mod:`montecarlo`.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .abstraction import UniformGrid
+from .automaton import Automaton, to_automaton
+from .certificate import sha256, unpack_controller
+from .diagnostics import InputFileError
+from .model import Model, load_model
+from .montecarlo import rollout
+from .spec import Spec, load_spec
+from .verify import read_certificate
+
+MAX_DRAWN_STATES = 30
+# region outlines: none of them green or red, which mark satisfying and failing trajectories
+REGION_COLOURS = ("tab:orange", "tab:blue", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "black")
+
+
+def _region_colour(k: int) -> str:
+    return REGION_COLOURS[k % len(REGION_COLOURS)]
+
+
+@dataclass
+class Figure:
+    title: str
+    caption: str
+    png: bytes
+
+
+@dataclass
+class Report:
+    title: str
+    verdict: str
+    certified: bool
+    summary: list[tuple[str, str]]  # (quantity, value) rows of the verdict table
+    sections: list[tuple[str, list[tuple[str, str]]]]  # (heading, key/value rows)
+    figures: list[Figure] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _fmt(x: object) -> str:
+    if isinstance(x, float):
+        return f"{x:.6g}"
+    if isinstance(x, (list, tuple)):
+        return ", ".join(_fmt(v) for v in x)
+    if isinstance(x, dict):
+        return "; ".join(f"{k} {_fmt(v)}" for k, v in x.items())
+    return "—" if x is None else str(x)
+
+
+@dataclass(frozen=True)
+class Slice:
+    """The two state dimensions shown, and the cell index at which every other dimension is held."""
+
+    dims: tuple[int, int] | tuple[int]
+    held: dict[int, int]
+
+    def text(self, model: Model, grid: UniformGrid) -> str:
+        if not self.held:
+            return ""
+        parts = []
+        for i, k in sorted(self.held.items()):
+            e = grid.edges(i)
+            parts.append(f"{model.states[i].name} in [{e[k]:g}, {e[k + 1]:g}]")
+        return "slice at " + ", ".join(parts)
+
+
+def choose_slice(model: Model, dims: Sequence[str] | None = None, at: dict[str, float] | None = None) -> Slice:
+    """The shown dimensions (by name; default the first two) and the held cells of the others (the
+    cell holding ``at[name]``, default the middle cell)."""
+    names = list(model.state_names)
+    if dims:
+        unknown = [d for d in dims if d not in names]
+        if unknown or len(dims) not in (1, 2) or len(set(dims)) != len(dims):
+            raise InputFileError(f"--slice names {', '.join(dims)}; it takes one or two of the states "
+                                 f"{', '.join(names)}", code="E006", hint="for example --slice "
+                                 + ",".join(names[:2]))
+        shown = tuple(names.index(d) for d in dims)
+    else:
+        shown = tuple(range(min(2, len(names))))
+    grid = UniformGrid.of(model)
+    held = {}
+    for i, name in enumerate(names):
+        if i in shown:
+            continue
+        counts = grid.counts[i]
+        if at and name in at:
+            e = grid.edges(i)
+            k = int(np.clip(np.searchsorted(e, at[name], side="right") - 1, 0, counts - 1))
+        else:
+            k = counts // 2
+        held[i] = k
+    unknown = sorted(set(at or {}) - set(names))
+    if unknown:
+        raise InputFileError(f"--at names {', '.join(unknown)}, which is not a state", code="E006",
+                             hint="states: " + ", ".join(names))
+    return Slice(shown, held)  # type: ignore[arg-type]
+
+
+def _sliced(values: np.ndarray, grid: UniformGrid, sl: Slice) -> np.ndarray:
+    """The values (N,) on the shown dimensions, others held: shape (n_i,) or (n_i, n_j)."""
+    cube = values.reshape(tuple(grid.counts))
+    index = tuple(slice(None) if i in sl.dims else sl.held[i] for i in range(grid.dim))
+    out = cube[index]
+    if len(sl.dims) == 2 and sl.dims[0] > sl.dims[1]:
+        out = out.T
+    return out
+
+
+def _region_masks(spec: Spec, model: Model, grid: UniformGrid, sl: Slice, resolution: int = 300):
+    """Membership of each region on a fine mesh of the shown plane (others at the held cells' centres)."""
+    i, j = sl.dims  # type: ignore[misc]
+    centre = grid.centres(np.array([0]))[0].copy()
+    for d, k in sl.held.items():
+        e = grid.edges(d)
+        centre[d] = (e[k] + e[k + 1]) / 2
+    xs = np.linspace(model.states[i].lo, model.states[i].hi, resolution)
+    ys = np.linspace(model.states[j].lo, model.states[j].hi, resolution)
+    X, Y = np.meshgrid(xs, ys)
+    pts = np.broadcast_to(centre, X.shape + (grid.dim,)).copy()
+    pts[..., i], pts[..., j] = X, Y
+    return X, Y, [(r.name, r.contains(pts)) for r in spec.regions]
+
+
+def _heatmaps(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, v: np.ndarray, v_lo: np.ndarray) -> Figure:
+    import matplotlib.pyplot as plt
+
+    where = sl.text(model, grid)
+    if len(sl.dims) == 1:
+        i = sl.dims[0]
+        e = grid.edges(i)
+        fig, ax = plt.subplots(figsize=(7, 3.2))
+        ax.stairs(_sliced(v, grid, sl), e, label="V (abstraction, from the cell centre)")
+        ax.stairs(_sliced(v_lo, grid, sl), e, label="V_lo (sound bound)")
+        ax.set_xlabel(model.states[i].name)
+        ax.set_ylabel("probability")
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(loc="lower right", fontsize=8)
+        return Figure("Value functions", "V and V_lo per cell of the synthesis grid" + (f" ({where})" if where else ""),
+                      _png(fig))
+    i, j = sl.dims  # type: ignore[misc]
+    ex, ey = grid.edges(i), grid.edges(j)
+    X, Y, regions = _region_masks(spec, model, grid, sl)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), constrained_layout=True)
+    for ax, values, title in ((axes[0], v, "V: from the cell centre (abstraction)"),
+                              (axes[1], v_lo, "V_lo: sound bound, every point of the cell")):
+        mesh = ax.pcolormesh(ex, ey, _sliced(values, grid, sl).T, vmin=0, vmax=1, cmap="viridis", shading="flat")
+        for k, (name, mask) in enumerate(regions):
+            if mask.any() and not mask.all():
+                ax.contour(X, Y, mask.astype(float), levels=[0.5], colors=[_region_colour(k)], linewidths=1.5)
+                yx = np.argwhere(mask)[len(np.argwhere(mask)) // 2]
+                ax.text(X[tuple(yx)], Y[tuple(yx)], name, color="white", fontsize=8, ha="center", va="center")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(model.states[i].name)
+        ax.set_ylabel(model.states[j].name)
+        ax.set_aspect("auto")
+    fig.colorbar(mesh, ax=axes, shrink=0.85, label="probability of satisfying the spec")
+    return Figure("Value functions", "Per cell of the synthesis grid" + (f", {where}" if where else "")
+                  + "; region outlines in colour.", _png(fig))
+
+
+def _trajectory_figures(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, ro, success: np.ndarray) -> list[Figure]:
+    import matplotlib.pyplot as plt
+
+    figs = []
+    H = spec.horizon
+    n = ro.x.shape[0]
+    colour = np.where(success, "tab:green", "tab:red")
+
+    def span(k: int) -> int:
+        return ro.left_at[k] + 1 if ro.left_at[k] >= 0 else H + 1
+
+    if len(sl.dims) == 2:
+        i, j = sl.dims  # type: ignore[misc]
+        X, Y, regions = _region_masks(spec, model, grid, sl)
+        fig, ax = plt.subplots(figsize=(6, 5.4))
+        for k, (name, mask) in enumerate(regions):
+            if mask.any() and not mask.all():
+                ax.contourf(X, Y, mask.astype(float), levels=[0.5, 1.5], colors=[_region_colour(k)], alpha=0.25)
+                ax.contour(X, Y, mask.astype(float), levels=[0.5], colors=[_region_colour(k)], linewidths=1)
+                yx = np.argwhere(mask)[len(np.argwhere(mask)) // 2]
+                ax.text(X[tuple(yx)], Y[tuple(yx)], name, fontsize=9, ha="center", va="center")
+        for k in range(n):
+            m = span(k)
+            ax.plot(ro.x[k, :m, i], ro.x[k, :m, j], "-", color=colour[k], lw=1, alpha=0.8)
+            ax.plot(ro.x[k, 0, i], ro.x[k, 0, j], "o", color=colour[k], ms=3)
+        ax.set_xlim(model.states[i].lo, model.states[i].hi)
+        ax.set_ylim(model.states[j].lo, model.states[j].hi)
+        ax.set_xlabel(model.states[i].name)
+        ax.set_ylabel(model.states[j].name)
+        figs.append(Figure("Closed-loop trajectories", f"{n} trajectories of the continuous closed loop from "
+                           "uniform initial states of init (dots): green satisfy the spec, red do not"
+                           + (f"; projected onto {model.states[i].name}, {model.states[j].name}" if grid.dim > 2 else ""),
+                           _png(fig)))
+    dims = grid.dim
+    cols = min(dims, 3)
+    rows = -(-dims // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.8 * rows), squeeze=False, constrained_layout=True)
+    t = np.arange(H + 1)
+    for d in range(dims):
+        ax = axes[d // cols][d % cols]
+        for k in range(n):
+            m = span(k)
+            ax.plot(t[:m], ro.x[k, :m, d], "-", color=colour[k], lw=0.9, alpha=0.8)
+        ax.axhline(model.states[d].lo, color="grey", lw=0.8, ls="--")
+        ax.axhline(model.states[d].hi, color="grey", lw=0.8, ls="--")
+        ax.set_title(model.states[d].name, fontsize=10)
+        ax.set_xlabel("t")
+    for d in range(dims, rows * cols):
+        axes[d // cols][d % cols].axis("off")
+    figs.append(Figure("States over time", "The same trajectories per state dimension; dashed: the state box",
+                       _png(fig)))
+    return figs
+
+
+def _history(rounds: Sequence[float], p: float) -> Figure:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3))
+    ax.plot(range(len(rounds)), rounds, "o-", label="V_avg of the round")
+    ax.axhline(p, color="tab:red", ls="--", lw=1, label=f"threshold p = {p:g}")
+    ax.set_xlabel("round k")
+    ax.set_ylabel("V_avg")
+    ax.set_xticks(range(len(rounds)))
+    ax.legend(fontsize=8)
+    return Figure("V_avg over the rounds", "The NNSynth loop: each round's Project-by-Synth value", _png(fig))
+
+
+def _automaton_figure(automaton: Automaton) -> Figure | None:
+    import matplotlib.pyplot as plt
+    import networkx as nx
+
+    g = automaton.graph
+    if g.number_of_nodes() > MAX_DRAWN_STATES:
+        return None
+    try:
+        pos = nx.kamada_kawai_layout(g)
+    except Exception:  # noqa: BLE001 - scipy-less layouts may fail on odd graphs; any layout will do
+        pos = nx.circular_layout(g)
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    accepting = [s for s in g.nodes if automaton.accepting[s]]
+    nx.draw_networkx_nodes(g, pos, ax=ax, node_color="white", edgecolors="black", node_size=520)
+    nx.draw_networkx_nodes(g, pos, nodelist=accepting, ax=ax, node_color="white", edgecolors="black",
+                           node_size=380)
+    nx.draw_networkx_labels(g, pos, ax=ax, font_size=8)
+    loops = [(s, t) for s, t in g.edges if s == t]
+    nx.draw_networkx_edges(g, pos, edgelist=[e for e in g.edges if e not in loops], ax=ax, arrows=True,
+                           node_size=520, connectionstyle="arc3,rad=0.08")
+    labels = {(s, t): automaton.guard_text(s, t)[:28] for s, t in g.edges if s != t}
+    nx.draw_networkx_edge_labels(g, pos, edge_labels=labels, ax=ax, font_size=6)
+    x0, y0 = pos[automaton.initial]
+    ax.annotate("start", xy=(x0, y0), xytext=(x0 - 0.25, y0 + 0.15), arrowprops={"arrowstyle": "->"}, fontsize=8)
+    ax.axis("off")
+    caption = ("States (double ring: accepts at the end of the trace); edges labelled by their guards, "
+               "self-loops left out. " + "; ".join(f"{s}: {automaton.text(s)}" for s in g.nodes)[:600])
+    return Figure("The specification's automaton", caption, _png(fig))
+
+
+def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict[str, float] | None = None,
+          trajectories: int = 30, seed: int = 0, figures: bool = True) -> Report:
+    """The report of the certificate at ``path``."""
+    path = Path(path)
+    data = read_certificate(path)
+    folder = path.parent
+    files = data["files"]
+    warnings = []
+    resolved = {}
+    for name in ("model", "spec", "controller"):
+        p = folder / files[name]["path"]
+        if not p.is_file():
+            raise InputFileError(f"the certificate's {name} file {p} is missing", code="E001",
+                                 hint="the report needs the files the certificate names")
+        if sha256(p) != files[name]["sha256"]:
+            warnings.append(f"{p} was changed since the certificate was written: run nnsynth-check verify")
+        resolved[name] = p
+    model = load_model(resolved["model"])
+    spec = load_spec(resolved["spec"], model)
+    with np.load(resolved["controller"]) as z:
+        arrays = {k: z[k] for k in z.files}
+    controller, layers = unpack_controller(arrays["controller"], arrays["layers"])
+    grid = UniformGrid.of(model)
+    automaton = to_automaton(spec)
+    m, iv, mc = data["margin"], data["interval"], data["monte_carlo"]
+    p = data["threshold"]["probability"]
+    which = "everywhere" if data["threshold"]["everywhere"] else "on the average over init"
+
+    summary = [
+        ("verdict", f"{data['verdict']}: {data['reason']}"),
+        ("V_avg (abstraction)", f"{data['v_avg']:.6f} (min {data['v_min']:.6f}, max {data['v_max']:.6f})"),
+        ("margin ς (Theorem 1)", f"{m['value']:.4g}: {'holds' if m['verdict'] else 'fails'} — {m['reason']}"),
+        ("V_lo (sound bound)", f"avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}: "
+                               f"{'holds' if iv['verdict'] else 'fails'} — {iv['reason']}"),
+    ]
+    if mc is not None:
+        summary.append(("Monte Carlo", f"{mc['successes']} of {mc['samples']} trajectories: "
+                                       f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% "
+                                       f"Clopper–Pearson), consistent with V_lo"))
+    sys_ = data["system"]
+    sections = [
+        ("Inputs", [("model", f"{files['model']['path']} (sha256 {files['model']['sha256'][:16]}…)"),
+                    ("spec", f"{files['spec']['path']} (sha256 {files['spec']['sha256'][:16]}…)"),
+                    ("formula", spec.formula.source_text() if hasattr(spec.formula, "source_text") else str(spec.formula)),
+                    ("threshold", f"probability >= {p:g} {which}"),
+                    ("states", ", ".join(f"{s.name} in [{s.lo:g}, {s.hi:g}] step {st:g}"
+                                         for s, st in zip(model.states, model.state_steps))),
+                    ("inputs", ", ".join(f"{u.name}: {c} points in [{u.lo:g}, {u.hi:g}]"
+                                         for u, c in zip(model.inputs, model.input_counts))),
+                    ("grid", f"{sys_['cells']} cells x {sys_['actions']} inputs, horizon {sys_['horizon']}, "
+                             f"{sys_['init_cells']} init cells"),
+                    ("noise", "Gaussian, std " + ", ".join(f"{v:g}" for v in model.std))]),
+        ("Synthesis", [("mode", _fmt(data["synthesis"].get("mode"))),
+                       ("actions per cell", _fmt(data["synthesis"].get("actions_per_cell"))),
+                       ("settings", _fmt(data["synthesis"].get("settings") or {})),
+                       ("seconds", _fmt(data["synthesis"].get("seconds")))]),
+        ("Margin (paper, Theorem 1)", [
+            ("λ (cell diameter)", f"{m['lambda']:.6g}"), ("H", str(m["horizon"])), ("𝒜 (measure of X)", f"{m['measure']:.6g}"),
+            ("L_f", f"{m['lipschitz_f']:.6g}" + (" (declared)" if m["lipschitz_declared"] else " (interval bound of the Jacobian)")),
+            ("L_τ", f"{m['l_tau']:.6g}"), ("ς = λ·H·𝒜·L_τ", f"{m['value']:.6g}" + (" — vacuous (≥ 1)" if m["vacuous"] else "")),
+            ("needed λ", f"{m['needed_lambda']:.3g}" + (f" (about {m['needed_cells']:.3g} cells)" if m["needed_cells"] else "")),
+            ("verdict", ("holds: " if m["verdict"] else "fails: ") + m["reason"])]),
+        ("Sound interval bound", [
+            ("verification grid", f"each cell split {iv['refine']} ways per dimension" if iv["refine"] > 1 else "the synthesis grid"),
+            ("V_lo avg / min over init", f"{iv['v_lo_avg']:.6f} / {iv['v_lo_min']:.6f}"),
+            ("Σ P_lo·V cross-check", f"{iv['plain_avg']:.6f} (never above V_lo)"),
+            ("seconds", f"{iv['seconds']:.2f}"),
+            ("verdict", ("holds: " if iv["verdict"] else "fails: ") + iv["reason"])]),
+    ]
+    if mc is not None:
+        sections.append(("Monte Carlo", [("samples, seed", f"{mc['samples']}, {mc['seed']}"),
+                                         ("successes", str(mc["successes"])),
+                                         ("interval", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] at {100 * mc['confidence']:.0f}%"),
+                                         ("V_lo over the sampled cells", _fmt(mc["v_lo_sample_mean"])),
+                                         ("supports p", "yes" if mc["supports_threshold"] else "no")]))
+    sections.append(("Provenance", [("tool", f"{data['tool']['name']} {data['tool']['version']}"),
+                                    ("created", data["created"]), ("certificate", str(path))]))
+    report = Report(f"{model.name} / {Path(files['spec']['path']).name}", data["verdict"], bool(data["certified"]),
+                    summary, sections, warnings=warnings)
+    if not figures:
+        return report
+    import matplotlib
+
+    matplotlib.use("Agg")
+    sl = choose_slice(model, slice_dims, at)
+    report.figures.append(_heatmaps(model, spec, grid, sl, arrays["v_init"], arrays["v_lo"]))
+    rounds = data["synthesis"].get("rounds") or []
+    if len(rounds) >= 1:
+        report.figures.append(_history(rounds, p))
+    if trajectories > 0:
+        ro = rollout(model, spec, automaton, layers, controller, arrays["init_mask"].astype(bool),
+                     samples=trajectories, rng=np.random.default_rng(seed))
+        success = _judge(spec, automaton, ro)
+        report.figures += _trajectory_figures(model, spec, grid, sl, ro, success)
+    drawn = _automaton_figure(automaton)
+    if drawn is not None:
+        report.figures.append(drawn)
+    else:
+        report.warnings.append(f"the automaton has {len(automaton)} states; draw it with "
+                               f"nnsynth-check automaton {files['spec']['path']} --dot")
+    return report
+
+
+def _judge(spec: Spec, automaton: Automaton, ro) -> np.ndarray:
+    """Success per trajectory by the automaton (the Monte Carlo checks it against the semantics)."""
+    accepted = automaton.accepting[ro.state].astype(bool)
+    return np.where(ro.left_at >= 0, ro.decided_before_leaving, accepted)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#1b1f24;line-height:1.45}
+h1{font-size:1.6em;margin-bottom:.2em}h2{font-size:1.2em;margin-top:1.8em;border-bottom:1px solid #d0d7de;padding-bottom:.2em}
+.badge{display:inline-block;padding:.25em .7em;border-radius:1em;font-weight:600;color:#fff}
+.ok{background:#1a7f37}.no{background:#cf222e}
+table{border-collapse:collapse;margin:.6em 0;width:100%}td,th{border:1px solid #d0d7de;padding:.35em .6em;vertical-align:top;text-align:left}
+th{background:#f6f8fa;width:24%}figure{margin:1.4em 0}figure img{max-width:100%;border:1px solid #d0d7de}
+figcaption{font-size:.9em;color:#57606a}.warn{background:#fff8c5;border:1px solid #d4a72c;padding:.5em .8em;border-radius:4px}
+code{font-family:ui-monospace,monospace}
+"""
+
+# Marks the page once every embedded plot has decoded (and names any that did not): a reader sees a
+# broken plot at once, and a headless browser can check the page.
+_SCRIPT = """
+window.addEventListener('load', function () {
+  var imgs = document.querySelectorAll('figure img'), ok = 0;
+  imgs.forEach(function (img) {
+    if (img.complete && img.naturalWidth > 0) { ok += 1; }
+    else { var p = document.createElement('p'); p.className = 'warn'; p.textContent = 'This plot failed to load.'; img.after(p); }
+  });
+  document.body.setAttribute('data-plots-loaded', ok + '/' + imgs.length);
+});
+"""
+
+
+def to_html(report: Report) -> str:
+    e = html.escape
+    out = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+           f"<title>nnsynth report: {e(report.title)}</title>", f"<style>{_CSS}</style></head><body>",
+           f"<h1>{e(report.title)}</h1>",
+           f'<p><span class="badge {"ok" if report.certified else "no"}">{e(report.verdict.upper())}</span></p>']
+    for w in report.warnings:
+        out.append(f'<p class="warn">{e(w)}</p>')
+    out.append("<h2>Verdicts</h2><table>")
+    out += [f"<tr><th>{e(k)}</th><td>{e(v)}</td></tr>" for k, v in report.summary]
+    out.append("</table>")
+    for heading, rows in report.sections:
+        out.append(f"<h2>{e(heading)}</h2><table>")
+        out += [f"<tr><th>{e(k)}</th><td>{e(v)}</td></tr>" for k, v in rows]
+        out.append("</table>")
+    if report.figures:
+        out.append("<h2>Plots</h2>")
+    for f in report.figures:
+        data = base64.b64encode(f.png).decode("ascii")
+        out.append(f'<figure><img alt="{e(f.title)}" src="data:image/png;base64,{data}">'
+                   f"<figcaption><b>{e(f.title)}.</b> {e(f.caption)}</figcaption></figure>")
+    out.append(f"<script>{_SCRIPT}</script></body></html>")
+    return "\n".join(out) + "\n"
+
+
+def to_markdown(report: Report) -> str:
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|").replace("\n", " ")
+
+    out = [f"# {report.title}: **{report.verdict.upper()}**", ""]
+    out += [f"> warning: {w}" for w in report.warnings]
+    out += ["", "| quantity | value |", "|---|---|"]
+    out += [f"| {cell(k)} | {cell(v)} |" for k, v in report.summary]
+    for heading, rows in report.sections:
+        out += ["", f"## {heading}", "", "| | |", "|---|---|"]
+        out += [f"| {cell(k)} | {cell(v)} |" for k, v in rows]
+    return "\n".join(out) + "\n"

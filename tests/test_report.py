@@ -1,0 +1,109 @@
+"""The certificate report: HTML with embedded plots, Markdown, slices, and a headless browser render."""
+
+from __future__ import annotations
+
+import base64
+import io
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from nnsynth_spec import Diagnostic, load_model, load_spec
+from nnsynth_spec.certificate import certify, write
+from nnsynth_spec.cli import main
+from nnsynth_spec.engine import synthesize
+from nnsynth_spec.report import build, choose_slice, to_html, to_markdown
+
+from .conftest import MODELS
+from .test_certificate import SPEC
+from .test_engine import PLANE
+
+
+@pytest.fixture(scope="module")
+def cert_path(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("report")
+    mp, sp = folder / "plane.nnm", folder / "reach.ltl"
+    mp.write_text(PLANE.format(cutoff="cutoff probability 0.01"))
+    sp.write_text(SPEC.format(p=0.2))
+    model = load_model(mp)
+    spec = load_spec(sp, model)
+    cert = certify(model, spec, synthesize(model, spec), refine=1, samples=500, seed=1)
+    return write(cert, folder / "out", mp, sp)
+
+
+def _images(page: str) -> list[bytes]:
+    return [base64.b64decode(m) for m in re.findall(r'src="data:image/png;base64,([^"]+)"', page)]
+
+
+def test_html_is_self_contained_with_every_section(cert_path):
+    report = build(cert_path, trajectories=10)
+    page = to_html(report)
+    for heading in ("Verdicts", "Inputs", "Synthesis", "Margin (paper, Theorem 1)", "Sound interval bound",
+                    "Monte Carlo", "Plots"):
+        assert f"<h2>{heading}</h2>" in page
+    for part in ("λ (cell diameter)", "L_τ", "ς = λ·H·𝒜·L_τ", "V_lo avg / min over init"):
+        assert part in page
+    images = _images(page)
+    titles = [f.title for f in report.figures]
+    # an exhaustive run has no rounds, so no V_avg history
+    assert titles == ["Value functions", "Closed-loop trajectories", "States over time", "The specification's automaton"]
+    assert len(images) == len(titles) and all(img[:8] == b"\x89PNG\r\n\x1a\n" and len(img) > 5000 for img in images)
+    assert "http://" not in page and "https://" not in page  # nothing fetched from elsewhere
+
+
+def test_markdown_for_ci_logs(cert_path):
+    text = to_markdown(build(cert_path, figures=False))
+    assert text.startswith("# plane / reach.ltl: **")
+    assert "| V_lo (sound bound) |" in text and "## Margin (paper, Theorem 1)" in text
+    assert "data:image" not in text
+
+
+def test_cli_report_writes_html_and_markdown(cert_path, tmp_path):
+    out, err = io.StringIO(), io.StringIO()
+    target = tmp_path / "r.html"
+    assert main(["report", str(cert_path), "-o", str(target), "--trajectories", "5"], out=out, err=err) == 0
+    assert target.is_file() and len(_images(target.read_text())) == 4
+    md = io.StringIO()
+    assert main(["report", str(cert_path), "--markdown"], out=md, err=err) == 0
+    assert "**" in md.getvalue()
+    bad = io.StringIO()
+    assert main(["report", str(cert_path), "--slice", "x9"], out=io.StringIO(), err=bad) == 2
+    assert "E006" in bad.getvalue() and "x1, x2" in bad.getvalue()
+
+
+def test_slices_of_a_five_dimensional_grid():
+    model = load_model(MODELS / "room5d" / "room5d.nnm")
+    sl = choose_slice(model, ["T1", "T3"], {"T2": 20.1})
+    assert sl.dims == (0, 2)
+    assert sl.held == {1: 3, 3: 3, 4: 3}  # 20.1 lies in [20.0, 20.4], the fourth cell; others the middle
+    with pytest.raises(Diagnostic, match="not a state"):
+        choose_slice(model, None, {"T9": 1.0})
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium on this machine (.ci/run installs Debian's chromium)")
+def test_report_renders_in_headless_chromium(cert_path, tmp_path):
+    page = tmp_path / "report.html"
+    report = build(cert_path, trajectories=10)
+    page.write_text(to_html(report))
+    flags = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars"]
+    dom = subprocess.run(flags + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    n = len(report.figures)
+    # the page's own check: every embedded plot decoded, none replaced by a failure notice
+    assert f'data-plots-loaded="{n}/{n}"' in dom.stdout
+    assert '<p class="warn">This plot failed to load' not in dom.stdout
+    shot = tmp_path / "shot.png"
+    run = subprocess.run(flags + ["--window-size=1200,4000", f"--screenshot={shot}", page.as_uri()],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and shot.is_file(), run.stderr[-2000:]
+    assert shot.stat().st_size > 100_000
+    import matplotlib.image
+
+    pixels = matplotlib.image.imread(str(shot))
+    assert pixels.shape[0] >= 4000 * 0.9 and float(np.std(pixels[..., :3])) > 0.05  # not a blank page
