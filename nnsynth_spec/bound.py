@@ -27,6 +27,7 @@ import torch
 
 from .abstraction import Labelling, UniformGrid, init_cells, label_cells
 from .automaton import Automaton, to_automaton
+from .gp import GPError, of_model as gp_of_model
 from .interval import Interval, enclose
 from .kernel import Window, interval_window_probabilities, window_probabilities
 from .model import Model, format_model, grid_count, model_from_text
@@ -55,17 +56,21 @@ class Abstraction:
     window: Window
     tables: dict[tuple[int, int], np.ndarray]
     initial_table: np.ndarray
+    gp: GPError | None = None
 
     @classmethod
-    def build(cls, model: Model, spec: Spec) -> "Abstraction":
+    def build(cls, model: Model, spec: Spec, gp: GPError | None = None) -> "Abstraction":
+        """``gp``: the model's error (default: fitted from its ``error gp`` file, if it has one)."""
+        gp = gp if gp is not None else gp_of_model(model)
         grid = UniformGrid.of(model)
         labelling = label_cells(grid, spec)
         automaton = to_automaton(spec)
         product = Product.build(automaton, spec.horizon, labelling)
         tables = {(t, s): product.successor_table(labelling, t, s)
                   for t in range(spec.horizon) for s in product.layers[t]}
+        window = Window.of(model, None if gp is None else gp.max_variance)
         return cls(model, spec, grid, labelling, automaton, product, init_cells(spec, labelling),
-                   Window.of(model), tables, product.initial_table(labelling))
+                   window, tables, product.initial_table(labelling), gp)
 
     @property
     def n_cells(self) -> int:
@@ -122,34 +127,52 @@ class _Evaluator:
         self.centres = ab.grid.centres()
         self.counts = [int(c) for c in ab.window.counts]
 
-    def means(self, cells: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """The mean (point) or its enclosure over the cell (interval): (B, n) lower and upper ends."""
-        m = self.ab.model
+    def means(self, cells: np.ndarray, actions: np.ndarray
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """The mean (point) or its enclosure over the cell (interval): (B, n) lower and upper ends;
+        with a GP error also the standard deviations' lower and upper ends (else None)."""
+        m, gp = self.ab.model, self.ab.gp
         u = self.actions[actions]
+        base = np.asarray(m.std, dtype=np.float64)
         if self.kind == "centre":
-            mean = torch.as_tensor(self.f(self.centres[cells], u), dtype=torch.float64)
-            return mean, mean
+            x = self.centres[cells]
+            mean = self.f(x, u)
+            sd = None
+            if gp is not None:
+                mu, var = gp.predict(torch.as_tensor(np.concatenate([x, u], axis=1), dtype=torch.float64))
+                mean = mean + mu.numpy()
+                sd = torch.sqrt(torch.as_tensor(base ** 2) + var)
+            mean = torch.as_tensor(mean, dtype=torch.float64)
+            return mean, mean, sd, sd
         env = {s.name: Interval(self.lo[cells, i], self.hi[cells, i]) for i, s in enumerate(m.states)}
         env.update({v.name: Interval.point(u[:, j]) for j, v in enumerate(m.inputs)})
         ivs = [enclose(eq.expr, env, m.constant_values) for eq in m.dynamics]
         lo = np.stack([np.broadcast_to(iv.lo, cells.shape) for iv in ivs], axis=1)
         hi = np.stack([np.broadcast_to(iv.hi, cells.shape) for iv in ivs], axis=1)
-        return torch.as_tensor(lo, dtype=torch.float64), torch.as_tensor(hi, dtype=torch.float64)
+        s_lo = s_hi = None
+        if gp is not None:
+            # μ_g and σ_g enclosed over the cell (the input a point): gp.GPError.enclose
+            g_lo, g_hi, sd_lo, sd_hi = gp.enclose(np.concatenate([self.lo[cells], u], axis=1),
+                                                  np.concatenate([self.hi[cells], u], axis=1))
+            lo, hi = np.nextafter(lo + g_lo, -np.inf), np.nextafter(hi + g_hi, np.inf)
+            s_lo = torch.as_tensor(np.nextafter(np.sqrt(base ** 2 + sd_lo ** 2), 0.0))
+            s_hi = torch.as_tensor(np.nextafter(np.sqrt(base ** 2 + sd_hi ** 2), np.inf))
+        return torch.as_tensor(lo, dtype=torch.float64), torch.as_tensor(hi, dtype=torch.float64), s_lo, s_hi
 
     def step(self, w_next: np.ndarray, w_plain: np.ndarray, cells: np.ndarray, actions: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
         """(value, plain) of the pairs: the expected next value W (N,) under the pair's kernel; for
         the interval bound its pessimistic value, and Σ P_lo·W' of the cross-check's own W'."""
         win = self.ab.window
-        m_lo, m_hi = self.means(cells, actions)
+        m_lo, m_hi, s_lo, s_hi = self.means(cells, actions)
         W = torch.as_tensor(w_next, dtype=torch.float64)
         if self.kind == "centre":
-            k = window_probabilities(m_lo, win, range(win.dim))
+            k = window_probabilities(m_lo, win, range(win.dim), s_lo)
             flat, ok = _successors(k.start, [p.shape[1] for p in k.prob], self.counts)
             prob = _outer(k.prob) * ok
             v = (prob * W[flat]).sum(1).numpy()
             return v, v
-        k = interval_window_probabilities(m_lo, m_hi, win)
+        k = interval_window_probabilities(m_lo, m_hi, win, s_lo, s_hi)
         flat, ok = _successors(k.start, [p.shape[1] for p in k.lo], self.counts)
         lo = _outer(k.lo) * ok
         hi = _outer(k.hi) * ok
@@ -261,7 +284,7 @@ def interval_bound(model: Model, spec: Spec, controller: Sequence[np.ndarray], r
         ev = evaluate(coarse, controller, "interval", progress)
         return ev.v_init, ev.plain_init
     fm, fs = refined(model, spec, refine)
-    fine = Abstraction.build(fm, fs)
+    fine = Abstraction.build(fm, fs, coarse.gp)
     ev = evaluate(fine, inherit(coarse, fine, controller, refine), "interval", progress)
     owner = parents(coarse, fine, refine)
     v_lo = np.full(coarse.n_cells, np.inf)

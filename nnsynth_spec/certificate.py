@@ -21,7 +21,7 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
@@ -50,6 +50,7 @@ class Certificate:
 
     data: dict[str, Any]
     arrays: dict[str, np.ndarray]
+    inputs: dict[str, Path] = field(default_factory=dict)  # further files the certificate depends on
 
     @property
     def certified(self) -> bool:
@@ -102,20 +103,22 @@ def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: boo
                   + f"; it would need λ <= {lam:.3g}, about {cells:.3g} cells")
     return {"lambda": mg.cell_diameter, "horizon": mg.horizon, "measure": mg.measure,
             "lipschitz_f": mg.lipschitz_f, "lipschitz_declared": mg.lipschitz_declared, "l_tau": mg.l_tau,
-            "value": mg.value, "vacuous": mg.vacuous, "compared": which, "needed_lambda": lam,
+            "value": mg.value, "vacuous": mg.vacuous, "estimated": mg.estimated, "compared": which,
+            "needed_lambda": lam,
             "needed_cells": None if math.isinf(cells) else cells, "verdict": bool(holds), "reason": reason,
             "seconds": seconds}
 
 
 def interval_section(v_lo: np.ndarray, plain: np.ndarray, init_mask: np.ndarray, p: float, everywhere: bool,
-                     refine: int, seconds: float) -> dict:
+                     refine: int, seconds: float, gp: bool = False) -> dict:
     avg, low = float(v_lo[init_mask].mean()), float(v_lo[init_mask].min())
     measured, which = (low, "V_lo min") if everywhere else (avg, "V_lo avg")
     holds = measured >= p
     reason = f"{which} {measured:.6f} {'>=' if holds else '<'} p = {p:g}" + (
         f" (each cell split {refine} ways per dimension)" if refine > 1 else "")
     return {"refine": refine, "v_lo_avg": avg, "v_lo_min": low, "plain_avg": float(plain[init_mask].mean()),
-            "compared": which, "verdict": bool(holds), "reason": reason, "seconds": seconds}
+            "compared": which, "relative_to": "the GP posterior model" if gp else "the model",
+            "verdict": bool(holds), "reason": reason, "seconds": seconds}
 
 
 def overall(margin_s: dict, interval_s: dict) -> tuple[bool, str]:
@@ -139,17 +142,17 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
     v = float(v_init[mask].min() if everywhere else v_init[mask].mean())
 
     t0 = time.perf_counter()
-    mg = margin(model, spec.horizon, lipschitz_f)
+    mg = margin(model, spec.horizon, lipschitz_f, ab.gp)
     margin_s = margin_section(mg, v, p, model, everywhere, time.perf_counter() - t0)
 
     t0 = time.perf_counter()
     v_lo, plain = interval_bound(model, spec, best.controller, refine, ab, progress)
     if np.any(plain > v_lo + 1e-15):
         raise AssertionError("certify: the plain bound exceeds the ordering algorithm's: a bug in nnsynth")
-    interval_s = interval_section(v_lo, plain, mask, p, everywhere, refine, time.perf_counter() - t0)
+    interval_s = interval_section(v_lo, plain, mask, p, everywhere, refine, time.perf_counter() - t0, ab.gp is not None)
 
     mc = simulate(model, spec, ab.automaton, ab.product.layers, best.controller, mask, samples=samples,
-                  seed=seed, v_lo=v_lo, progress=progress) if samples > 0 else None
+                  seed=seed, v_lo=v_lo, progress=progress, gp=ab.gp) if samples > 0 else None
     certified, reason = overall(margin_s, interval_s)
     psi, live = pack_controller(best.controller, best.layers)
     summary = result.summary() if hasattr(result, "summary") else {}
@@ -173,6 +176,7 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
             "seconds": summary.get("seconds"),
             "rounds": [r["v_avg"] for r in summary.get("rounds", [])],
         },
+        "model_error": None if ab.gp is None else ab.gp.summary(),
         "v_avg": float(v_init[mask].mean()), "v_min": float(v_init[mask].min()), "v_max": float(v_init[mask].max()),
         "margin": margin_s,
         "interval": interval_s,
@@ -185,7 +189,7 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
         "reason": reason,
     }
     arrays = {"controller": psi, "layers": live, "v_init": v_init, "v_lo": v_lo, "init_mask": mask}
-    return Certificate(data, arrays)
+    return Certificate(data, arrays, {} if ab.gp is None else {"error": ab.gp.path})
 
 
 def _atomic_write(path: Path, write: Callable[[Any], None], binary: bool) -> None:
@@ -226,7 +230,7 @@ def write(cert: Certificate, folder: Path | str, model_path: Path | str, spec_pa
     out.unlink(missing_ok=True)
     ctrl = folder / CONTROLLER_FILE
     _atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **cert.arrays), binary=True)
-    files = {"model": Path(model_path), "spec": Path(spec_path), **(extra_files or {})}
+    files = {"model": Path(model_path), "spec": Path(spec_path), **cert.inputs, **(extra_files or {})}
     data = dict(cert.data)
     data["files"] = {name: {"path": _relative(p, folder), "sha256": sha256(p)} for name, p in files.items()}
     data["files"]["controller"] = {"path": CONTROLLER_FILE, "sha256": sha256(ctrl)}

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from . import expr as E
 from .abstraction import Labelling, UniformGrid, init_cells, label_cells
 from .automaton import Automaton, to_automaton
+from .gp import of_model as gp_of_model
 from .kernel import PairKernel, Window, mass_accounting, pair_bytes, window_probabilities, window_size
 from .model import Model
 from .product import Product
@@ -84,7 +85,9 @@ class Problem:
         self.automaton: Automaton = to_automaton(spec)
         self.product = Product.build(self.automaton, spec.horizon, self.labelling)
         self.init_mask = init_cells(spec, self.labelling)
-        self.window = Window.of(model)
+        # a learned error g(x, u): its posterior mean joins f, its variance the noise (gp.py)
+        self.gp = gp_of_model(model)
+        self.window = Window.of(model, None if self.gp is None else self.gp.max_variance)
         self.n_cells = self.grid.n_cells
         self.input_counts = tuple(model.input_counts)
         self.n_actions = model.n_inputs
@@ -96,13 +99,13 @@ class Problem:
         self.actions = torch.stack([g.reshape(-1) for g in mesh], dim=1)  # (A, m), C order
         self.f = model.dynamics_torch()
         inputs = set(model.input_names)
-        reads_input = [bool(E.names(eq.expr) & inputs) for eq in model.dynamics]
+        reads_input = [self.gp is not None or bool(E.names(eq.expr) & inputs) for eq in model.dynamics]
         self.u_dims = tuple(i for i, r in enumerate(reads_input) if r)
         self.x_dims = tuple(i for i, r in enumerate(reads_input) if not r)
         self.cell_index = torch.as_tensor(self.grid.multi_index(), device=self.device)  # (N, n)
         self.action_index = torch.as_tensor(
             np.stack(np.unravel_index(np.arange(self.n_actions), self.input_counts), axis=1), device=self.device)
-        self.dim_tables = self._dimension_tables(model)
+        self.dim_tables = None if self.gp is not None else self._dimension_tables(model)
         self.tables = {(t, s): torch.as_tensor(self.product.successor_table(self.labelling, t, s), device=self.device)
                        for t in range(spec.horizon) for s in self.product.layers[t]}
         self.initial_table = torch.as_tensor(self.product.initial_table(self.labelling), device=self.device)
@@ -111,8 +114,18 @@ class Problem:
 
     # --- kernel pieces -----------------------------------------------------------------------
     def means(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.moments(cells, actions)[0]
+
+    def moments(self, cells: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The next state's mean f(ct(q), u) (+ μ_g) per pair, and with a GP error the standard
+        deviations sqrt(σ² + σ_g²) (None without one: the declared σ)."""
         x, u = self.centres[cells], self.actions[actions]
-        return self.checked(self.f(x, u), x, u)
+        mean = self.checked(self.f(x, u), x, u)
+        if self.gp is None:
+            return mean, None
+        mu, var = self.gp.predict(torch.cat([x, u], dim=1))
+        base = torch.as_tensor(self.window.base_sigma, dtype=mean.dtype, device=mean.device)
+        return mean + mu, torch.sqrt(base ** 2 + var)
 
     def checked(self, mean: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``mean`` unchanged, or a clear error where the dynamics are not a finite number."""
@@ -153,9 +166,9 @@ class Problem:
             start = torch.stack(starts, dim=1) if starts else torch.zeros((cells.shape[0], 0), dtype=torch.int64,
                                                                            device=self.device)
             return PairKernel(self.u_dims, start, probs), inside, kept
-        mean = self.means(cells, actions)
-        k = window_probabilities(mean, self.window, self.u_dims)
-        inside, kept = _masses(mean, self.window, k)
+        mean, sigma = self.moments(cells, actions)
+        k = window_probabilities(mean, self.window, self.u_dims, sigma)
+        inside, kept = _masses(mean, self.window, k, sigma)
         return k, inside, kept
 
     def _dimension_tables(self, model: Model, max_keys: int = 1 << 22) -> list["DimensionTable"] | None:
@@ -175,12 +188,13 @@ class Problem:
         return tables
 
 
-def _masses(mean: torch.Tensor, win: Window, k: PairKernel) -> tuple[torch.Tensor, torch.Tensor]:
+def _masses(mean: torch.Tensor, win: Window, k: PairKernel, sigma: torch.Tensor | None = None
+            ) -> tuple[torch.Tensor, torch.Tensor]:
     """(in-box mass, kept mass) over the kernel's dimensions (1 for no dimension)."""
     if not k.dims:
         one = torch.ones(mean.shape[0], dtype=mean.dtype, device=mean.device)
         return one, one
-    outside, dropped = mass_accounting(mean, win, k)
+    outside, dropped = mass_accounting(mean, win, k, sigma)
     inside = 1 - outside
     return inside, inside - dropped
 

@@ -39,14 +39,26 @@ class Window:
     sigma: np.ndarray
     radius: np.ndarray
     width: np.ndarray  # cells a window can span, per dimension
+    cutoff_kind: str = "probability"
+    cutoff_probability: float | None = None
+    base_sigma: np.ndarray | None = None  # the declared noise σ (without a GP's variance)
+
+    @property
+    def declared_radius(self) -> np.ndarray:
+        return self.radius
 
     @classmethod
-    def of(cls, model: Model) -> "Window":
+    def of(cls, model: Model, extra_variance: np.ndarray | None = None) -> "Window":
+        """The geometry of the model's kernel. ``extra_variance`` (per dimension) is the most that a
+        pair's variance may exceed σ² by (a GP error's signal variance): the window is sized for the
+        widest kernel, and ``sigma`` and ``radius`` are then the largest a pair can have."""
         lo = np.array([s.lo for s in model.states], dtype=np.float64)
         counts = np.array(model.cell_counts, dtype=np.int64)
         hi = np.array([s.hi for s in model.states], dtype=np.float64)
         step = (hi - lo) / counts
         sigma = np.array(model.std, dtype=np.float64)
+        if extra_variance is not None:
+            sigma = np.sqrt(sigma ** 2 + np.asarray(extra_variance, dtype=np.float64))
         kind, values = model.truncation
         if kind == "probability":
             radius = sigma * float(-ndtri(values[0] / 2))
@@ -55,7 +67,16 @@ class Window:
         radius = np.minimum(radius, TRIM_SIGMAS * sigma)
         # a closed interval of length 2r meets at most floor(2r / step) + 2 cells
         width = np.minimum(np.floor(2 * radius / step).astype(np.int64) + 2, counts)
-        return cls(lo, step, counts, sigma, radius, width)
+        return cls(lo, step, counts, sigma, radius, width, kind, float(values[0]) if kind == "probability" else None,
+                   np.array(model.std, dtype=np.float64))
+
+    def radius_for(self, i: int, sigma: torch.Tensor) -> torch.Tensor:
+        """The truncation radius along dimension i of pairs with standard deviations ``sigma``."""
+        if self.cutoff_kind == "probability":
+            r = sigma * float(-ndtri(self.cutoff_probability / 2))
+        else:
+            r = torch.full_like(sigma, float(self.declared_radius[i]))
+        return torch.minimum(r, TRIM_SIGMAS * sigma)
 
     @property
     def dim(self) -> int:
@@ -85,13 +106,20 @@ def _phi_diff(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.where(a > 0, upper, lower)
 
 
-def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int]) -> PairKernel:
-    """Windows and probabilities along ``dims`` for means of shape (B, n)."""
+def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int],
+                         sigma: torch.Tensor | None = None) -> PairKernel:
+    """Windows and probabilities along ``dims`` for means of shape (B, n); ``sigma`` (B, n) gives
+    each pair its own standard deviations (a GP error's), within the window's largest."""
     starts, probs = [], []
     for i in dims:
         m = mean[:, i]
         lo, step, n, w = float(win.lo[i]), float(win.step[i]), int(win.counts[i]), int(win.width[i])
-        r, sigma = float(win.radius[i]), float(win.sigma[i])
+        if sigma is None:
+            r, sd = float(win.radius[i]), float(win.sigma[i])
+        else:
+            sd = sigma[:, i]
+            r = win.radius_for(i, sd)
+            sd, r = sd[:, None], r  # broadcast over the window's cells below
         # the first cell whose interior meets (m - r, m + r), robust to the rounding of the floor
         first = torch.floor((m - r - lo) / step)
         first = torch.where(lo + first * step > m - r, first - 1, first)
@@ -101,7 +129,7 @@ def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int]) -
         j = first[:, None] + torch.arange(w, device=mean.device)[None, :]
         left = lo + j.to(mean.dtype) * step
         right = lo + (j + 1).to(mean.dtype) * step
-        p = _phi_diff((left - m[:, None]) / sigma, (right - m[:, None]) / sigma)
+        p = _phi_diff((left - m[:, None]) / sd, (right - m[:, None]) / sd)
         meets = (right > (m - r)[:, None]) & (left < (m + r)[:, None])
         probs.append(torch.where(meets, p, torch.zeros((), dtype=p.dtype, device=p.device)))
         starts.append(first)
@@ -110,16 +138,18 @@ def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int]) -
     return PairKernel(tuple(dims), start, probs)
 
 
-def mass_accounting(mean: torch.Tensor, win: Window, kernel: PairKernel) -> tuple[torch.Tensor, torch.Tensor]:
+def mass_accounting(mean: torch.Tensor, win: Window, kernel: PairKernel,
+                    sigma: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(outside, dropped) per pair: mass leaving the state box, and mass inside the box but outside
     the window. ``kernel`` must cover every dimension."""
     inside = torch.ones(mean.shape[0], dtype=mean.dtype, device=mean.device)
     kept = torch.ones_like(inside)
     for k, i in enumerate(kernel.dims):
-        lo, n, sigma = float(win.lo[i]), int(win.counts[i]), float(win.sigma[i])
+        lo, n = float(win.lo[i]), int(win.counts[i])
+        sd = float(win.sigma[i]) if sigma is None else sigma[:, i]
         hi = lo + n * float(win.step[i])
         m = mean[:, i]
-        inside = inside * _phi_diff((lo - m) / sigma, (hi - m) / sigma)
+        inside = inside * _phi_diff((lo - m) / sd, (hi - m) / sd)
         j = kernel.start[:, k:k + 1] + torch.arange(kernel.prob[k].shape[1], device=mean.device)[None, :]
         in_grid = (j >= 0) & (j < n)
         kept = kept * torch.where(in_grid, kernel.prob[k], torch.zeros((), dtype=mean.dtype, device=mean.device)).sum(1)
@@ -161,18 +191,52 @@ class IntervalKernel:
     tail: torch.Tensor  # (n,)
 
 
-def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: Window) -> IntervalKernel:
-    """Sound per-dimension probability bounds for means anywhere in the boxes [m_lo, m_hi] (B, n).
+def _upper_over_sigma(near: torch.Tensor, far: torch.Tensor, s_lo: torch.Tensor, s_hi: torch.Tensor) -> torch.Tensor:
+    """max over σ in [s_lo, s_hi] of Φ(far/σ) - Φ(near/σ) for distances 0 <= near <= far (a cell seen
+    from a mean outside it): unimodal in σ with its peak at σ*² = (far² - near²) / (2 ln(far/near))."""
+    with torch.no_grad():
+        ratio = torch.where(near > 0, far / near.clamp(min=1e-300), torch.full_like(far, math.inf))
+        star = torch.sqrt(((far ** 2 - near ** 2) / (2 * torch.log(ratio))).clamp(min=0.0))
+        star = torch.where(torch.isfinite(star), star, s_lo)
+    best = None
+    for sd in (s_lo, s_hi, torch.minimum(torch.maximum(star, s_lo), s_hi)):
+        v = _phi_diff(near / sd, far / sd)
+        best = v if best is None else torch.maximum(best, v)
+    return best
 
-    Along a dimension the probability of cell [a, b] as a function of the mean is unimodal with its
-    peak at (a + b) / 2: over an interval its least value is at an end and its greatest at the point
-    of the interval nearest the peak; so is the mass inside the box [L, H]."""
+
+def _cell_upper(left, right, m_star, s_lo, s_hi):
+    """The greatest probability of [left, right] for the mean m_star and σ in [s_lo, s_hi]."""
+    inside = (m_star >= left) & (m_star <= right)
+    near = torch.where(m_star < left, left - m_star, m_star - right).clamp(min=0.0)
+    far = torch.where(m_star < left, right - m_star, m_star - left).clamp(min=0.0)
+    outside_value = _upper_over_sigma(near, far, s_lo, s_hi)
+    inside_value = _phi_diff((left - m_star) / s_lo, (right - m_star) / s_lo)  # decreasing in σ
+    return torch.where(inside, inside_value, outside_value)
+
+
+def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: Window,
+                                  s_lo: torch.Tensor | None = None, s_hi: torch.Tensor | None = None
+                                  ) -> IntervalKernel:
+    """Sound per-dimension probability bounds for means anywhere in the boxes [m_lo, m_hi] (B, n)
+    and standard deviations in [s_lo, s_hi] (B, n; default the model's σ).
+
+    Along a dimension the probability of cell [a, b] is, for a fixed σ, unimodal in the mean with its
+    peak at (a + b) / 2, and for a fixed mean either decreasing in σ (a mean inside the cell) or
+    unimodal in σ: its least value over the box lies at a corner, its greatest at the mean nearest the
+    peak and the σ that maximises it there. The same holds for the mass inside the state box [L, H]."""
+    B = m_lo.shape[0]
     starts, valids, los, his, in_lo, in_hi = [], [], [], [], [], []
     for i in range(win.dim):
         lo_m, hi_m = m_lo[:, i], m_hi[:, i]
         L, step, n = float(win.lo[i]), float(win.step[i]), int(win.counts[i])
-        r, sigma = float(win.radius[i]), float(win.sigma[i])
-        a, b = lo_m - r, hi_m + r
+        if s_lo is None or s_hi is None:
+            sl = torch.full((B,), float(win.sigma[i]), dtype=m_lo.dtype)
+            sh = sl
+        else:
+            sl, sh = s_lo[:, i], s_hi[:, i]
+        r_min, r_max = win.radius_for(i, sl), win.radius_for(i, sh)
+        a, b = lo_m - r_max, hi_m + r_max
         first = torch.floor((a - L) / step)
         first = torch.where(L + first * step > a, first - 1, first)
         first = torch.where(L + (first + 1) * step <= a, first + 1, first)
@@ -183,28 +247,33 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
         left = L + j.to(m_lo.dtype) * step
         right = L + (j + 1).to(m_lo.dtype) * step
         valid = (j < n) & (right > a[:, None]) & (left < b[:, None])
-
-        def p(m: torch.Tensor) -> torch.Tensor:
-            return _phi_diff((left - m) / sigma, (right - m) / sigma)
-
-        ends = torch.minimum(p(lo_m[:, None]), p(hi_m[:, None]))
-        held = (lo_m[:, None] > left - r) & (hi_m[:, None] < right + r)  # every mean's window meets it
-        peak = torch.clamp((left + right) / 2, lo_m[:, None], hi_m[:, None])
+        corners = None
+        for m in (lo_m, hi_m):
+            for sd in (sl, sh):
+                v = _phi_diff((left - m[:, None]) / sd[:, None], (right - m[:, None]) / sd[:, None])
+                corners = v if corners is None else torch.minimum(corners, v)
+        # every (mean, σ) keeps the cell in its truncation window: the narrowest window, at both ends
+        held = (lo_m[:, None] > left - r_min[:, None]) & (hi_m[:, None] < right + r_min[:, None])
+        peak = torch.minimum(torch.maximum((left + right) / 2, lo_m[:, None]), hi_m[:, None])
+        upper = _cell_upper(left, right, peak, sl[:, None].expand_as(left), sh[:, None].expand_as(left))
         zero = torch.zeros((), dtype=m_lo.dtype, device=m_lo.device)
-        lo_p = torch.where(valid & held, ends * (1 - _WIDEN_REL) - _WIDEN_ABS, zero).clamp_(min=0.0)
-        hi_p = torch.where(valid, p(peak) * (1 + _WIDEN_REL) + _WIDEN_ABS, zero).clamp_(max=1.0)
+        lo_p = torch.where(valid & held, corners * (1 - _WIDEN_REL) - _WIDEN_ABS, zero).clamp_(min=0.0)
+        hi_p = torch.where(valid, upper * (1 + _WIDEN_REL) + _WIDEN_ABS, zero).clamp_(max=1.0)
         H = L + n * step
-
-        def inside(m: torch.Tensor) -> torch.Tensor:
-            return _phi_diff((L - m) / sigma, (H - m) / sigma)
-
-        centre = torch.clamp(torch.full_like(lo_m, (L + H) / 2), lo_m, hi_m)
-        in_lo.append((torch.minimum(inside(lo_m), inside(hi_m)) * (1 - _WIDEN_REL) - _WIDEN_ABS).clamp(min=0.0))
-        in_hi.append((inside(centre) * (1 + _WIDEN_REL) + _WIDEN_ABS).clamp(max=1.0))
+        box_corners = None
+        for m in (lo_m, hi_m):
+            for sd in (sl, sh):
+                v = _phi_diff((L - m) / sd, (H - m) / sd)
+                box_corners = v if box_corners is None else torch.minimum(box_corners, v)
+        centre = torch.minimum(torch.maximum(torch.full_like(lo_m, (L + H) / 2), lo_m), hi_m)
+        box_upper = _cell_upper(torch.full_like(lo_m, L), torch.full_like(lo_m, H), centre, sl, sh)
+        in_lo.append((box_corners * (1 - _WIDEN_REL) - _WIDEN_ABS).clamp(min=0.0))
+        in_hi.append((box_upper * (1 + _WIDEN_REL) + _WIDEN_ABS).clamp(max=1.0))
         starts.append(first)
         valids.append(valid)
         los.append(lo_p)
         his.append(hi_p)
+    # the mass beyond the radius, 2 Φ(-r/σ): largest at the widest σ (a fixed radius) or constant
     tail = torch.tensor([min(1.0, 2 * float(torch.special.ndtr(torch.tensor(-float(win.radius[i]) / float(win.sigma[i]),
                                                                               dtype=torch.float64)))
                              * (1 + _WIDEN_REL) + _WIDEN_ABS) for i in range(win.dim)], dtype=m_lo.dtype)

@@ -33,6 +33,7 @@ class Margin:
     lipschitz_declared: bool
     l_tau: float  # L_τ
     value: float  # ς
+    estimated: bool = False  # L_τ is the formula's value, not a proven bound (a GP's varying variance)
 
     def holds(self, v_avg: float, p: float) -> bool:
         """Theorem 1's condition: V_avg ≥ p + ς."""
@@ -70,14 +71,19 @@ def lipschitz_bound(model: Model) -> float:
     return float(np.linalg.norm(bound, 2)) * (1 + 1e-12)
 
 
-def margin(model: Model, horizon: int, lipschitz_f: float | None = None) -> Margin:
-    """ς for a model and a horizon; ``lipschitz_f`` declares L_f instead of bounding it."""
+def margin(model: Model, horizon: int, lipschitz_f: float | None = None, gp=None) -> Margin:
+    """ς for a model and a horizon; ``lipschitz_f`` declares L_f instead of bounding it. With a GP
+    error ``gp`` L_f bounds f + μ_g (μ_g's gradient bound, :meth:`gp.GPError.gradient_bound`, is
+    added), and L_τ takes the smallest standard deviations, σ: the formula assumes a fixed covariance,
+    which the GP's varying posterior variance is not, so the margin is flagged ``estimated``."""
     steps = np.array(model.state_steps, dtype=np.float64)
     lam = float(np.sqrt(np.sum(steps ** 2)))
     measure = float(np.prod([s.hi - s.lo for s in model.states]))
     declared = lipschitz_f is not None
     lf = float(lipschitz_f) if declared else lipschitz_bound(model)
+    if gp is not None and not declared:
+        lf += gp.gradient_bound(range(len(model.states)))
     sigma = np.array(model.std, dtype=np.float64)
     n = sigma.size
     l_tau = lf * math.exp(-0.5) / (float(sigma.min()) * (2 * math.pi) ** (n / 2) * float(np.prod(sigma)))
-    return Margin(lam, horizon, measure, lf, declared, l_tau, lam * horizon * measure * l_tau)
+    return Margin(lam, horizon, measure, lf, declared, l_tau, lam * horizon * measure * l_tau, gp is not None)

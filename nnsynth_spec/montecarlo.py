@@ -25,6 +25,7 @@ from scipy import stats
 
 from .abstraction import UniformGrid
 from .automaton import Automaton
+from .gp import GPError, of_model as gp_of_model
 from .model import Model
 from .semantics import holds
 from .spec import Spec
@@ -121,9 +122,12 @@ class Rollout:
 
 def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
             controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int,
-            rng: np.random.Generator, progress: Progress | None = None) -> Rollout:
-    """Trajectories of the continuous closed loop from uniform initial states of init."""
+            rng: np.random.Generator, progress: Progress | None = None, gp: GPError | None = None) -> Rollout:
+    """Trajectories of the continuous closed loop from uniform initial states of init. With a GP
+    error (``gp``, default the model's own) the step is the GP posterior model's:
+    ``f + μ_g + sqrt(σ² + σ_g²) ξ``."""
     progress = progress or (lambda what, done, total: None)
+    gp = gp if gp is not None else gp_of_model(model)
     grid = UniformGrid.of(model)
     H = spec.horizon
     f = model.dynamics_numpy()
@@ -148,7 +152,14 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
         for r, s in enumerate(layers[t]):
             sel = inside & (state == s)
             act[sel] = np.asarray(controller[t])[r, cells[sel]]
-        x = np.where(inside[:, None], f(x, actions[act]) + sigma * rng.standard_normal(x.shape), x)
+        u = actions[act]
+        mean, sd = f(x, u), sigma
+        if gp is not None:
+            import torch
+
+            mu, var = gp.predict(torch.as_tensor(np.concatenate([x, u], axis=1), dtype=torch.float64))
+            mean, sd = mean + mu.numpy(), np.sqrt(sigma ** 2 + var.numpy())
+        x = np.where(inside[:, None], mean + sd * rng.standard_normal(x.shape), x)
         path[:, t + 1] = x
         out = inside & (grid.locate(x) < 0)
         left_at[out] = t + 1
@@ -162,13 +173,14 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
 
 def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
              controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int,
-             v_lo: np.ndarray | None = None, progress: Progress | None = None) -> MonteCarlo:
+             v_lo: np.ndarray | None = None, progress: Progress | None = None,
+             gp: GPError | None = None) -> MonteCarlo:
     """Run the closed loop from ``samples`` initial states; raise :class:`MonteCarloInconsistent` when
     the Clopper–Pearson upper end lies below the mean of ``v_lo`` over the sampled initial cells."""
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     ro = rollout(model, spec, automaton, layers, controller, init_mask, samples=samples, rng=rng,
-                 progress=progress)
+                 progress=progress, gp=gp)
     names = [r.name for r in spec.regions]
     n = ro.x.shape[0]
     success = np.zeros(n, dtype=bool)

@@ -25,6 +25,7 @@ from .certificate import (
     SCHEMA, SCHEMA_VERSION, interval_section, margin_section, overall, sha256, unpack_controller,
 )
 from .diagnostics import InputFileError, Source, Span
+from .gp import from_hyperparameters
 from .margin import margin
 from .model import load_model
 from .montecarlo import MonteCarloInconsistent, clopper_pearson, simulate
@@ -147,7 +148,22 @@ def verify(path: Path | str, progress: Progress | None = None) -> Verification:
     except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
         raise InputFileError(f"{resolved['controller']} is not a controller file: {exc}", code="E503",
                              hint="write the certificate again with nnsynth-check MODEL SPEC --out DIR") from None
-    ab = Abstraction.build(model, spec)
+    gp = None
+    if data.get("model_error") is not None:
+        if "error" not in resolved:
+            v.add("model error", False, "the certificate has a GP error but names no checked error file")
+            return v
+        try:
+            gp = from_hyperparameters(resolved["error"], model.state_names, model.input_names,
+                                      data["model_error"]["dimensions"], int(data["model_error"].get("seed", 0)))
+        except (KeyError, TypeError, ValueError) as exc:
+            v.add("model error", False, f"the model_error section is malformed: {exc}")
+            return v
+        v.add("model error", True, f"GP posterior rebuilt from {resolved['error']} and the stored hyperparameters")
+    elif model.error is not None:
+        v.add("model error", False, "the model has an error gp but the certificate no model_error section")
+        return v
+    ab = Abstraction.build(model, spec, gp)
     N, A, H = ab.n_cells, model.n_inputs, spec.horizon
     controller, layers = unpack_controller(arrays["controller"], arrays["layers"])
     shape_ok = (arrays["controller"].ndim == 3 and arrays["controller"].shape[0] == H
@@ -175,7 +191,7 @@ def verify(path: Path | str, progress: Progress | None = None) -> Verification:
 
     stored_m = data["margin"]
     declared = stored_m.get("lipschitz_f") if stored_m.get("lipschitz_declared") else None
-    mg = margin(model, H, declared)
+    mg = margin(model, H, declared, gp)
     margin_s = margin_section(mg, v_min if everywhere else v_avg, p, model, everywhere, 0.0)
     _compare(v, "margin", stored_m, margin_s, EXACT_TOLERANCE)
 
@@ -190,14 +206,14 @@ def verify(path: Path | str, progress: Progress | None = None) -> Verification:
         below = bool(np.all(v_lo <= centre.v_init + 1e-12))
         v.add("V_lo <= V", below, "the bound lies below the centre value in every cell" if below else
               "V_lo exceeds V in some cell: a bug in nnsynth")
-    interval_s = interval_section(v_lo, plain, mask, p, everywhere, refine, 0.0)
+    interval_s = interval_section(v_lo, plain, mask, p, everywhere, refine, 0.0, gp is not None)
     _compare(v, "interval", stored_i, interval_s, EXACT_TOLERANCE)
 
     stored_mc = data["monte_carlo"]
     if stored_mc is not None:
         try:
             mc = simulate(model, spec, ab.automaton, ab.product.layers, controller, mask,
-                          samples=int(stored_mc["samples"]), seed=int(stored_mc["seed"]), v_lo=v_lo)
+                          samples=int(stored_mc["samples"]), seed=int(stored_mc["seed"]), v_lo=v_lo, gp=gp)
             low, high = clopper_pearson(mc.successes, mc.samples, float(stored_mc["confidence"]))
             derived = {"samples": mc.samples, "successes": mc.successes, "ci_low": low, "ci_high": high,
                        "v_lo_sample_mean": mc.v_lo_sample_mean, "consistent": True,

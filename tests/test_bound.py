@@ -55,7 +55,7 @@ def test_interval_kernel_holds_every_mean_of_the_cell(template, seed):
     from nnsynth_spec.bound import _Evaluator, _outer, _successors
 
     ev = _Evaluator(ab, "interval")
-    m_lo, m_hi = ev.means(np.array([q]), np.array([a]))
+    m_lo, m_hi, _, _ = ev.means(np.array([q]), np.array([a]))
     k = interval_window_probabilities(m_lo, m_hi, ab.window)
     flat, ok = _successors(k.start, [p.shape[1] for p in k.lo], ev.counts)
     lo, hi = (_outer(k.lo) * ok)[0].numpy(), (_outer(k.hi) * ok)[0].numpy()
