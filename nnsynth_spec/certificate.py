@@ -189,6 +189,8 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
         "reason": reason,
     }
     arrays = {"controller": psi, "layers": live, "v_init": v_init, "v_lo": v_lo, "init_mask": mask}
+    if getattr(best, "candidates", None) is not None:  # a guided run's windows (export --actions guided)
+        arrays["candidates"] = np.asarray(best.candidates, dtype=np.int32)
     return Certificate(data, arrays, {} if ab.gp is None else {"error": ab.gp.path})
 
 

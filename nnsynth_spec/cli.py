@@ -86,6 +86,22 @@ def _parser() -> argparse.ArgumentParser:
                      help="closed-loop trajectories drawn (default 30)")
     rep.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the drawn trajectories")
     rep.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
+    exp = sub.add_parser(
+        "export", help="write the product MDP (or a controller's Markov chain) for Storm or PRISM",
+        description="Write the time-unrolled product of MODEL and SPEC in Storm's DRN format or PRISM's "
+                    "explicit format (.tra/.lab), and print the property to check (docs/interop.md).",
+    )
+    exp.add_argument("model", metavar="MODEL")
+    exp.add_argument("spec", metavar="SPEC")
+    exp.add_argument("--format", choices=("drn", "prism"), default="drn")
+    exp.add_argument("-o", "--output", metavar="FILE", required=True,
+                     help="the DRN file, or the stem of the .tra and .lab files")
+    exp.add_argument("--controller", metavar="CERT", help="a certificate of this model and spec")
+    exp.add_argument("--actions", choices=("all", "guided", "controller"),
+                     help="every input grid point (default without --controller), the guided run's windows, "
+                          "or the certificate's controller: its Markov chain (default with --controller)")
+    exp.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     return p
 
 
@@ -246,7 +262,7 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
     return "\n".join(head) + format_spec(spec)
 
 
-SUBCOMMANDS = ("parse", "automaton", "verify", "report")
+SUBCOMMANDS = ("parse", "automaton", "verify", "report", "export")
 
 
 def _run_parser() -> argparse.ArgumentParser:
@@ -515,6 +531,46 @@ def cmd_report(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     return EXIT_OK
 
 
+def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    import numpy as np
+
+    from .certificate import sha256, unpack_controller
+    from .export import build, write
+    from .verify import read_certificate
+
+    model = load_model(args.model)
+    spec = load_spec(args.spec, model)
+    actions = args.actions or ("controller" if args.controller else "all")
+    controller, candidates = None, "all"
+    if actions != "all":
+        if not args.controller:
+            raise InputFileError(f"--actions {actions} needs --controller CERT", code="E004",
+                                 hint="give the certificate whose run it was")
+        cert = Path(args.controller)
+        data = read_certificate(cert)
+        for name, given in (("model", Path(args.model)), ("spec", Path(args.spec))):
+            if data["files"][name]["sha256"] != sha256(given):
+                raise InputFileError(f"{given} is not the {name} the certificate {cert} was written for "
+                                     "(its sha256 differs)", code="E004", hint="export the files it names")
+        with np.load(cert.parent / data["files"]["controller"]["path"]) as z:
+            arrays = {k: z[k] for k in z.files}
+        if actions == "controller":
+            controller, _ = unpack_controller(arrays["controller"], arrays["layers"])
+        elif "candidates" not in arrays:
+            raise InputFileError(f"{cert} is of an exhaustive run: it has no guided windows", code="E004",
+                                 hint="use --actions all or --actions controller")
+        else:
+            candidates = arrays["candidates"]
+    t0 = time.perf_counter()
+    ex = build(model, spec, candidates, controller)
+    paths = write(ex, Path(args.output), args.format,
+                  comment=f"nnsynth {__version__}: {args.model} x {args.spec}, {actions} actions")
+    out.write(f"{', '.join(str(p) for p in paths)}: {ex.kind.upper()} with {ex.n_states} states, {ex.n_choices} choices, "
+              f"{ex.n_transitions} transitions ({time.perf_counter() - t0:.2f} s)\n")
+    out.write(f"check: {ex.property}   (from each state labelled init: the value of its cell)\n")
+    return EXIT_OK
+
+
 def _check_device(device: str) -> None:
     import torch
 
@@ -550,6 +606,8 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
             return cmd_verify(args, out, err)
         if args.command == "report":
             return cmd_report(args, out, err)
+        if args.command == "export":
+            return cmd_export(args, out, err)
         raise AssertionError(f"unhandled command {args.command}")
     except Diagnostic as d:
         emit(d, err)

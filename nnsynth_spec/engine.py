@@ -447,6 +447,7 @@ class SynthesisResult:
     timings: dict[str, float] = field(default_factory=dict)
     memory_estimate: int = 0
     device: str = "cpu"
+    candidates: np.ndarray | None = None  # a local run's (H, cells, K) searched actions
 
     @property
     def v_avg(self) -> float:
@@ -704,7 +705,10 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
                              f"cells={problem.n_cells})")
         if not bool((cand[:, None, :, :] == pref[:, :, :, None]).any(dim=3).all()):
             raise ValueError("synthesize: every preferred action must be among its cell's candidates")
-    return _Run(problem, max_memory, progress).solve(cand, mode, pref)
+    result = _Run(problem, max_memory, progress).solve(cand, mode, pref)
+    if cand is not None:
+        result.candidates = cand.cpu().numpy()
+    return result
 
 
 def window_candidates(input_counts: Sequence[int], centre: np.ndarray, size: int | Sequence[int]) -> np.ndarray:
