@@ -16,7 +16,6 @@ standard deviation lies in [σ, sqrt(σ² + s²)] everywhere.
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import math
 import time
@@ -29,6 +28,7 @@ import torch
 from scipy.linalg import cho_solve, cholesky
 from scipy.optimize import minimize
 
+from .datafile import read_columns
 from .diagnostics import InputFileError
 
 RESTARTS = 4
@@ -158,44 +158,12 @@ _FITTED: dict[tuple, GPError] = {}
 
 def load_data(path: Path, states: Sequence[str], inputs: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """(z, g): the state and input columns (rows, d) and the residuals g_<state> (rows, n)."""
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise InputFileError(f"cannot read the GP error file {path}: {exc.strerror}", code="E240") from None
-    if not rows:
-        raise InputFileError(f"the GP error file {path} is empty", code="E242")
-    header = [h.strip() for h in rows[0]]
-    need = [*states, *inputs, *(f"g_{s}" for s in states)]
-    missing = [c for c in need if c not in header]
-    if missing:
-        raise InputFileError(f"the GP error file {path} lacks the columns {', '.join(missing)}", code="E241",
-                             hint="the header must name: " + ",".join(need))
-    cols = [header.index(c) for c in need]
-    body = [r for r in rows[1:] if any(cell.strip() for cell in r)]
-    try:
-        data = np.array([[float(r[c]) for c in cols] for r in body], dtype=np.float64).reshape(len(body), len(cols))
-    except (ValueError, IndexError):
-        bad = next(i for i, r in enumerate(body, 2) if not _numbers(r, cols))
-        raise InputFileError(f"the GP error file {path}, line {bad}: a value that is not a number", code="E242",
-                             hint="every cell of the named columns holds a decimal number") from None
-    if not np.all(np.isfinite(data)):
-        line = int(np.flatnonzero(~np.all(np.isfinite(data), axis=1))[0]) + 2
-        raise InputFileError(f"the GP error file {path}, line {line}: NaN or inf", code="E243",
-                             hint="remove or repair the row; a GP cannot learn from a missing value")
+    data = read_columns(path, [*states, *inputs, *(f"g_{s}" for s in states)], "GP error")
     if data.shape[0] < MIN_ROWS:
         raise InputFileError(f"the GP error file {path} has {data.shape[0]} rows; a fit needs at least {MIN_ROWS}",
                              code="E244", hint="add observations of x' - f(x, u)")
     d = len(states) + len(inputs)
     return data[:, :d], data[:, d:]
-
-
-def _numbers(row: Sequence[str], cols: Sequence[int]) -> bool:
-    try:
-        [float(row[c]) for c in cols]
-        return True
-    except (ValueError, IndexError):
-        return False
 
 
 def _nll(theta: np.ndarray, z: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:

@@ -23,7 +23,6 @@ the encoded 2 x 128 classifier reaches 99 % in about 5 s (docs/guide.md).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import time
@@ -35,7 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .diagnostics import InputFileError
+from .datafile import read_columns
 from .engine import Problem, SynthesisResult, synthesize, window_candidates
 from .margin import Margin, margin
 from .model import Model, format_model, grid_count, model_from_text
@@ -176,26 +175,8 @@ class ExpertData:
 
 def load_expert(path: Path, model: Model) -> ExpertData:
     """Rows of ``traj,t,<states>,<inputs>``; clear errors for missing columns or bad numbers."""
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise InputFileError(f"cannot read expert file {path}: {exc.strerror}", code="E001") from None
-    if not rows:
-        raise InputFileError(f"expert file {path} is empty", code="E242")
-    header = [h.strip() for h in rows[0]]
-    need = ["traj", "t", *model.state_names, *model.input_names]
-    missing = [c for c in need if c not in header]
-    if missing:
-        raise InputFileError(f"expert file {path} lacks the columns {', '.join(missing)}", code="E241",
-                             hint="the header must name: " + ",".join(need))
-    cols = [header.index(c) for c in need]
-    try:
-        data = np.array([[float(r[c]) for c in cols] for r in rows[1:] if r], dtype=np.float64)
-    except (ValueError, IndexError):
-        raise InputFileError(f"expert file {path} has a row that is not all numbers", code="E242") from None
-    if data.size == 0 or not np.all(np.isfinite(data)):
-        raise InputFileError(f"expert file {path} has no rows, or rows with NaN or inf", code="E242")
+    data = read_columns(path, ["traj", "t", *model.state_names, *model.input_names], "expert",
+                        unreadable_code="E001")
     n = len(model.states)
     return ExpertData(data[:, 2:2 + n], data[:, 1].astype(np.int64), data[:, 2 + n:],
                       int(len(np.unique(data[:, 0]))))

@@ -23,17 +23,20 @@ SPEC = ("region goal = x1 in [2, 3] & x2 in [1, 3]\nregion obst = x1 in [1, 2] &
         "init !goal & !obst\nrequire !obst U[0,3] goal\nprobability >= {p}\n")
 
 
-@pytest.fixture
-def written(tmp_path):
-    """A certificate of the 2-d toy written into tmp_path/out, with its model and spec files."""
-    mp, sp = tmp_path / "plane.nnm", tmp_path / "reach.ltl"
+def toy_certificate(folder, *, refine: int, samples: int, seed: int):
+    """A certificate of the 2-d toy written into folder/out, with its model and spec files there."""
+    mp, sp = folder / "plane.nnm", folder / "reach.ltl"
     mp.write_text(PLANE.format(cutoff="cutoff probability 0.01"))
     sp.write_text(SPEC.format(p=0.2))
     model = load_model(mp)
     spec = load_spec(sp, model)
-    cert = certify(model, spec, synthesize(model, spec), refine=2, samples=2000, seed=5)
-    path = write(cert, tmp_path / "out", mp, sp)
-    return path, cert, mp, sp
+    cert = certify(model, spec, synthesize(model, spec), refine=refine, samples=samples, seed=seed)
+    return write(cert, folder / "out", mp, sp), cert, mp, sp
+
+
+@pytest.fixture
+def written(tmp_path):
+    return toy_certificate(tmp_path, refine=2, samples=2000, seed=5)
 
 
 def test_schema_has_the_documented_keys(written):

@@ -45,7 +45,7 @@ def test_bad_expert_file_is_a_diagnostic(tmp_path):
     with pytest.raises(Diagnostic, match="lacks the columns u"):
         load_expert(path, m)
     path.write_text("traj,t,x,u\n0,0,1,abc\n")
-    with pytest.raises(Diagnostic, match="not all numbers"):
+    with pytest.raises(Diagnostic, match="line 2: a value that is not a number"):
         load_expert(path, m)
 
 

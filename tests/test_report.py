@@ -11,27 +11,17 @@ import subprocess
 import numpy as np
 import pytest
 
-from nnsynth_spec import Diagnostic, load_model, load_spec
-from nnsynth_spec.certificate import certify, write
+from nnsynth_spec import Diagnostic, load_model
 from nnsynth_spec.cli import main
-from nnsynth_spec.engine import synthesize
 from nnsynth_spec.report import build, choose_slice, to_html, to_markdown
 
 from .conftest import MODELS
-from .test_certificate import SPEC
-from .test_engine import PLANE
+from .test_certificate import toy_certificate
 
 
 @pytest.fixture(scope="module")
 def cert_path(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("report")
-    mp, sp = folder / "plane.nnm", folder / "reach.ltl"
-    mp.write_text(PLANE.format(cutoff="cutoff probability 0.01"))
-    sp.write_text(SPEC.format(p=0.2))
-    model = load_model(mp)
-    spec = load_spec(sp, model)
-    cert = certify(model, spec, synthesize(model, spec), refine=1, samples=500, seed=1)
-    return write(cert, folder / "out", mp, sp)
+    return toy_certificate(tmp_path_factory.mktemp("report"), refine=1, samples=500, seed=1)[0]
 
 
 def _images(page: str) -> list[bytes]:
