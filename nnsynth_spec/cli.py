@@ -268,11 +268,12 @@ SUBCOMMANDS = ("parse", "automaton", "verify", "report", "export")
 def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="nnsynth-check",
-        usage="nnsynth-check MODEL SPEC [options]\n       nnsynth-check {parse,automaton,verify,report} ...",
+        usage="nnsynth-check MODEL SPEC [options]\n       nnsynth-check {parse,automaton,verify,report,export} ...",
         description="Synthesize a controller for MODEL (.nnm) that maximises the probability of SPEC "
                     "(.ltl), certify it and write certificate.json, controller.npz and report.html. "
                     "Subcommands: parse (validate a file), automaton (show the spec's automaton and "
-                    "product), verify (re-check a certificate), report (lay one out).",
+                    "product), verify (re-check a certificate), report (lay one out), export (to Storm "
+                    "or PRISM).",
     )
     p.add_argument("model", metavar="MODEL", help="the model (.nnm)")
     p.add_argument("spec", metavar="SPEC", help="the specification (.ltl)")

@@ -34,7 +34,7 @@ from .diagnostics import InputFileError
 RESTARTS = 4
 JITTERS = (1e-10, 1e-8, 1e-6, 1e-4)  # relative to the signal variance, tried in turn
 MIN_ROWS = 5
-PREDICT_CHUNK = 1 << 16  # query points per batch of the posterior
+PREDICT_ELEMENTS = 1 << 23  # query points x training rows per batch of the posterior (64 MiB per array)
 
 
 @dataclass(frozen=True)
@@ -105,13 +105,14 @@ class GPError:
             alpha = torch.as_tensor(d.alpha, dtype=dt, device=dev)
             chol = torch.as_tensor(d.chol, dtype=dt, device=dev)
             zt = train / ell
-            for lo in range(0, z.shape[0], PREDICT_CHUNK):
-                q = z[lo:lo + PREDICT_CHUNK] / ell
+            chunk = max(256, PREDICT_ELEMENTS // max(1, self.rows))
+            for lo in range(0, z.shape[0], chunk):
+                q = z[lo:lo + chunk] / ell
                 sq = (q * q).sum(1)[:, None] + (zt * zt).sum(1)[None, :] - 2 * q @ zt.T
                 k = d.signal_variance * torch.exp(-0.5 * sq.clamp(min=0.0))
-                mu[lo:lo + PREDICT_CHUNK, i] = k @ alpha
+                mu[lo:lo + chunk, i] = k @ alpha
                 v = torch.linalg.solve_triangular(chol, k.T, upper=False)
-                var[lo:lo + PREDICT_CHUNK, i] = (d.signal_variance - (v * v).sum(0)).clamp(min=0.0)
+                var[lo:lo + chunk, i] = (d.signal_variance - (v * v).sum(0)).clamp(min=0.0)
         return mu, var
 
     def enclose(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
