@@ -16,26 +16,15 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from nnsynth_spec import load_model, load_spec  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from shipped import load  # noqa: E402
 from nnsynth_spec.bound import Abstraction, interval_bound  # noqa: E402
 from nnsynth_spec.certificate import certify  # noqa: E402
 from nnsynth_spec.cli import auto_refine  # noqa: E402
 from nnsynth_spec.synthesis import synthesize  # noqa: E402
 
-BENCHMARKS = {
-    "robot2d": ("models/robot2d/robot2d.nnm", "models/robot2d/reach-avoid.ltl"),
-    "room5d": ("models/room5d/room5d.nnm", "models/room5d/safety.ltl"),
-    "traffic5d": ("models/traffic5d/traffic5d.nnm", "models/traffic5d/safety.ltl"),
-}
-
-
 def row(name: str, mode: str) -> str:
-    m_path, s_path = BENCHMARKS[name]
-    model = load_model(ROOT / m_path)
-    spec = load_spec(ROOT / s_path, model)
+    model, spec = load(name)
     t0 = time.perf_counter()
     result = synthesize(model, spec, mode)
     synth_s = time.perf_counter() - t0

@@ -21,25 +21,10 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from nnsynth_spec import load_model, load_spec  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from shipped import BENCHMARKS, load  # noqa: E402
 from nnsynth_spec.engine import Problem, synthesize  # noqa: E402
 from nnsynth_spec.guide import DEFAULTS, PolicyNet, guided_synthesis, imitate, load_expert, project  # noqa: E402
-
-BENCHMARKS = {
-    "robot2d": ("models/robot2d/robot2d.nnm", "models/robot2d/reach-avoid.ltl"),
-    "room5d": ("models/room5d/room5d.nnm", "models/room5d/safety.ltl"),
-    "traffic5d": ("models/traffic5d/traffic5d.nnm", "models/traffic5d/safety.ltl"),
-}
-
-
-def load(name):
-    m, s = BENCHMARKS[name]
-    model = load_model(ROOT / m)
-    return model, load_spec(ROOT / s, model)
-
 
 def agreement(g) -> str:
     return ", ".join(f"{100 * r.lift_agreement:.1f}%" for r in g.rounds if r.lift_agreement is not None) or "-"
