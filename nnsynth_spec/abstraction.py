@@ -18,6 +18,7 @@ for the cells the vertex test leaves open.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -26,8 +27,8 @@ import numpy as np
 
 from . import formula as L
 from .diagnostics import DiagnosticWarning
-from .model import Model, grid_count
-from .spec import Region, Spec
+from .model import Model, format_model, grid_count, model_from_text
+from .spec import Region, Spec, format_spec, spec_from_text
 
 ALIGN_TOLERANCE = 1e-9  # relative to the cell width, as the grid's (hi - lo) / step check
 MAX_REGIONS = 62  # region valuations are int64 bitmasks
@@ -262,3 +263,12 @@ def _holds_now(f: L.Formula, mask: int, regions: Sequence[str]) -> bool:
     if isinstance(f, L.Iff):
         return _holds_now(f.left, mask, regions) == _holds_now(f.right, mask, regions)
     raise ValueError(f"init must be propositional: {L.to_source(f)}")
+
+
+def regridded(model: Model, spec: Spec, cells: Sequence[int]) -> tuple[Model, Spec]:
+    """The model (and its spec, re-checked against it) with ``cells[i]`` cells along state i."""
+    states = tuple(dataclasses.replace(s, grid=dataclasses.replace(s.grid, kind="cells", value=float(c)))
+                   for s, c in zip(model.states, cells))
+    m = model_from_text(format_model(dataclasses.replace(model, states=states)),
+                        path=str(model.source.path) if model.source else "<regridded>")
+    return m, spec_from_text(format_spec(spec), m)

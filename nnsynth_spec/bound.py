@@ -18,21 +18,20 @@ must never exceed it.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from .abstraction import Labelling, UniformGrid, init_cells, label_cells
+from .abstraction import Labelling, UniformGrid, init_cells, label_cells, regridded
 from .automaton import Automaton, to_automaton
 from .gp import GPError, of_model as gp_of_model
 from .interval import Interval, enclose
 from .kernel import Window, interval_window_probabilities, window_probabilities
-from .model import Model, format_model, grid_count, model_from_text
+from .model import Model, grid_count
 from .product import Product
-from .spec import Spec, format_spec, spec_from_text
+from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
 
@@ -250,19 +249,14 @@ def refined(model: Model, spec: Spec, factor: int) -> tuple[Model, Spec]:
     """The model with every state dimension's cells split ``factor`` ways."""
     if factor < 1:
         raise ValueError("refined: the factor is a whole number >= 1")
-    states = tuple(dataclasses.replace(s, grid=dataclasses.replace(
-        s.grid, kind="cells", value=float(grid_count(s) * factor))) for s in model.states)
-    m = model_from_text(format_model(dataclasses.replace(model, states=states)),
-                        path=str(model.source.path) if model.source else "<refined>")
-    return m, spec_from_text(format_spec(spec), m)
+    return regridded(model, spec, [grid_count(s) * factor for s in model.states])
 
 
 def inherit(coarse: Abstraction, fine: Abstraction, controller: Sequence[np.ndarray], factor: int
             ) -> tuple[np.ndarray, ...]:
     """The coarse controller on the fine grid: each fine cell acts as its parent cell, in each live
     automaton state (the fine product's live states are among the coarse one's)."""
-    multi = fine.grid.multi_index() // factor
-    parent = coarse.grid.flat_index(multi)
+    parent = parents(coarse, fine, factor)
     out = []
     for t, psi in enumerate(controller):
         rows = [coarse.product.layers[t].index(s) for s in fine.product.layers[t]]

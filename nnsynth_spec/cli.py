@@ -387,8 +387,6 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     except Diagnostic as d:
         _junit_error(args, d.render())
         raise
-    except KeyboardInterrupt:
-        raise
     except Exception as exc:
         _junit_error(args, f"internal error: {type(exc).__name__}: {exc}")
         raise
@@ -405,7 +403,7 @@ def _junit_error(args: argparse.Namespace, message: str) -> None:
 
 
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
-    from .certificate import CERTIFICATE_FILE, atomic_write_text, certify, write
+    from .certificate import atomic_write_text, certify, write
     from .console import render_run, render_summary
     from .engine import Problem
     from .synthesis import synthesize
@@ -473,7 +471,6 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     else:
         out.write(render_run(summary))
         render_summary(summary, out)
-    assert cert_path.name == CERTIFICATE_FILE
     return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
 
 

@@ -83,6 +83,9 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
     for t in range(H):
         offset[t + 1] = offset[t] + len(prod.layers[t]) * N
     n_states = SINKS + int(offset[H])
+    row_of = np.full((H + 1, len(aut)), -1, dtype=np.int64)  # automaton state -> row of layer t
+    for t, layer in enumerate(prod.layers):
+        row_of[t, list(layer)] = np.arange(len(layer))
 
     def state_of(t: int, s: np.ndarray, q: np.ndarray) -> np.ndarray:
         """The exported state of automaton states s in cells q at layer t (t = H: accept/reject)."""
@@ -94,9 +97,7 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
         out[acc], out[rej] = ACCEPT, REJECT
         live = ~(acc | rej)
         if np.any(live):
-            index = {st: r for r, st in enumerate(prod.layers[t])}
-            rows = np.array([index[int(v)] for v in s[live]], dtype=np.int64)
-            out[live] = SINKS + offset[t] + rows * N + q[live]
+            out[live] = SINKS + offset[t] + row_of[t][s[live]] * N + q[live]
         return out
 
     ev = _Evaluator(ab, "centre")

@@ -262,10 +262,8 @@ def from_hyperparameters(path: Path, states: Sequence[str], inputs: Sequence[str
     z, g = load_data(Path(path), states, inputs)
     dims = []
     for i, p in enumerate(params):
-        k = None
-        dim = _posterior(z, g[:, i], np.asarray(p["lengthscales"]), float(p["signal_variance"]),
-                         float(p["noise_variance"]), float(p.get("log_marginal_likelihood", float("nan"))), k)
-        dims.append(dim)
+        dims.append(_posterior(z, g[:, i], np.asarray(p["lengthscales"]), float(p["signal_variance"]),
+                               float(p["noise_variance"]), float(p.get("log_marginal_likelihood", float("nan")))))
     digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
     return GPError(Path(path), digest, (*states, *inputs), z, tuple(dims), 0.0, seed)
 

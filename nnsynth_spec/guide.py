@@ -23,7 +23,6 @@ the encoded 2 x 128 classifier reaches 99 % in about 5 s (docs/guide.md).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -34,11 +33,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from .abstraction import regridded
 from .datafile import read_columns
 from .engine import Problem, SynthesisResult, synthesize, window_candidates
 from .margin import Margin, margin
-from .model import Model, format_model, grid_count, model_from_text
-from .spec import Spec, spec_from_text, format_spec
+from .model import Model, grid_count
+from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
 
@@ -282,11 +282,7 @@ def lift(net: PolicyNet, problem: Problem, controller: Sequence[np.ndarray], *, 
 
 def coarsened(model: Model, spec: Spec, factor: int) -> tuple[Model, Spec]:
     """The model with every state dimension's cells divided by ``factor`` (at least 1 cell)."""
-    states = tuple(dataclasses.replace(s, grid=dataclasses.replace(
-        s.grid, kind="cells", value=float(max(1, grid_count(s) // factor)))) for s in model.states)
-    m = model_from_text(format_model(dataclasses.replace(model, states=states)),
-                        path=str(model.source.path) if model.source else "<coarse>")
-    return m, spec_from_text(format_spec(spec), m)
+    return regridded(model, spec, [max(1, grid_count(s) // factor) for s in model.states])
 
 
 StoppingRule = Callable[[SynthesisResult], bool]

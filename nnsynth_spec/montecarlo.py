@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
+import torch
 from scipy import stats
 
 from .abstraction import UniformGrid
@@ -155,8 +156,6 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
         u = actions[act]
         mean, sd = f(x, u), sigma
         if gp is not None:
-            import torch
-
             mu, var = gp.predict(torch.as_tensor(np.concatenate([x, u], axis=1), dtype=torch.float64))
             mean, sd = mean + mu.numpy(), np.sqrt(sigma ** 2 + var.numpy())
         x = np.where(inside[:, None], mean + sd * rng.standard_normal(x.shape), x)

@@ -23,6 +23,7 @@ from .abstraction import UniformGrid
 from .automaton import Automaton, to_automaton
 from .certificate import sha256, unpack_controller
 from .diagnostics import InputFileError
+from .formula import to_source as format_formula
 from .model import Model, load_model
 from .montecarlo import rollout
 from .spec import Spec, load_spec
@@ -325,7 +326,7 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
     sections = [
         ("Inputs", [("model", f"{files['model']['path']} (sha256 {files['model']['sha256'][:16]}…)"),
                     ("spec", f"{files['spec']['path']} (sha256 {files['spec']['sha256'][:16]}…)"),
-                    ("formula", spec.formula.source_text() if hasattr(spec.formula, "source_text") else str(spec.formula)),
+                    ("formula", format_formula(spec.formula)),
                     ("threshold", f"probability >= {p:g} {which}"),
                     ("states", ", ".join(f"{s.name} in [{s.lo:g}, {s.hi:g}] step {st:g}"
                                          for s, st in zip(model.states, model.state_steps))),

@@ -137,7 +137,7 @@ def verify(path: Path | str, progress: Progress | None = None) -> Verification:
                  f"{p} was changed since the certificate was written (sha256 {digest[:12]}..., "
                  f"certificate says {str(entry['sha256'])[:12]}...)"):
             resolved[name] = p
-    if not all(k in resolved for k in ("model", "spec", "controller")) or len(resolved) < len(v.checks):
+    if not v.ok:  # a file missing or changed: nothing below can be re-derived from it
         return v
 
     model = load_model(resolved["model"])

@@ -26,11 +26,15 @@ def _random_controller(problem, rng):
                  for t in range(problem.spec.horizon))
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_centre_evaluation_is_the_engines(case):
+def _case_model(case):
     _, template, cutoff, spec_text = case
     model = model_from_text(template.format(cutoff=cutoff))
-    spec = spec_from_text(spec_text + "\n", model)
+    return model, spec_from_text(spec_text + "\n", model)
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_centre_evaluation_is_the_engines(case):
+    model, spec = _case_model(case)
     problem = Problem(model, spec)
     ab = Abstraction.build(model, spec)
     rng = np.random.default_rng(0)
@@ -80,9 +84,7 @@ def test_interval_kernel_holds_every_mean_of_the_cell(template, seed):
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_bound_lies_below_the_centre_value_and_above_the_plain_bound(case):
-    _, template, cutoff, spec_text = case
-    model = model_from_text(template.format(cutoff=cutoff))
-    spec = spec_from_text(spec_text + "\n", model)
+    model, spec = _case_model(case)
     problem = Problem(model, spec)
     controller = synthesize(model, spec, problem=problem).controller
     ab = Abstraction.build(model, spec)

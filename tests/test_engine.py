@@ -166,6 +166,12 @@ def test_ties_go_to_the_lowest_action_index():
     assert all(np.all(c == 0) for c in result.controller)
 
 
+def _plane_reach_avoid():
+    model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
+    return model, spec_from_text("region goal = x1 in [2, 3] & x2 in [1, 3]\nregion obst = x1 in [1, 2] & x2 in [0, 1]\n"
+                                 "require !obst U[0,3] goal\nprobability >= 0.5\n", model)
+
+
 def test_preferred_actions_are_kept_where_they_tie():
     model = model_from_text("model flat\nstate x in [0, 3] step 1\ninput u in [0, 1] step 0.5\n"
                             "dynamics { x' = x }\nnoise gaussian std 0.5\n")
@@ -182,9 +188,7 @@ def test_preferred_actions_are_kept_where_they_tie():
 def test_preferred_actions_cost_at_most_the_tie_tolerance(k, seed):
     from nnsynth_spec.engine import TIE_TOLERANCE
 
-    model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
-    spec = spec_from_text("region goal = x1 in [2, 3] & x2 in [1, 3]\nregion obst = x1 in [1, 2] & x2 in [0, 1]\n"
-                          "require !obst U[0,3] goal\nprobability >= 0.5\n", model)
+    model, spec = _plane_reach_avoid()
     problem = Problem(model, spec)
     rng = np.random.default_rng(seed)
     cand = rng.integers(0, model.n_inputs, size=(spec.horizon, problem.n_cells, k))
@@ -223,9 +227,7 @@ def test_preferred_actions_are_checked():
 @settings(max_examples=25)
 @given(st.integers(1, 3), st.integers(0, 2**31 - 1))
 def test_exhaustive_dominates_any_local_search(k, seed):
-    model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
-    spec = spec_from_text("region goal = x1 in [2, 3] & x2 in [1, 3]\nregion obst = x1 in [1, 2] & x2 in [0, 1]\n"
-                          "require !obst U[0,3] goal\nprobability >= 0.5\n", model)
+    model, spec = _plane_reach_avoid()
     problem = Problem(model, spec)
     full = synthesize(model, spec, problem=problem)
     rng = np.random.default_rng(seed)
