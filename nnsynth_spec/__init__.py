@@ -6,28 +6,42 @@ The public API. Load a model and its specification; every user mistake raises a 
     from nnsynth_spec import load_model, load_spec
     model = load_model("models/robot2d/robot2d.nnm")
     spec = load_spec("models/robot2d/reach-avoid.ltl", model)
+
+Names are imported on first use (PEP 562), so that ``import nnsynth_spec`` — and the command line's
+start-up, which an interrupt may hit — does not load torch until something needs it.
 """
 
-from .diagnostics import (
-    Diagnostic, DiagnosticWarning, DomainError, InputFileError, ModelError, SpecError, SyntaxDiagnostic,
-)
-from .model import Model, format_model, load_model, model_from_text
-from .spec import Region, Spec, Threshold, format_spec, load_spec, spec_from_text
-from .semantics import holds
-from .automaton import Automaton, to_automaton
-from .engine import Problem, SynthesisResult, evaluate_policy
-from .guide import GuidedResult
-from .synthesis import synthesize
-from .certificate import Certificate, certify
-from .verify import Verification, verify
-from .syntax import parse_expression, parse_formula
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 from .version import __version__
 
-__all__ = [
-    "Diagnostic", "DiagnosticWarning", "DomainError", "InputFileError", "ModelError", "SpecError",
-    "SyntaxDiagnostic", "Model", "Spec", "Region", "Threshold", "load_model", "load_spec",
-    "model_from_text", "spec_from_text", "format_model", "format_spec", "parse_expression",
-    "parse_formula", "holds", "to_automaton", "Automaton", "synthesize", "evaluate_policy", "Problem",
-    "SynthesisResult", "GuidedResult", "certify", "Certificate", "verify", "Verification", "__version__",
-]
+_WHERE = {
+    "Diagnostic": "diagnostics", "DiagnosticWarning": "diagnostics", "DomainError": "diagnostics",
+    "InputFileError": "diagnostics", "ModelError": "diagnostics", "SpecError": "diagnostics",
+    "SyntaxDiagnostic": "diagnostics",
+    "Model": "model", "format_model": "model", "load_model": "model", "model_from_text": "model",
+    "Region": "spec", "Spec": "spec", "Threshold": "spec", "format_spec": "spec", "load_spec": "spec",
+    "spec_from_text": "spec",
+    "holds": "semantics", "Automaton": "automaton", "to_automaton": "automaton",
+    "Problem": "engine", "SynthesisResult": "engine", "evaluate_policy": "engine",
+    "GuidedResult": "guide", "synthesize": "synthesis", "Certificate": "certificate", "certify": "certificate",
+    "Verification": "verify", "verify": "verify", "parse_expression": "syntax", "parse_formula": "syntax",
+}
+
+__all__ = [*_WHERE, "__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module 'nnsynth_spec' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -26,7 +26,8 @@ from typing import Sequence
 import numpy as np
 
 from . import formula as L
-from .diagnostics import DiagnosticWarning
+from .diagnostics import DiagnosticWarning, ResourceError
+from .limits import MAX_PARTIAL_REGIONS
 from .model import Model, format_model, grid_count, model_from_text
 from .spec import Region, Spec, format_spec, spec_from_text
 
@@ -152,6 +153,10 @@ class Labelling:
 def expand_masks(inside: int, partial: int) -> list[int]:
     """``inside`` combined with every subset of the ``partial`` bits."""
     bits = [b for b in range(MAX_REGIONS + 1) if partial >> b & 1]
+    if len(bits) > MAX_PARTIAL_REGIONS:  # 2^bits letters: refused before they are listed
+        raise ResourceError(f"a cell lies partly inside {len(bits)} regions: its {2 ** len(bits):,} possible "
+                            f"letters are more than the 2^{MAX_PARTIAL_REGIONS} nnsynth follows", None,
+                            code="E604", hint="align the regions with the grid (W303 names the unaligned ones)")
     out = []
     for k in range(1 << len(bits)):
         m = inside

@@ -25,6 +25,8 @@ import networkx as nx
 import numpy as np
 
 from . import formula as L
+from .diagnostics import ResourceError
+from .limits import MAX_AUTOMATON_LETTERS, MAX_AUTOMATON_STATES, MAX_MINIMIZE_ENTRIES
 
 TRUE = L.Const(True)
 FALSE = L.Const(False)
@@ -342,19 +344,21 @@ class _Residuals:
 # The automaton
 
 
-class AutomatonTooLarge(Exception):
-    pass
+class AutomatonTooLarge(ResourceError):
+    """The formula's automaton exceeds a cap of :mod:`nnsynth_spec.limits` (E604): raised as soon as
+    the construction passes it, before the states or tables beyond it exist."""
 
 
 def _minimize(tables: list[np.ndarray], state_bits: list[np.ndarray], accepting: np.ndarray) -> np.ndarray:
     """Moore partition refinement; returns the class of every state (class 0 holds state 0).
 
-    States are compared on every letter over the regions the automaton reads (up to 2^14 letters);
-    beyond that, on their own tables only (sound: never merges states that differ)."""
+    States are compared on every letter over the regions the automaton reads (up to 2^14 letters,
+    and MAX_MINIMIZE_ENTRIES states x letters); beyond that, on their own tables only (sound: never
+    merges states that differ)."""
     n = len(tables)
     used = sorted({int(b) for bits in state_bits for b in bits})
     position = {b: j for j, b in enumerate(used)}
-    if len(used) <= 14:
+    if len(used) <= 14 and n << len(used) <= MAX_MINIMIZE_ENTRIES:
         letters = np.arange(1 << len(used), dtype=np.int64)  # bit j: region used[j]
         full = np.empty((n, letters.size), dtype=np.int64)
         for s in range(n):
@@ -362,30 +366,67 @@ def _minimize(tables: list[np.ndarray], state_bits: list[np.ndarray], accepting:
             for i, bit in enumerate(state_bits[s]):
                 local |= ((letters >> position[int(bit)]) & 1) << i
             full[s] = tables[s][local]
-        rows = lambda cls: np.column_stack([cls, cls[full]])  # noqa: E731
-    else:
-        width = max(t.size for t in tables)
-        padded = np.full((n, width), -1, dtype=np.int64)
-        for s, t in enumerate(tables):
-            padded[s, :t.size] = t
-        ident = np.array([hash(tuple(b.tolist())) for b in state_bits], dtype=np.int64)
-
-        def rows(cls: np.ndarray) -> np.ndarray:
-            mapped = np.where(padded >= 0, cls[np.maximum(padded, 0)], -1)
-            return np.column_stack([cls, ident, mapped])
-
-    cls = accepting.astype(np.int64)
-    while True:
-        _, new = np.unique(rows(cls), axis=0, return_inverse=True)
-        new = new.reshape(-1)
-        if len(np.unique(new)) == len(np.unique(cls)):
-            break
-        cls = new
+        rows = full.tolist()
+        keys: list = [bool(a) for a in accepting.tolist()]
+    else:  # own tables: states that read other regions never share a class
+        rows = [t.tolist() for t in tables]
+        keys = [(bool(a), tuple(b.tolist())) for a, b in zip(accepting.tolist(), state_bits)]
+    cls = _refine(rows, keys)
     # renumber classes in order of first appearance so that the initial state is class 0
     order: dict[int, int] = {}
-    for c in cls.tolist():
+    for c in cls:
         order.setdefault(c, len(order))
-    return np.array([order[c] for c in cls.tolist()], dtype=np.int64)
+    return np.array([order[c] for c in cls], dtype=np.int64)
+
+
+def _refine(rows: list[list[int]], keys: list) -> list[int]:
+    """The coarsest partition of the states that separates different ``keys`` and in which the states
+    of a class reach the same classes on every column of ``rows`` (Moore's refinement).
+
+    A worklist version: a round recomputes the signatures (successor classes) of the predecessors of
+    the states whose class changed in the round before, and nothing else, so a chain of n states
+    (what every bounded operator unrolls into) costs O(n), not the O(n^2) of recomputing every state
+    each round. Invariant: at the start of a round, the members of a class that the round does not
+    touch share one signature (``sig[c]``); a split moves only touched states to new classes."""
+    n = len(rows)
+    ids: dict = {}
+    cls = [ids.setdefault(k, len(ids)) for k in keys]
+    n_cls = len(ids)
+    size = [0] * (n + 1)
+    for c in cls:
+        size[c] += 1
+    sig: list[tuple[int, ...] | None] = [None] * (n + 1)
+    preds: list[list[int]] = [[] for _ in range(n)]
+    for s, row in enumerate(rows):
+        for t in set(row):
+            preds[t].append(s)
+    touched: Iterable[int] = range(n)
+    while True:
+        groups: dict[tuple[int, tuple[int, ...]], list[int]] = {}
+        for s in touched:
+            groups.setdefault((cls[s], tuple([cls[t] for t in rows[s]])), []).append(s)
+        by_class: dict[int, list[tuple[tuple[int, ...], list[int]]]] = {}
+        for (c, signature), members in groups.items():
+            by_class.setdefault(c, []).append((signature, members))
+        changed: list[int] = []
+        for c, parts in by_class.items():
+            if size[c] > sum(len(m) for _, m in parts):  # untouched members keep c and their signature
+                keep = next((j for j, (signature, _) in enumerate(parts) if signature == sig[c]), -1)
+            else:
+                keep = max(range(len(parts)), key=lambda j: len(parts[j][1]))
+                sig[c] = parts[keep][0]
+            for j, (signature, members) in enumerate(parts):
+                if j == keep:
+                    continue
+                for s in members:
+                    cls[s] = n_cls
+                size[n_cls], sig[n_cls] = len(members), signature
+                size[c] -= len(members)
+                n_cls += 1
+                changed += members
+        if not changed:
+            return cls
+        touched = {p for s in changed for p in preds[s]}
 
 
 class Automaton:
@@ -399,7 +440,7 @@ class Automaton:
     """
 
     def __init__(self, formula: L.Formula, regions: Sequence[str] | None = None,
-                 max_states: int = 200_000) -> None:
+                 max_states: int = MAX_AUTOMATON_STATES, max_letters: int = MAX_AUTOMATON_LETTERS) -> None:
         start = normalize(formula)
         self.regions: tuple[str, ...] = tuple(regions) if regions is not None else tuple(sorted(atoms(start)))
         order = {r: i for i, r in enumerate(self.regions)}
@@ -412,9 +453,17 @@ class Automaton:
         tables: list[np.ndarray] = []
         state_atoms: list[tuple[str, ...]] = []
         s = 0
+        letters_so_far = 0
+        span = getattr(formula, "span", None)
         while s < len(nodes):
             n = nodes[s]
             mine = tuple(sorted(bdd.atoms(n), key=order.__getitem__))
+            letters_so_far += 1 << len(mine)  # checked before the row exists: 2^|atoms| entries
+            if letters_so_far > max_letters:
+                raise AutomatonTooLarge(
+                    f"the formula's automaton needs more than {max_letters:,} transitions (state {s} alone "
+                    f"reads {len(mine)} regions: {2 ** len(mine):,} letters)", span, code="E604",
+                    hint="use fewer regions in one obligation, or combine regions into one")
             row = np.empty(1 << len(mine), dtype=np.int64)
             for m in range(1 << len(mine)):
                 letter = frozenset(a for i, a in enumerate(mine) if m >> i & 1)
@@ -422,8 +471,10 @@ class Automaton:
                 if g not in ids:
                     if len(nodes) >= max_states:
                         raise AutomatonTooLarge(
-                            f"the automaton has more than {max_states} states; simplify the formula or "
-                            "shorten its intervals")
+                            f"the formula's automaton has more than {max_states:,} states, the most nnsynth "
+                            "builds", span, code="E604",
+                            hint="shorten the intervals of its temporal operators (each step of F[0,k] or "
+                                 "G[0,k] is a state), or nest fewer of them")
                     ids[g] = len(nodes)
                     nodes.append(g)
                 row[m] = ids[g]
@@ -570,6 +621,13 @@ def to_automaton(spec_or_formula, regions: Sequence[str] | None = None) -> Autom
     formula = getattr(spec_or_formula, "formula", spec_or_formula)
     if regions is None and hasattr(spec_or_formula, "region_names"):
         regions = spec_or_formula.region_names
+    return _automaton_of(formula, None if regions is None else tuple(regions))
+
+
+@functools.lru_cache(maxsize=8)
+def _automaton_of(formula: L.Formula, regions: tuple[str, ...] | None) -> Automaton:
+    """One construction per formula and regions: a run builds the automaton for its plan, its problem,
+    its certificate and its report (an automaton is never changed after it is built)."""
     return Automaton(formula, regions)
 
 

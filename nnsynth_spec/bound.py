@@ -29,6 +29,7 @@ from .automaton import Automaton, to_automaton
 from .gp import GPError, of_model as gp_of_model
 from .interval import Interval, enclose
 from .kernel import Window, interval_window_probabilities, window_probabilities
+from .limits import check_refine
 from .model import Model, grid_count
 from .product import Product
 from .spec import Spec
@@ -273,6 +274,7 @@ def interval_bound(model: Model, spec: Spec, controller: Sequence[np.ndarray], r
                    ) -> tuple[np.ndarray, np.ndarray]:
     """(V_lo, plain) per cell of the synthesis grid: with ``refine`` > 1 each cell is split that many
     ways per dimension, the controller inherited, and a cell's bound is the least of its parts'."""
+    check_refine(model, refine)  # E607 before the refined grid exists
     coarse = abstraction or Abstraction.build(model, spec)
     if refine == 1:
         ev = evaluate(coarse, controller, "interval", progress)

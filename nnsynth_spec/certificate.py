@@ -19,7 +19,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -29,17 +28,19 @@ from typing import Any, Callable
 import numpy as np
 
 from .bound import Abstraction, interval_bound
+from .files import atomic_write, atomic_write_text
 from .margin import Margin, margin
 from .model import Model
-from .montecarlo import simulate
+from .montecarlo import CONFIDENCE as MC_CONFIDENCE, simulate
 from .spec import Spec
 from .version import __version__
 
 Progress = Callable[[str, int, int], None]
 
 SCHEMA = "nnsynth-certificate"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 DEFAULT_SAMPLES = 10_000
+
 CERTIFICATE_FILE = "certificate.json"
 CONTROLLER_FILE = "controller.npz"
 
@@ -90,23 +91,52 @@ def unpack_controller(psi: np.ndarray, live: np.ndarray) -> tuple[tuple[np.ndarr
 
 
 def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: bool, seconds: float) -> dict:
+    """The margin as the certificate states it: every number of ς, where L_f came from, the verdict
+    (which only a sound ς can carry, :attr:`Margin.sound`) and a reason in words."""
     holds = mg.holds(v, p)
     which = "V_min" if everywhere else "V_avg"
     lam = mg.needed_diameter(v, p)
     cells = mg.needed_cells(v, p, model)
-    if holds:
+    if mg.declared and mg.lipschitz_derived is not None:
+        source = "declared" if not mg.refuted else "derived (the declared value is below the sound bound)"
+    else:
+        source = "declared" if mg.declared else "derived"
+    if mg.value is None:
+        reason = f"unavailable: no sound L_f ({mg.unavailable}); declare one with --lipschitz to see ς"
+    elif holds:
         reason = f"{which} {v:.6f} >= p + ς = {p:g} + {mg.value:.4g}"
+    elif not mg.sound:
+        why = (f"it rests on a declared L_f that nnsynth cannot check ({mg.unavailable})" if mg.unavailable
+               else "L_τ is estimated, not a proven bound, for a GP model error")
+        reason = f"ς = {mg.value:.4g} for information only: {why}"
     elif v <= p:
         reason = f"{which} {v:.6f} does not exceed p = {p:g}: no margin can hold"
     else:
         reason = (f"{which} {v:.6f} < p + ς = {p:g} + {mg.value:.4g}" + (" (ς >= 1: vacuous)" if mg.vacuous else "")
-                  + f"; it would need λ <= {lam:.3g}, about {cells:.3g} cells")
+                  + (f"; it would need λ <= {lam:.3g}, about {cells:.3g} cells" if lam is not None else ""))
+    if mg.refuted:
+        reason += (f"; the declared L_f = {mg.lipschitz_declared:.6g} is below the sound bound "
+                   f"{mg.lipschitz_derived:.6g}, which ς uses instead")
     return {"lambda": mg.cell_diameter, "horizon": mg.horizon, "measure": mg.measure,
-            "lipschitz_f": mg.lipschitz_f, "lipschitz_declared": mg.lipschitz_declared, "l_tau": mg.l_tau,
-            "value": mg.value, "vacuous": mg.vacuous, "estimated": mg.estimated, "compared": which,
-            "needed_lambda": lam,
+            "lipschitz_f": mg.lipschitz_f, "lipschitz_source": source,
+            "lipschitz_declared": mg.lipschitz_declared, "lipschitz_derived": mg.lipschitz_derived,
+            "lipschitz_unavailable": mg.unavailable, "sound": mg.sound,
+            "l_tau": mg.l_tau, "value": mg.value, "vacuous": mg.vacuous, "estimated": mg.estimated,
+            "compared": which, "needed_lambda": lam,
             "needed_cells": None if math.isinf(cells) else cells, "verdict": bool(holds), "reason": reason,
             "seconds": seconds}
+
+
+def monte_carlo_section(mc: Any, samples: int, seed: int, p: float) -> dict:
+    """The Monte Carlo run as the certificate states it; with ``samples`` 0 (``--mc 0``) a section
+    that says no run was made, so that a removed section cannot pass for one that was never there."""
+    if mc is None:
+        return {"samples": 0, "successes": None, "seed": seed, "confidence": MC_CONFIDENCE, "ci_low": None,
+                "ci_high": None, "v_lo_sample_mean": None, "consistent": None, "supports_threshold": None,
+                "seconds": 0.0}
+    return {"samples": mc.samples, "successes": mc.successes, "seed": mc.seed, "confidence": mc.confidence,
+            "ci_low": mc.ci_low, "ci_high": mc.ci_high, "v_lo_sample_mean": mc.v_lo_sample_mean,
+            "consistent": True, "supports_threshold": bool(mc.ci_low >= p), "seconds": mc.seconds}
 
 
 def interval_section(v_lo: np.ndarray, plain: np.ndarray, init_mask: np.ndarray, p: float, everywhere: bool,
@@ -180,10 +210,7 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
         "v_avg": float(v_init[mask].mean()), "v_min": float(v_init[mask].min()), "v_max": float(v_init[mask].max()),
         "margin": margin_s,
         "interval": interval_s,
-        "monte_carlo": None if mc is None else {
-            "samples": mc.samples, "successes": mc.successes, "seed": mc.seed, "confidence": mc.confidence,
-            "ci_low": mc.ci_low, "ci_high": mc.ci_high, "v_lo_sample_mean": mc.v_lo_sample_mean,
-            "consistent": True, "supports_threshold": bool(mc.ci_low >= p), "seconds": mc.seconds},
+        "monte_carlo": monte_carlo_section(mc, samples, seed, p),
         "certified": certified,
         "verdict": "certified" if certified else "not certified",
         "reason": reason,
@@ -192,25 +219,6 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
     if getattr(best, "candidates", None) is not None:  # a guided run's windows (export --actions guided)
         arrays["candidates"] = np.asarray(best.candidates, dtype=np.int32)
     return Certificate(data, arrays, {} if ab.gp is None else {"error": ab.gp.path})
-
-
-def _atomic_write(path: Path, write: Callable[[Any], None], binary: bool) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a text file whole or not at all."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda fh: fh.write(text), binary=False)
 
 
 def _relative(target: Path, folder: Path) -> str:
@@ -231,10 +239,10 @@ def write(cert: Certificate, folder: Path | str, model_path: Path | str, spec_pa
     # that an interruption leaves no certificate rather than a wrong one
     out.unlink(missing_ok=True)
     ctrl = folder / CONTROLLER_FILE
-    _atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **cert.arrays), binary=True)
+    atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **cert.arrays), binary=True)
     files = {"model": Path(model_path), "spec": Path(spec_path), **cert.inputs, **(extra_files or {})}
     data = dict(cert.data)
     data["files"] = {name: {"path": _relative(p, folder), "sha256": sha256(p)} for name, p in files.items()}
     data["files"]["controller"] = {"path": CONTROLLER_FILE, "sha256": sha256(ctrl)}
-    _atomic_write(out, lambda fh: fh.write(json.dumps(data, indent=2) + "\n"), binary=False)
+    atomic_write(out, lambda fh: fh.write(json.dumps(data, indent=2, allow_nan=False) + "\n"), binary=False)
     return out

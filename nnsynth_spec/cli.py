@@ -7,10 +7,14 @@ Exit codes: 0 certified (verify: every check passed and the verdict is certified
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import os
 import sys
+import tempfile
 import time
+import warnings
 import traceback
 from pathlib import Path
 from typing import Sequence, TextIO
@@ -67,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     ver.add_argument("certificate", metavar="CERT", help="a certificate.json written by nnsynth-check")
     ver.add_argument("--json", action="store_true", help="print the checks as JSON")
+    ver.add_argument("--root", action="append", default=[], metavar="DIR",
+                     help="a folder whose files the certificate may name, besides its own folder's tree and "
+                          "the current directory's (repeatable)")
     ver.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
 
     rep = sub.add_parser(
@@ -84,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
                      "middle cell), e.g. --at T3=20,T4=20")
     rep.add_argument("--trajectories", type=_count, default=30, metavar="N",
                      help="closed-loop trajectories drawn (default 30)")
-    rep.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the drawn trajectories")
+    rep.add_argument("--seed", type=_seed, default=0, metavar="S", help="seed of the drawn trajectories")
     rep.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
 
     exp = sub.add_parser(
@@ -101,6 +108,8 @@ def _parser() -> argparse.ArgumentParser:
     exp.add_argument("--actions", choices=("all", "guided", "controller"),
                      help="every input grid point (default without --controller), the guided run's windows, "
                           "or the certificate's controller: its Markov chain (default with --controller)")
+    exp.add_argument("--max-memory", metavar="SIZE", type=parse_size,
+                     help="memory budget, e.g. 8G or 512M (default: half of the available memory)")
     exp.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
     return p
 
@@ -178,9 +187,12 @@ def _spec_and_model(path: Path, given_model: str | None) -> tuple[Spec, Model, P
 
 
 def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    from .limits import check_sizes
+
     path = _existing(args.file)
     if _is_spec(path):
         spec, model, model_path = _spec_and_model(path, args.model)
+        check_sizes(model, spec)  # the documented caps (E601-E603): a file no run could take is refused
         _print_warnings(model.warnings + spec.warnings, err)
         out.write(render_spec(spec, model, path, model_path))
     else:
@@ -188,6 +200,7 @@ def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
             raise InputFileError(f"{path} is a model; --model is for specifications",
                                  hint="drop --model, or give a .ltl file", code="E003")
         model = load_model(path)
+        check_sizes(model)
         _print_warnings(model.warnings, err)
         out.write(render_model(model, path))
     return EXIT_OK
@@ -196,7 +209,11 @@ def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 def cmd_automaton(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     path = _existing(args.spec)
     spec, model, _ = _spec_and_model(path, args.model)
-    automaton = to_automaton(spec)
+    from .limits import check_sizes, default_memory_budget, plan_automaton
+
+    # the caps and the automaton's (E601-E604); the labels of every cell must fit in memory (E605)
+    check_sizes(model, spec)
+    automaton = to_automaton(spec) if args.dot else plan_automaton(model, spec, default_memory_budget()).automaton
     if args.dot:
         out.write(automaton.to_dot(name=f"{path.stem}"))
         return EXIT_OK
@@ -281,16 +298,16 @@ def _run_parser() -> argparse.ArgumentParser:
                    help="search every input grid point (the AMYTISS-equivalent baseline) instead of the "
                         "NN-guided synthesis")
     g = p.add_argument_group("guided synthesis (defaults: the model's guide block)")
-    g.add_argument("--local-actions", type=int, metavar="I", help="grid points per input dimension around "
+    g.add_argument("--local-actions", type=_positive, metavar="I", help="grid points per input dimension around "
                    "the network's action")
-    g.add_argument("--iterations", type=int, metavar="K", help="the most lift/update/project rounds")
-    g.add_argument("--epochs", type=int, help="expert epochs per Update")
+    g.add_argument("--iterations", type=_positive, metavar="K", help="the most lift/update/project rounds")
+    g.add_argument("--epochs", type=_positive, help="expert epochs per Update")
     g.add_argument("--hidden", type=_widths, metavar="W,W", help="hidden layer widths, e.g. 128,128")
-    g.add_argument("--batch-size", type=int, metavar="B", help="training batch size")
-    g.add_argument("--learning-rate", type=float, metavar="LR")
-    g.add_argument("--seed", type=int, help="seed of the network's initialisation and training")
+    g.add_argument("--batch-size", type=_positive, metavar="B", help="training batch size")
+    g.add_argument("--learning-rate", type=_positive_float, metavar="LR")
+    g.add_argument("--seed", type=_seed, help="seed of the network's initialisation and training")
     g.add_argument("--expert", metavar="CSV", help="expert trajectories (traj,t,<states>,<inputs>)")
-    g.add_argument("--lift-epochs", type=int, metavar="E", help="the most epochs of a Lift (it ends earlier "
+    g.add_argument("--lift-epochs", type=_count, metavar="E", help="the most epochs of a Lift (it ends earlier "
                    "once the network reproduces 99%% of the controller; default 100)")
     c = p.add_argument_group("certificate (docs/certificate.md)")
     c.add_argument("--out", metavar="DIR", help="where certificate.json and controller.npz go "
@@ -299,9 +316,10 @@ def _run_parser() -> argparse.ArgumentParser:
                    help="split each cell K ways per dimension for the interval bound (default auto: the "
                         "largest K <= 4 that keeps the verification grid within 10000 cells)")
     c.add_argument("--mc", type=_count, default=10_000, metavar="N", help="Monte Carlo trajectories (default 10000; 0: none)")
-    c.add_argument("--mc-seed", type=int, default=0, metavar="S", help="seed of the Monte Carlo run")
-    c.add_argument("--lipschitz", type=float, metavar="L", help="declare L_f for the margin instead of bounding it "
-                   "(flagged as declared in the certificate)")
+    c.add_argument("--mc-seed", type=_seed, default=0, metavar="S", help="seed of the Monte Carlo run")
+    c.add_argument("--lipschitz", type=_positive_float, metavar="L",
+                   help="declare L_f > 0 for the margin: a claim, checked against the sound bound nnsynth "
+                        "derives (used for ς only when at least that bound; docs/certificate.md)")
     c.add_argument("--no-report", action="store_true", help="do not write report.html beside the certificate")
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
     p.add_argument("--junit", metavar="FILE", help="write the verdicts as JUnit XML (docs/ci.md)")
@@ -322,6 +340,30 @@ def _widths(text: str) -> tuple[int, ...]:
     if not widths or any(w < 1 for w in widths):
         raise argparse.ArgumentTypeError(f"widths must be positive: {text!r}")
     return widths
+
+
+def _positive(text: str) -> int:
+    n = _count(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError("a whole number >= 1")
+    return n
+
+
+def _seed(text: str) -> int:
+    n = _count(text)
+    if n >= 1 << 63:
+        raise argparse.ArgumentTypeError(f"a seed is below 2^63, not {text}")
+    return n
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"a finite number > 0, not {text}")
+    return value
 
 
 def _count(text: str) -> int:
@@ -368,19 +410,47 @@ def parse_size(text: str) -> int:
         value = float(t[:-1] if unit else t)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a size: {text!r} (write e.g. 8G or 512M)") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"a size must be positive, not {text!r}")
-    return int(value * units[unit])
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"a size is a finite number > 0, not {text!r}")
+    size = value * units[unit]
+    if size > 1 << 60:
+        raise argparse.ArgumentTypeError(f"{text!r} is more memory than any machine has")
+    return max(1, int(size))
+
+
+def check_output_folder(folder: Path, option: str) -> None:
+    """Refuse, before any work, an output folder that is a file or cannot be written (E010)."""
+    hint = f"give {option} a folder you can write to"
+    for p in (folder, *folder.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise InputFileError(f"{option} {folder}: {p} is a file, not a folder", code="E010", hint=hint)
+            break
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=folder, prefix=".nnsynth-probe-", delete=True)
+        probe.close()
+    except OSError as exc:
+        raise InputFileError(f"{option} {folder} cannot be written: {exc.strerror or exc}", code="E010",
+                             hint=hint) from None
+
+
+def check_output_file(path: Path, option: str) -> None:
+    """Refuse, before any work, an output file that is a folder or whose folder cannot be written."""
+    if path.is_dir():
+        raise InputFileError(f"{option} {path} is a folder, not a file", code="E010",
+                             hint=f"give {option} a file name")
+    check_output_folder(path.parent if str(path.parent) else Path("."), option)
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .console import Reporter
-    from .engine import NonFiniteDynamics, ProblemTooLarge
+    from .engine import NonFiniteDynamics
 
     reporter = Reporter.for_stream(err, args.quiet or args.json)
     try:
         return _run(args, out, err, reporter)
-    except (ProblemTooLarge, NonFiniteDynamics) as exc:
+    except NonFiniteDynamics as exc:  # (the engine's ProblemTooLarge is a coded Diagnostic: E605)
         _junit_error(args, str(exc))
         print(f"error: {exc}", file=err)
         return EXIT_BAD_INPUT
@@ -396,24 +466,37 @@ def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
 def _junit_error(args: argparse.Namespace, message: str) -> None:
     if getattr(args, "junit", None):
-        from .certificate import atomic_write_text
+        from .files import atomic_write_text
         from .junit import error_junit
 
-        atomic_write_text(Path(args.junit), error_junit(args.model, args.spec, message))
+        try:
+            atomic_write_text(Path(args.junit), error_junit(args.model, args.spec, message))
+        except OSError:  # the --junit path itself is what was wrong (E010): the error says so
+            pass
 
 
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     from .certificate import atomic_write_text, certify, write
     from .console import render_run, render_summary
     from .engine import Problem
+    from .limits import default_memory_budget, plan_run
     from .synthesis import synthesize
 
     t_start = time.perf_counter()
     progress = reporter.progress
     with reporter.phase("parse"):
         _check_device(args.device)
+        folder = Path(args.out) if args.out else default_out(args.model, args.spec)
+        check_output_folder(folder, "--out")
+        if args.junit:
+            check_output_file(Path(args.junit), "--junit")
         model = load_model(args.model)
         spec = load_spec(args.spec, model)
+        refine = auto_refine(model) if args.refine == "auto" else int(args.refine)
+        # every size against its cap and the memory budget, before anything large exists (E601-E607)
+        plan_run(model, spec, args.max_memory if args.max_memory is not None else default_memory_budget(),
+                 exhaustive=args.exhaustive, local_actions=args.local_actions, hidden=args.hidden,
+                 refine=refine, samples=args.mc)
         _print_warnings(model.warnings + spec.warnings, err)
         expert = Path(args.expert) if args.expert else None
         if expert is not None and not expert.is_file():
@@ -429,12 +512,12 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
             result = synthesize(model, spec, "guided", local_actions=args.local_actions,
                                 iterations=args.iterations, epochs=args.epochs, hidden=args.hidden,
                                 batch_size=args.batch_size, lift_epochs=args.lift_epochs,
-                                learning_rate=args.learning_rate, seed=args.seed, expert=expert, **common)
-    refine = auto_refine(model) if args.refine == "auto" else int(args.refine)
+                                learning_rate=args.learning_rate, seed=args.seed, expert=expert,
+                                lipschitz_f=args.lipschitz, **common)
+    del common, problem  # its tables and transition cache: the certificate builds its own (limits.plan_run)
     with reporter.phase("certificate (margin, interval bound, Monte Carlo)"):
         cert = certify(model, spec, result, refine=refine, samples=args.mc, seed=args.mc_seed,
                        lipschitz_f=args.lipschitz, progress=progress)
-    folder = Path(args.out) if args.out else default_out(args.model, args.spec)
     report_path = folder / "report.html"
     with reporter.phase("writing"):
         # what an earlier run left here no longer matches: a report must not outlive its certificate
@@ -448,7 +531,9 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         from .report import build, to_html
 
         with reporter.phase("report"):
-            atomic_write_text(report_path, to_html(build(cert_path, trajectories=30, seed=args.mc_seed)))
+            inputs = [Path(args.model), Path(args.spec), *extra.values(), *cert.inputs.values()]
+            roots = [Path(os.path.realpath(p)).parent for p in inputs]  # the run's own files
+            atomic_write_text(report_path, to_html(build(cert_path, trajectories=30, seed=args.mc_seed, roots=roots)))
     p = spec.threshold.p
     best = getattr(result, "result", result)
     measured = best.v_min if spec.threshold.everywhere else best.v_avg
@@ -477,7 +562,10 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
 def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .verify import verify
 
-    result = verify(args.certificate)
+    from .verify import default_roots
+
+    roots = (*default_roots(Path(args.certificate)), *(Path(r) for r in args.root))
+    result = verify(args.certificate, roots=roots)
     if args.json:
         out.write(json.dumps({"certificate": str(result.path), "ok": result.ok, "certified": result.certified,
                               "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in result.checks]},
@@ -508,7 +596,7 @@ def _held(text: str | None) -> dict[str, float] | None:
 
 
 def cmd_report(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .certificate import atomic_write_text
+    from .files import atomic_write_text
     from .report import build, to_html, to_markdown
 
     dims = [d.strip() for d in args.slice.split(",")] if args.slice else None
@@ -530,37 +618,49 @@ def cmd_report(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
 
 def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    import numpy as np
-
     from .certificate import sha256, unpack_controller
     from .export import build, write
-    from .verify import read_certificate
+    from .verify import default_roots, load_controller, read_certificate, resolve_file
 
+    from .limits import default_memory_budget, plan_export
+
+    check_output_file(Path(args.output), "--output")
     model = load_model(args.model)
     spec = load_spec(args.spec, model)
     actions = args.actions or ("controller" if args.controller else "all")
-    controller, candidates = None, "all"
+    # the caps, the automaton, the transitions, memory and disk (E601-E605, E608) before anything is built
+    budget = args.max_memory if args.max_memory is not None else default_memory_budget()
+    plan_export(model, spec, budget, actions_per_cell=None if actions == "all" else 1, output=Path(args.output))
+    controller, candidates, layers = None, "all", None
     if actions != "all":
         if not args.controller:
             raise InputFileError(f"--actions {actions} needs --controller CERT", code="E004",
                                  hint="give the certificate whose run it was")
         cert = Path(args.controller)
         data = read_certificate(cert)
+        roots = default_roots(cert)
         for name, given in (("model", Path(args.model)), ("spec", Path(args.spec))):
-            if data["files"][name]["sha256"] != sha256(given):
+            if name not in data["files"] or data["files"][name]["sha256"] != sha256(_existing(str(given))):
                 raise InputFileError(f"{given} is not the {name} the certificate {cert} was written for "
                                      "(its sha256 differs)", code="E004", hint="export the files it names")
-        with np.load(cert.parent / data["files"]["controller"]["path"]) as z:
-            arrays = {k: z[k] for k in z.files}
+        if "controller" not in data["files"]:
+            raise InputFileError(f"{cert} names no controller file", code="E004",
+                                 hint="export with the certificate of a run")
+        npz = resolve_file(cert.parent, data["files"]["controller"], "controller", roots)
+        H, N = spec.horizon, model.n_cells
+        arrays = load_controller(npz, {"controller": ((H, None, N), "iu"), "layers": ((H + 1, None), "iu"),
+                                       "v_init": ((N,), "f"), "v_lo": ((N,), "f"), "init_mask": ((N,), "b"),
+                                       "candidates": ((H, N, None), "iu")})
         if actions == "controller":
-            controller, _ = unpack_controller(arrays["controller"], arrays["layers"])
+            controller, layers = unpack_controller(arrays["controller"], arrays["layers"])
         elif "candidates" not in arrays:
             raise InputFileError(f"{cert} is of an exhaustive run: it has no guided windows", code="E004",
                                  hint="use --actions all or --actions controller")
         else:
             candidates = arrays["candidates"]
+            plan_export(model, spec, budget, actions_per_cell=int(candidates.shape[-1]), output=Path(args.output))
     t0 = time.perf_counter()
-    ex = build(model, spec, candidates, controller)
+    ex = build(model, spec, candidates, controller, layers)
     paths = write(ex, Path(args.output), args.format,
                   comment=f"nnsynth {__version__}: {args.model} x {args.spec}, {actions} actions")
     out.write(f"{', '.join(str(p) for p in paths)}: {ex.kind.upper()} with {ex.n_states} states, {ex.n_choices} choices, "
@@ -582,6 +682,14 @@ def _check_device(device: str) -> None:
         raise InputFileError(f"device {device!r} is not supported", hint="use cpu or cuda", code="E005")
 
 
+def _dispatch(args: argparse.Namespace, use_subcommand: bool, out: TextIO, err: TextIO) -> int:
+    if not use_subcommand:
+        return cmd_run(args, out, err)
+    commands = {"parse": cmd_parse, "automaton": cmd_automaton, "verify": cmd_verify, "report": cmd_report,
+                "export": cmd_export}
+    return commands[args.command](args, out, err)
+
+
 def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: TextIO | None = None) -> int:
     out = out or sys.stdout
     err = err or sys.stderr
@@ -590,30 +698,31 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
     first = next((a for a in argv if not a.startswith("-")), None)
     use_subcommand = first in SUBCOMMANDS or first is None
     try:
-        args = (_parser() if use_subcommand else _run_parser()).parse_args(argv)
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):  # argparse prints to sys.*
+            args = (_parser() if use_subcommand else _run_parser()).parse_args(argv)
     except SystemExit as exc:  # argparse: usage errors are bad input
         return EXIT_BAD_INPUT if exc.code not in (0, None) else EXIT_OK
     try:
-        if not use_subcommand:
-            return cmd_run(args, out, err)
-        if args.command == "parse":
-            return cmd_parse(args, out, err)
-        if args.command == "automaton":
-            return cmd_automaton(args, out, err)
-        if args.command == "verify":
-            return cmd_verify(args, out, err)
-        if args.command == "report":
-            return cmd_report(args, out, err)
-        if args.command == "export":
-            return cmd_export(args, out, err)
-        raise AssertionError(f"unhandled command {args.command}")
+        # numpy's and torch's warnings (overflow in a user's dynamics, ...) are not for users: every
+        # result they could concern is checked (finite dynamics, probabilities in [0, 1]) and reported
+        # in our words; --debug shows them
+        with warnings.catch_warnings():
+            if not debug:
+                warnings.simplefilter("ignore")
+            return _dispatch(args, use_subcommand, out, err)
     except Diagnostic as d:
         emit(d, err)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print("interrupted: stopped cleanly. Files are written whole or not at all; a certificate.json in "
-              "the output folder exists only once everything it names is complete.", file=err)
-        return 130
+        from .entry import INTERRUPTED, MESSAGE
+
+        print(MESSAGE, file=err)
+        return INTERRUPTED
+    except RecursionError:
+        print("error[E106]: an input is nested too deeply for nnsynth to follow\n"
+              "  hint: split long sums and deeply nested expressions or formulas (docs/language.md, \"Limits\")",
+              file=err)
+        return EXIT_BAD_INPUT
     except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
         if debug:
             traceback.print_exc(file=err)

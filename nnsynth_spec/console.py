@@ -144,13 +144,14 @@ def render_run(s: dict) -> str:
             lines.append(f"  note        {s['bootstrap']}")
     m, iv, mc = s["margin"], s["interval"], s["monte_carlo"]
     lines += [
-        f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·{m['l_tau']:.4g} = "
-        f"{m['value']:.4g}" + (" (L_f declared)" if m["lipschitz_declared"] else "") + f": {_mark(m['verdict'])}",
+        (f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·{m['l_tau']:.4g} = "
+         f"{m['value']:.4g}" + (" (L_f declared)" if m["lipschitz_declared"] is not None else "")
+         + f": {_mark(m['verdict'])}" if m["value"] is not None else "  margin      ς unavailable: fails"),
         f"              {m['reason']}",
         f"  bound       sound interval bound: V_lo avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}"
         + (f" (cells split {iv['refine']} ways)" if iv["refine"] > 1 else "") + f": {_mark(iv['verdict'])}",
     ]
-    if mc is not None:
+    if mc["samples"]:
         lines.append(f"  simulation  {mc['successes']} of {mc['samples']} closed-loop trajectories satisfy the spec: "
                      f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% Clopper-Pearson), "
                      "consistent with V_lo")
@@ -164,11 +165,12 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
     rows = [
         ("V_avg (abstraction)", f"{s['v_avg']:.6f}", "meets p" if s["meets_threshold"] else "below p",
          _seconds(t.get("synthesis", s["seconds"]))),
-        ("ς (Theorem 1)", f"{m['value']:.4g}", _mark(m["verdict"]) + (" (vacuous)" if m["vacuous"] else ""),
+        ("ς (Theorem 1)", "unavailable" if m["value"] is None else f"{m['value']:.4g}",
+         _mark(m["verdict"]) + (" (vacuous)" if m["vacuous"] else ""),
          _seconds(m["seconds"])),
         ("V_lo avg (sound bound)", f"{iv['v_lo_avg']:.6f}", _mark(iv["verdict"]), _seconds(iv["seconds"])),
     ]
-    if mc is not None:
+    if mc["samples"]:
         rows.append(("Monte Carlo 99%", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}]", "consistent",
                      _seconds(mc["seconds"])))
     rows.append(("verdict", s["verdict"].upper(), "", _seconds(s.get("total_seconds", 0.0))))

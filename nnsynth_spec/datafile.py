@@ -12,15 +12,25 @@ import numpy as np
 from .diagnostics import InputFileError
 
 
-def read_columns(path: Path, need: Sequence[str], what: str, *, unreadable_code: str = "E240") -> np.ndarray:
+def read_columns(path: Path, need: Sequence[str], what: str, *, unreadable_code: str = "E240",
+                 max_abs: float | None = None, too_large_code: str = "E246") -> np.ndarray:
     """The columns ``need`` of the CSV file ``path`` (a header row, then one row per line; blank lines
-    are skipped) as an array (rows, len(need)). ``what`` names the file in messages."""
+    are skipped) as an array (rows, len(need)). ``what`` names the file in messages. With ``max_abs``,
+    a value of larger magnitude is refused (``too_large_code``, naming the line)."""
+    rows: list[tuple[int, list[str]]] = []
+    reader = None
     try:
         with Path(path).open(newline="", encoding="utf-8") as fh:
-            rows = list(enumerate(csv.reader(fh), 1))
+            reader = csv.reader(fh)
+            for r in reader:
+                rows.append((reader.line_num, r))
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8"
         raise InputFileError(f"cannot read the {what} file {path}: {reason}", code=unreadable_code) from None
+    except csv.Error as exc:  # a field over csv's size limit (128 KiB), a NUL byte, a stray quote
+        line = reader.line_num if reader is not None else 1
+        raise InputFileError(f"the {what} file {path}, line {line}: {exc}", code="E242",
+                             hint="every cell of the named columns holds a decimal number") from None
     if not rows:
         raise InputFileError(f"the {what} file {path} is empty", code="E242")
     header = [h.strip() for h in rows[0][1]]
@@ -42,6 +52,13 @@ def read_columns(path: Path, need: Sequence[str], what: str, *, unreadable_code:
     if bad.any():
         raise InputFileError(f"the {what} file {path}, line {body[int(np.flatnonzero(bad)[0])][0]}: NaN or inf",
                              code="E243", hint="remove or repair the row: nothing can be learned from a missing value")
+    if max_abs is not None:
+        big = np.any(np.abs(values) > max_abs, axis=1)
+        if big.any():
+            line = body[int(np.flatnonzero(big)[0])][0]
+            raise InputFileError(f"the {what} file {path}, line {line}: a value of magnitude above {max_abs:g}",
+                                 code=too_large_code,
+                                 hint=f"values up to {max_abs:g} in magnitude; rescale the data (and the model)")
     if values.shape[0] == 0:
         raise InputFileError(f"the {what} file {path} has a header but no rows", code="E242")
     return values

@@ -8,35 +8,65 @@ them and exits 2; nothing a user wrote ever produces a traceback.
 from __future__ import annotations
 
 import difflib
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
 
+MAX_FILE_BYTES = 1 << 20  # a model or specification file larger than 1 MiB is refused (E008)
+BOM = "\ufeff"
+
+
+def split_lines(text: str) -> list[str]:
+    """The lines of ``text`` as the parser counts them: split at "\n" only (never at \f, \v,
+    \x1c-\x1e, \x85, \u2028 or \u2029, which str.splitlines also takes), a CR of CRLF dropped."""
+    return [line[:-1] if line.endswith("\r") else line for line in text.split("\n")]
+
 
 @dataclass(frozen=True)
 class Source:
-    """The text of one input file (or a string given in code), kept so messages can quote it."""
+    """The text of one input file (or a string given in code), kept so messages can quote it.
+
+    A leading UTF-8 byte order mark is dropped, so columns count from the first visible character."""
 
     path: str
     text: str = field(repr=False)
+
+    def __post_init__(self) -> None:
+        if self.text.startswith(BOM):
+            object.__setattr__(self, "text", self.text[len(BOM):])
 
     @classmethod
     def read(cls, path: str | Path) -> "Source":
         p = Path(path)
         try:
-            text = p.read_text(encoding="utf-8")
+            with p.open("rb") as fh:
+                data = fh.read(MAX_FILE_BYTES + 1)  # never more: a huge file is refused unread
         except FileNotFoundError:
             raise InputFileError(f"no such file: {p}", hint="check the path", code="E001") from None
         except IsADirectoryError:
             raise InputFileError(f"{p} is a folder, not a file", code="E001") from None
-        except UnicodeDecodeError as exc:
-            raise InputFileError(f"{p} is not UTF-8 text (byte {exc.start})", code="E001") from None
         except OSError as exc:
             raise InputFileError(f"cannot read {p}: {exc.strerror}", code="E001") from None
+        except ValueError as exc:  # a path with a NUL byte
+            raise InputFileError(f"cannot read {p}: {exc}", code="E001") from None
+        if len(data) > MAX_FILE_BYTES:
+            raise InputFileError(f"{p} is larger than {MAX_FILE_BYTES // (1 << 20)} MiB, the most a model or "
+                                 "specification file may hold", code="E008",
+                                 hint="a model or specification is a few lines of text; is this the right file?")
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise InputFileError(f"{p} is not UTF-8 text (byte {exc.start})", code="E001") from None
         return cls(str(path), text)
 
+    @functools.cached_property
+    def lines(self) -> tuple[str, ...]:
+        """The lines as the parser counts them (see :func:`split_lines`)."""
+        return tuple(split_lines(self.text))
+
     def line(self, number: int) -> str:
-        lines = self.text.splitlines()
+        lines = self.lines
         return lines[number - 1] if 1 <= number <= len(lines) else ""
 
     @property
@@ -56,7 +86,9 @@ class Span:
 
     @classmethod
     def at_end(cls, source: Source) -> "Span":
-        lines = source.text.splitlines() or [""]
+        lines = list(source.lines)
+        if len(lines) > 1 and lines[-1] == "":  # a final line break ends the last line
+            lines.pop()
         last = len(lines)
         col = len(lines[-1]) + 1
         return cls(source, last, col, last, col + 1)
@@ -157,6 +189,11 @@ class DiagnosticWarning(Diagnostic):
     """Not an error: something the user probably wants to know (never raised, only collected)."""
 
     severity = "warning"
+
+
+class ResourceError(Diagnostic):
+    """A problem too large to run: a size over a documented cap, or a memory estimate over the budget
+    (E601-E608, :mod:`nnsynth_spec.limits`), found before anything large is allocated."""
 
 
 def suggest(name: str, candidates: Iterable[str]) -> str | None:

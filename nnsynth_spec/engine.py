@@ -29,10 +29,13 @@ import torch
 import torch.nn.functional as F
 
 from . import expr as E
+from . import limits
 from .abstraction import Labelling, UniformGrid, init_cells, label_cells
 from .automaton import Automaton, to_automaton
 from .gp import of_model as gp_of_model
+from .diagnostics import ResourceError
 from .kernel import PairKernel, Window, mass_accounting, pair_bytes, window_probabilities, window_size
+from .limits import default_memory_budget  # noqa: F401 - re-exported: the budget's one definition
 from .model import Model
 from .product import Product
 from .spec import Spec
@@ -45,28 +48,18 @@ MODES = ("exhaustive", "local")
 TIE_TOLERANCE = 1e-9
 
 
-class ProblemTooLarge(Exception):
-    """The problem cannot run within the memory budget; the message says what to change."""
+class ProblemTooLarge(ResourceError):
+    """The problem cannot run within the memory budget (E605); the message says what it needs, the
+    budget and what to change. The plan of :mod:`nnsynth_spec.limits` refuses such problems before
+    they are built; this is the engine's own check, on the product it actually has."""
 
 
 class NonFiniteDynamics(Exception):
     """f(x, u) is NaN or infinite at some cell centre and input: the model is not usable there."""
 
 
-def default_memory_budget() -> int:
-    """Half of the memory available now (MemAvailable), at least 256 MiB."""
-    try:
-        with open("/proc/meminfo", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return max(256 << 20, int(line.split()[1]) * 1024 // 2)
-    except OSError:
-        pass
-    return 4 << 30
-
-
 def _gib(n: float) -> str:
-    return f"{n / 2**30:.2f} GiB"
+    return limits.format_bytes(n)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -79,6 +72,7 @@ class Problem:
 
     def __init__(self, model: Model, spec: Spec, device: str = "cpu") -> None:
         self.model, self.spec = model, spec
+        limits.check_sizes(model, spec)  # the documented caps, before anything is allocated
         self.device = torch.device(device)
         self.grid = UniformGrid.of(model)
         self.labelling: Labelling = label_cells(self.grid, spec)
@@ -490,18 +484,16 @@ class _Run:
         self.use_cache = False
         # elements of the largest temporary (a gather) per chunk: small enough to stay in cache-friendly
         # sizes, and an eighth of the budget at most
-        self.chunk_elems = max(1 << 14, min(self.budget // 64, 1 << 23))
+        self.chunk_elems = limits.chunk_elements(self.budget)
+        self.resident = _resident_bytes(problem)
 
     def _estimate(self, pairs: int, cached_pairs: int) -> int:
+        """What the problem holds and the DP adds (limits.run_bytes: the one formula the plan uses)."""
         p = self.p
-        layers = sum(len(layer) + 2 for layer in p.product.layers)
-        values = layers * p.n_cells * 8
-        smax = max([len(layer) for layer in p.product.layers] + [1])
-        upad = _padded_shape(p.window, p.u_dims)
-        stage = smax * (p.n_cells if p.x_dims else 1) * max(1, math.prod(upad)) * 8
-        stage *= 1 + (int(p.window.width[p.u_dims[-1]]) if p.u_dims else 0)
-        working = 8 * self.chunk_elems * 3
-        return values + stage + working + cached_pairs * p.cache.bytes_per_pair
+        w = p.window
+        return self.resident + limits.run_bytes(
+            [len(layer) for layer in p.product.layers], p.n_cells, [int(c) for c in w.counts],
+            [int(x) for x in w.width], p.u_dims, p.x_dims, self.chunk_elems, cached_pairs, p.cache.bytes_per_pair)
 
     def _pair_chunk(self) -> int:
         w = window_size(self.p.window, self.p.u_dims)
@@ -543,8 +535,9 @@ class _Run:
         if not fits and self._estimate(distinct, 0) > self.budget:
             need = self._estimate(distinct, 0)
             raise ProblemTooLarge(
-                f"the synthesis needs about {_gib(need)} but the memory budget is {_gib(self.budget)}; "
-                "raise --max-memory, use fewer cells or input points, or fewer local actions")
+                f"the synthesis needs about {_gib(need)} but the memory budget is {_gib(self.budget)}",
+                limits.cells_span(p.model), code="E605",
+                hint=f"use fewer cells or input points, or fewer local actions, or {limits.MEMORY_HINT}")
         # Exhaustive runs cache every pair's kernel when it fits (fastest over many steps). Local runs
         # read the per-dimension tables, themselves a cache across steps and calls: cheaper than
         # caching pairs that change with every round. Without tables, local pairs are cached too.
@@ -575,6 +568,8 @@ class _Run:
         best = torch.empty((S, N), dtype=torch.float64, device=p.device)
         arg = torch.empty((S, N), dtype=torch.int64, device=p.device)
         cells_per_chunk = max(1, self._pair_chunk() // K)
+        # the recursion runs backwards: the last layer with a live state comes first
+        first_live = max(t for t in range(p.spec.horizon) if p.product.layers[t])
         for lo in range(0, N, cells_per_chunk):
             hi = min(N, lo + cells_per_chunk)
             cells = torch.arange(lo, hi, device=p.device)
@@ -590,7 +585,8 @@ class _Run:
                 self.timings["kernel"] += time.perf_counter() - t0
             else:
                 k, inside_u, kept_u = self._kernels(ids, self.use_cache)
-            if candidates is not None or t == p.spec.horizon - 1:  # exhaustive pairs repeat every step
+            # exhaustive pairs repeat at every step with live states: the first such step sees them all
+            if candidates is not None or t == first_live:
                 self._note_mass(pair_cells, inside_u, kept_u)
             vals = stage.values(p, pair_cells, k).reshape(S, hi - lo, K)
             m, i = vals.max(dim=2)  # the first maximum: the lowest candidate index among ties
@@ -656,6 +652,18 @@ class _Run:
 
         values, _, v_init = self._backward(fixed)
         return values, v_init
+
+
+def _resident_bytes(p: Problem) -> int:
+    """Bytes the problem holds besides its transition cache: labels, centres, tables."""
+    arrays = [p.labelling.inside, p.labelling.partial, p.init_mask, p.centres, p.actions, p.cell_index,
+              p.action_index, p.initial_table, *p.tables.values()]
+    for table in p.dim_tables or ():
+        arrays += [table.start, table.prob, table.inside, table.kept]
+    if p._x_kernel is not None:
+        k, inside, kept = p._x_kernel
+        arrays += [k.start, *k.prob, inside, kept]
+    return limits.nbytes(arrays)
 
 
 def _adversarial(v_next: torch.Tensor, table: torch.Tensor) -> torch.Tensor:

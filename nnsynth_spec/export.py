@@ -17,6 +17,7 @@ favour instead.
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence, TextIO
@@ -24,8 +25,10 @@ from typing import Sequence, TextIO
 import numpy as np
 
 from .bound import Abstraction, _Evaluator, _outer, _successors
-from .diagnostics import InputFileError
+from .diagnostics import InputFileError, ResourceError
+from .files import atomic_write
 from .kernel import mass_accounting, window_probabilities
+from .limits import MAX_EXPORT_TRANSITIONS, Geometry, ProductBound, export_sizes
 from .model import Model
 from .spec import Spec
 
@@ -70,12 +73,38 @@ def _letter_masks(ab: Abstraction) -> np.ndarray:
     return np.asarray(lab.inside, dtype=np.int64)
 
 
+def _check_actions(ab: Abstraction, model: Model, actions: str | np.ndarray,
+                   controller: Sequence[np.ndarray] | None, layers: Sequence[Sequence[int]] | None) -> None:
+    """A certificate's controller or windows must fit this model's grid and this spec's product."""
+    H, N, A = len(ab.product.layers) - 1, ab.n_cells, model.n_inputs
+    hint = "export the model and spec the certificate was written for"
+    if layers is not None and tuple(tuple(x) for x in layers) != tuple(ab.product.layers):
+        raise InputFileError("the certificate's controller is for another product (its live automaton states "
+                             "differ)", code="E004", hint=hint)
+    if controller is not None and any(np.any((c < 0) | (c >= A)) for c in controller):
+        raise InputFileError(f"the certificate's controller takes inputs outside 0 .. {A - 1}", code="E004", hint=hint)
+    if not isinstance(actions, str) and (np.asarray(actions).shape[:2] != (H, N)
+                                         or np.any((actions < 0) | (actions >= A))):
+        raise InputFileError(f"the certificate's windows do not fit {H} steps x {N} cells x inputs 0 .. {A - 1}",
+                             code="E004", hint=hint)
+
+
 def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
-          controller: Sequence[np.ndarray] | None = None) -> Explicit:
+          controller: Sequence[np.ndarray] | None = None,
+          layers: Sequence[Sequence[int]] | None = None) -> Explicit:
     """The explicit product: ``actions="all"`` every input grid point, an array (H, cells, K) the
     candidate actions per (t, cell) (a guided run's windows), or ``controller`` (per layer, live
-    states x cells) for the induced Markov chain."""
+    states x cells) for the induced Markov chain; ``layers``, the live automaton states the
+    controller's rows stand for (a certificate's), must be the product's."""
     ab = Abstraction.build(model, spec)
+    _check_actions(ab, model, actions, controller, layers)
+    K = 1 if controller is not None else model.n_inputs if isinstance(actions, str) else int(np.shape(actions)[-1])
+    _, _, transitions = export_sizes(Geometry.of(model), ProductBound(
+        tuple(len(layer) for layer in ab.product.layers), (), 1), K)
+    if transitions > MAX_EXPORT_TRANSITIONS:  # the cap of limits.plan_export, on the actual product
+        raise ResourceError(f"the export would have up to {transitions:,} transitions, more than the "
+                            f"{MAX_EXPORT_TRANSITIONS:,} nnsynth writes", None, code="E608",
+                            hint="export a controller's Markov chain or a guided run's windows")
     letters = _letter_masks(ab)
     aut, prod = ab.automaton, ab.product
     H, N, A = spec.horizon, ab.n_cells, model.n_inputs
@@ -217,12 +246,13 @@ def write(ex: Explicit, path: Path, fmt: str, comment: str = "") -> list[Path]:
     """Write ``ex`` to ``path`` (DRN) or to ``path`` with .tra and .lab (PRISM); the paths written."""
     path = Path(path)
     if fmt == "drn":
-        with path.open("w", encoding="utf-8") as fh:
-            write_drn(ex, fh, comment)
+        atomic_write(path, lambda fh: write_drn(ex, fh, comment), binary=False)
         return [path]
     if fmt == "prism":
         tra, lab = path.with_suffix(".tra"), path.with_suffix(".lab")
-        with tra.open("w", encoding="utf-8") as t, lab.open("w", encoding="utf-8") as labf:
-            write_prism(ex, t, labf)
+        labels = io.StringIO()
+        # the labels are small: built in memory so that each file is renamed into place whole
+        atomic_write(tra, lambda fh: write_prism(ex, fh, labels), binary=False)
+        atomic_write(lab, lambda fh: fh.write(labels.getvalue()), binary=False)
         return [tra, lab]
     raise ValueError(f"export: format is drn or prism, not {fmt!r}")

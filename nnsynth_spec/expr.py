@@ -119,9 +119,12 @@ def names(expr: Expr) -> set[str]:
 
 
 def walk(expr: Expr, visit: Callable[[Expr], None]) -> None:
-    visit(expr)
-    for child in children(expr):
-        walk(child, visit)
+    """Call ``visit`` on every node, parents before children, left to right (no recursion)."""
+    stack = [expr]
+    while stack:
+        e = stack.pop()
+        visit(e)
+        stack.extend(reversed(children(e)))
 
 
 def children(expr: Expr) -> tuple[Expr, ...]:

@@ -127,9 +127,12 @@ def children(f: Formula) -> tuple[Formula, ...]:
 
 
 def walk(f: Formula, visit: Callable[[Formula], None]) -> None:
-    visit(f)
-    for c in children(f):
-        walk(c, visit)
+    """Call ``visit`` on every node, parents before children, left to right (no recursion)."""
+    stack = [f]
+    while stack:
+        g = stack.pop()
+        visit(g)
+        stack.extend(reversed(children(g)))
 
 
 def atoms(f: Formula) -> set[str]:
@@ -178,6 +181,28 @@ def bounded_depth(f: Formula) -> int | None:
         if a is None or b is None or f.bounds is None:
             return None
         return f.bounds.hi + max(a, b)
+    raise TypeError(f"not a formula: {f!r}")
+
+
+def required_horizon(f: Formula) -> int:
+    """The last step, counted from position 0, that a bounded window of the formula reaches when every
+    unbounded operator's window is taken from its start (F g, G g, g U h read at position 0 only).
+
+    A horizon at least this long cuts no bounded window that starts at position 0 or at a fixed offset
+    from it; it equals :func:`bounded_depth` when the formula has no unbounded operator. (A window
+    nested under an unbounded operator, read at later positions, meets the end of the finite trace as
+    the semantics says: that is the meaning of such a formula, not a cut.)
+    """
+    if isinstance(f, (Const, Atom)):
+        return 0
+    if isinstance(f, (Not, Next)):
+        return (1 if isinstance(f, Next) else 0) + required_horizon(f.arg)
+    if isinstance(f, (And, Or, Implies, Iff)):
+        return max(required_horizon(f.left), required_horizon(f.right))
+    if isinstance(f, (Finally, Globally)):
+        return (0 if f.bounds is None else f.bounds.hi) + required_horizon(f.arg)
+    if isinstance(f, (Until, Release, WeakUntil)):
+        return (0 if f.bounds is None else f.bounds.hi) + max(required_horizon(f.left), required_horizon(f.right))
     raise TypeError(f"not a formula: {f!r}")
 
 

@@ -35,6 +35,9 @@ RESTARTS = 4
 JITTERS = (1e-10, 1e-8, 1e-6, 1e-4)  # relative to the signal variance, tried in turn
 MIN_ROWS = 5
 PREDICT_ELEMENTS = 1 << 23  # query points x training rows per batch of the posterior (64 MiB per array)
+# The largest magnitude of a value in the data file (E246). Length scales reach down to 1e-9 and the
+# kernel squares (value / length scale) and the residuals: 1e100 keeps every square below 1e220.
+MAX_ABS = 1e100
 
 
 @dataclass(frozen=True)
@@ -159,7 +162,7 @@ _FITTED: dict[tuple, GPError] = {}
 
 def load_data(path: Path, states: Sequence[str], inputs: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """(z, g): the state and input columns (rows, d) and the residuals g_<state> (rows, n)."""
-    data = read_columns(path, [*states, *inputs, *(f"g_{s}" for s in states)], "GP error")
+    data = read_columns(path, [*states, *inputs, *(f"g_{s}" for s in states)], "GP error", max_abs=MAX_ABS)
     if data.shape[0] < MIN_ROWS:
         raise InputFileError(f"the GP error file {path} has {data.shape[0]} rows; a fit needs at least {MIN_ROWS}",
                              code="E244", hint="add observations of x' - f(x, u)")

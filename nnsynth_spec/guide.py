@@ -228,6 +228,9 @@ class GuidedResult:
             "lift_target_met": all(r.lift_agreement is None or r.lift_agreement >= LIFT_TARGET for r in self.rounds),
             "margin": {"lambda": self.margin.cell_diameter, "horizon": self.margin.horizon,
                        "measure": self.margin.measure, "lipschitz_f": self.margin.lipschitz_f,
+                       "lipschitz_declared": self.margin.lipschitz_declared,
+                       "lipschitz_derived": self.margin.lipschitz_derived, "sound": self.margin.sound,
+                       "unavailable": self.margin.unavailable,
                        "l_tau": self.margin.l_tau, "value": self.margin.value, "vacuous": self.margin.vacuous},
             "settings": self.settings,
         })
@@ -293,8 +296,10 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                      learning_rate: float | None = None, seed: int | None = None, expert: Path | None = None,
                      lift_epochs: int | None = None, stopping_rule: StoppingRule | None = None,
                      device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
-                     problem: Problem | None = None) -> GuidedResult:
-    """The NNSynth loop. Settings default to the model's guide block, then to DEFAULTS."""
+                     problem: Problem | None = None, lipschitz_f: float | None = None) -> GuidedResult:
+    """The NNSynth loop. Settings default to the model's guide block, then to DEFAULTS. The loop stops
+    early when Theorem 1's margin holds, with ``lipschitz_f`` declared as for the certificate (the
+    margin's rules, :class:`~nnsynth_spec.margin.Margin`: only a sound ς can stop it)."""
     t_start = time.perf_counter()
     g = model.guide_settings
     pick = lambda key, given: given if given is not None else g.get(key, DEFAULTS[key])  # noqa: E731
@@ -310,7 +315,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     problem = problem or Problem(model, spec, device)
     H = spec.horizon
     net = PolicyNet(model, H, _widest_layer(problem), widths)
-    mg = margin(model, H)
+    mg = margin(model, H, lipschitz_f, problem.gp)
     rule = stopping_rule or (lambda r: mg.holds(r.v_avg, spec.threshold.p))
 
     bootstrap = None

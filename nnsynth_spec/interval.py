@@ -21,7 +21,7 @@ from typing import Mapping
 import numpy as np
 
 from .diagnostics import DomainError
-from .expr import BinOp, Call, Expr, Name, Neg, Num, names, to_source
+from .expr import BinOp, Call, Expr, Name, Neg, Num, children, names, to_source
 from .numeric import to_numpy
 
 _INF = np.inf
@@ -154,11 +154,48 @@ def enclose(expr: Expr, env: Mapping[str, Interval],
 
 
 class _Enclosure:
+    """Evaluates a tree in post-order from an explicit stack, not by recursion: the trees it meets
+    (symbolic derivatives in particular) can be several times deeper than anything a user wrote."""
+
     def __init__(self, env: Mapping[str, Interval], constants: Mapping[str, float]) -> None:
         self.env = env
         self.constants = constants
+        self._exponents: dict[int, float | None] = {}  # id of a power node -> its constant exponent
 
-    def evaluate(self, e: Expr) -> Interval:
+    def _operands(self, e: Expr) -> tuple[Expr, ...]:
+        """The children whose enclosures ``e`` needs (a constant exponent is evaluated exactly)."""
+        if isinstance(e, BinOp) and e.op == "^":
+            return (e.left,) if self._constant_exponent(e) is not None else (e.left, e.right)
+        return children(e)
+
+    def _constant_exponent(self, e: BinOp) -> float | None:
+        key = id(e)
+        if key not in self._exponents:
+            p = None
+            if _is_constant(e.right, self.env):
+                # a constant exponent is evaluated exactly, so 2^(3-1) stays an integer power
+                with np.errstate(all="ignore"):
+                    value = float(to_numpy(e.right, [], self.constants)())
+                p = value if math.isfinite(value) else None
+            self._exponents[key] = p
+        return self._exponents[key]
+
+    def evaluate(self, root: Expr) -> Interval:
+        results: list[Interval] = []
+        stack: list[tuple[Expr, bool]] = [(root, False)]
+        while stack:
+            e, operands_done = stack.pop()
+            if not operands_done:
+                stack.append((e, True))
+                stack.extend((c, False) for c in reversed(self._operands(e)))
+                continue
+            n = len(self._operands(e))
+            args = results[len(results) - n:] if n else []
+            del results[len(results) - n:]
+            results.append(self._node(e, args))
+        return results[0]
+
+    def _node(self, e: Expr, args: list[Interval]) -> Interval:
         if isinstance(e, Num):
             return Interval.point(e.value)
         if isinstance(e, Name):
@@ -168,18 +205,18 @@ class _Enclosure:
                 return Interval.point(self.constants[e.id])
             raise KeyError(f"unbound name '{e.id}'")
         if isinstance(e, Neg):
-            a = self.evaluate(e.arg)
+            (a,) = args
             return Interval(-a.hi, -a.lo)
         if isinstance(e, BinOp):
-            return self.binop(e)
+            return self.binop(e, args)
         if isinstance(e, Call):
-            return self.call(e)
+            return self.call(e, args)
         raise TypeError(f"not an expression: {e!r}")
 
-    def binop(self, e: BinOp) -> Interval:
+    def binop(self, e: BinOp, args: list[Interval]) -> Interval:
         if e.op == "^":
-            return self.power(e)
-        a, b = self.evaluate(e.left), self.evaluate(e.right)
+            return self.power(e, args)
+        a, b = args
         if e.op == "+":
             return _out(a.lo + b.lo, a.hi + b.hi)
         if e.op == "-":
@@ -190,15 +227,12 @@ class _Enclosure:
             return _mul(a, _reciprocal(b, e, e.right))
         raise ValueError(f"unknown operator {e.op}")
 
-    def power(self, e: BinOp) -> Interval:
-        base = self.evaluate(e.left)
-        if _is_constant(e.right, self.env):
-            # a constant exponent is evaluated exactly, so 2^(3-1) stays an integer power
-            with np.errstate(all="ignore"):
-                p = float(to_numpy(e.right, [], self.constants)())
-            if math.isfinite(p):
-                return self.constant_power(e, base, p)
-        exponent = self.evaluate(e.right)
+    def power(self, e: BinOp, args: list[Interval]) -> Interval:
+        base = args[0]
+        p = self._constant_exponent(e)
+        if p is not None:
+            return self.constant_power(e, base, p)
+        exponent = args[1]
         # a general power x^y = exp(y log x) needs x > 0; it is monotone in each argument,
         # and y*log(x) is bilinear, so the extremes sit at the corners of the box.
         bad = base.lo <= 0
@@ -233,8 +267,7 @@ class _Enclosure:
             a, b = np.power(base.lo, p), np.power(base.hi, p)
         return _out(np.minimum(a, b), np.maximum(a, b), 2)
 
-    def call(self, e: Call) -> Interval:
-        args = [self.evaluate(a) for a in e.args]
+    def call(self, e: Call, args: list[Interval]) -> Interval:
         f = e.func
         a = args[0]
         shape = np.broadcast_shapes(a.lo.shape, a.hi.shape)

@@ -57,7 +57,7 @@ def run_junit(summary: dict) -> str:
         else:
             _case(suite, cls, name, section["seconds"], failure=section["reason"])
     mc = summary["monte_carlo"]
-    if mc is not None:
+    if mc["samples"]:
         _case(suite, cls, "Monte Carlo consistency", mc["seconds"],
               detail=f"{mc['successes']} of {mc['samples']} trajectories: [{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] "
                      f"at {100 * mc['confidence']:.0f}%, not below the bound's {mc['v_lo_sample_mean']:.4f}")

@@ -20,70 +20,137 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import expr as E
+from .diagnostics import DomainError
 from .interval import Interval, enclose
 from .model import Model
 
 
 @dataclass(frozen=True)
+class LipschitzBound:
+    """L_f ≥ sup ‖∂f/∂x‖₂ over X × U, or why no sound bound could be derived (``value`` None)."""
+
+    value: float | None
+    unavailable: str | None = None
+
+
+@dataclass(frozen=True)
 class Margin:
+    """Theorem 1's margin. ``value`` (ς) is None when no L_f is known at all.
+
+    L_f is derived (``lipschitz_derived``, a sound bound) or declared by the user. A declared L_f is
+    a claim: it is used for ς only when it is at least the derived bound (a larger Lipschitz constant
+    is still one); a smaller one is refuted and the derived bound is used instead; when no bound can
+    be derived the declared value gives ς for information, but no verdict rests on it (``sound``
+    False). A GP model's L_τ is the formula's value, not a proven bound (``estimated``), and no verdict
+    rests on it either."""
+
     cell_diameter: float  # λ
     horizon: int  # H
     measure: float  # 𝒜
-    lipschitz_f: float  # L_f
-    lipschitz_declared: bool
-    l_tau: float  # L_τ
-    value: float  # ς
+    lipschitz_f: float | None  # the L_f that ς uses
+    lipschitz_declared: float | None  # the user's claim, if any
+    lipschitz_derived: float | None  # the sound bound, if derivable
+    unavailable: str | None  # why no sound L_f could be derived
+    l_tau: float | None  # L_τ
+    value: float | None  # ς
     estimated: bool = False  # L_τ is the formula's value, not a proven bound (a GP's varying variance)
 
+    @property
+    def declared(self) -> bool:
+        return self.lipschitz_declared is not None
+
+    @property
+    def refuted(self) -> bool:
+        """A declared L_f below the sound bound: the claim is false."""
+        return (self.lipschitz_declared is not None and self.lipschitz_derived is not None
+                and self.lipschitz_declared < self.lipschitz_derived)
+
+    @property
+    def sound(self) -> bool:
+        """ς rests on a derived L_f (the declared one, when used, is at least it) and a proven L_τ."""
+        return self.value is not None and self.lipschitz_derived is not None and not self.estimated
+
     def holds(self, v_avg: float, p: float) -> bool:
-        """Theorem 1's condition: V_avg ≥ p + ς."""
-        return v_avg >= p + self.value
+        """Theorem 1's condition V_avg ≥ p + ς, with a sound ς only."""
+        return self.sound and v_avg >= p + float(self.value)  # type: ignore[arg-type]
 
     @property
     def vacuous(self) -> bool:
-        return self.value >= 1.0
+        return self.value is not None and self.value >= 1.0
 
-    def needed_diameter(self, v_avg: float, p: float) -> float:
+    def needed_diameter(self, v_avg: float, p: float) -> float | None:
         """The λ that would make the margin rule hold with this V_avg: (V_avg - p) / (H 𝒜 L_τ)."""
-        return max(0.0, (v_avg - p) / (self.horizon * self.measure * self.l_tau))
+        if self.l_tau is None:
+            return None
+        scale = self.horizon * self.measure * self.l_tau
+        if scale <= 0 or not math.isfinite(scale):
+            return 0.0 if scale > 0 else None
+        return max(0.0, (v_avg - p) / scale)
 
     def needed_cells(self, v_avg: float, p: float, model: Model) -> float:
         """Cells of a grid refined uniformly (all steps scaled alike) to the needed λ."""
         lam = self.needed_diameter(v_avg, p)
-        if lam <= 0:
+        if lam is None or lam <= 0:
             return math.inf
-        return model.n_cells * (self.cell_diameter / lam) ** len(model.states)
+        with np.errstate(over="ignore"):
+            cells = model.n_cells * (self.cell_diameter / lam) ** len(model.states)
+        return float(cells) if math.isfinite(cells) else math.inf
 
 
-def lipschitz_bound(model: Model) -> float:
-    """A sound upper bound of sup ‖∂f/∂x‖₂ over X × U by interval evaluation of the Jacobian."""
+def lipschitz_bound(model: Model) -> LipschitzBound:
+    """A sound upper bound of sup ‖∂f/∂x‖₂ over X × U by interval evaluation of the Jacobian, or
+    the reason none can be derived (a derivative that may divide by 0 or leave its domain, one too
+    deep to evaluate, or unbounded)."""
     box = {v.name: Interval.of(v.lo, v.hi) for v in (*model.states, *model.inputs)}
     n = len(model.states)
     bound = np.zeros((n, n))
     for i, eq in enumerate(model.dynamics):
         for j, s in enumerate(model.states):
-            d = E.derivative(eq.expr, s.name)
-            iv = enclose(d, box, model.constant_values)
+            where = f"∂({eq.target}')/∂{s.name}"
+            try:
+                d = E.derivative(eq.expr, s.name)
+                iv = enclose(d, box, model.constant_values)
+            except DomainError as exc:
+                return LipschitzBound(None, f"{where} cannot be bounded over X × U: {exc.message}")
+            except RecursionError:
+                return LipschitzBound(None, f"{where} is nested too deeply to be bounded")
             bound[i, j] = max(abs(float(iv.lo)), abs(float(iv.hi)))
     if not np.all(np.isfinite(bound)):
-        return math.inf
+        i, j = np.argwhere(~np.isfinite(bound))[0]
+        return LipschitzBound(None, f"∂({model.dynamics[i].target}')/∂{model.states[j].name} is unbounded "
+                                    "over X × U")
     # the largest singular value, widened against rounding
-    return float(np.linalg.norm(bound, 2)) * (1 + 1e-12)
+    return LipschitzBound(float(np.linalg.norm(bound, 2)) * (1 + 1e-12))
 
 
 def margin(model: Model, horizon: int, lipschitz_f: float | None = None, gp=None) -> Margin:
-    """ς for a model and a horizon; ``lipschitz_f`` declares L_f instead of bounding it. With a GP
-    error ``gp`` L_f bounds f + μ_g (μ_g's gradient bound, :meth:`gp.GPError.gradient_bound`, is
-    added), and L_τ takes the smallest standard deviations, σ: the formula assumes a fixed covariance,
-    which the GP's varying posterior variance is not, so the margin is flagged ``estimated``."""
+    """ς for a model and a horizon; ``lipschitz_f`` declares L_f (see :class:`Margin` for what a
+    declaration can and cannot do). With a GP error ``gp`` L_f bounds f + μ_g (μ_g's gradient bound,
+    :meth:`gp.GPError.gradient_bound`, is added), and L_τ takes the smallest standard deviations, σ:
+    the formula assumes a fixed covariance, which the GP's varying posterior variance is not, so the
+    margin is flagged ``estimated``."""
+    if lipschitz_f is not None and not (math.isfinite(lipschitz_f) and lipschitz_f > 0):
+        raise ValueError(f"a declared L_f is a finite number > 0, not {lipschitz_f!r}")
     steps = np.array(model.state_steps, dtype=np.float64)
     lam = float(np.sqrt(np.sum(steps ** 2)))
     measure = float(np.prod([s.hi - s.lo for s in model.states]))
-    declared = lipschitz_f is not None
-    lf = float(lipschitz_f) if declared else lipschitz_bound(model)
-    if gp is not None and not declared:
-        lf += gp.gradient_bound(range(len(model.states)))
-    sigma = np.array(model.std, dtype=np.float64)
-    n = sigma.size
-    l_tau = lf * math.exp(-0.5) / (float(sigma.min()) * (2 * math.pi) ** (n / 2) * float(np.prod(sigma)))
-    return Margin(lam, horizon, measure, lf, declared, l_tau, lam * horizon * measure * l_tau, gp is not None)
+    derived = lipschitz_bound(model)
+    lf_derived = derived.value
+    if lf_derived is not None and gp is not None:
+        lf_derived += gp.gradient_bound(range(len(model.states)))
+    if lipschitz_f is None:
+        used = lf_derived
+    elif lf_derived is None:
+        used = float(lipschitz_f)
+    else:
+        used = max(float(lipschitz_f), lf_derived)
+    l_tau = value = None
+    if used is not None:
+        sigma = np.array(model.std, dtype=np.float64)
+        n = sigma.size
+        with np.errstate(over="ignore"):
+            l_tau = float(used * math.exp(-0.5) / (float(sigma.min()) * (2 * math.pi) ** (n / 2)
+                                                    * float(np.prod(sigma))))
+            value = float(lam * horizon * measure * l_tau)
+    return Margin(lam, horizon, measure, used, None if lipschitz_f is None else float(lipschitz_f),
+                  lf_derived, derived.unavailable, l_tau, value, gp is not None)

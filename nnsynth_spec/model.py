@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -22,7 +23,7 @@ from .diagnostics import Collector, DiagnosticWarning, DomainError, ModelError, 
 from .interval import Interval, enclose
 from .numeric import to_numpy, to_torch
 from .syntax import (
-    ConstDecl, CostDecl, DynamicsBlock, Equation, ErrorDecl, GuideBlock, GuideEntry, ModelFile,
+    MAX_COUNT, ConstDecl, CostDecl, DynamicsBlock, Equation, ErrorDecl, GuideBlock, GuideEntry, ModelFile,
     ValuesDecl, VariableDecl, parse_model_source,
 )
 
@@ -34,6 +35,7 @@ RESERVED = KEYWORDS | frozenset(E.FUNCTIONS) | frozenset(E.INTERNAL_FUNCTIONS)
 
 DEFAULT_CUTOFF_PROBABILITY = 1e-9  # DESIGN.md, "Truncation"
 GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
+MAX_SEED = 2**32 - 1  # the largest guide seed (E107); counts are at most syntax.MAX_COUNT
 
 # guide key -> (kind, description); kind: "path", "int", "ints", "float"
 GUIDE_KEYS: Mapping[str, tuple[str, str]] = {
@@ -189,20 +191,29 @@ class Model:
 # Grids
 
 
+def _whole(x: float) -> int:
+    """round(x) as an int; never raises: inf becomes a huge count (which any cap refuses), NaN 0."""
+    if math.isnan(x):
+        return 0
+    return int(round(x)) if math.isfinite(x) else int(sys.float_info.max)
+
+
 def grid_count(v: VariableDecl) -> int:
-    """Cells of a state, grid points of an input (assumes a validated declaration)."""
-    width = v.hi - v.lo
+    """Cells of a state, grid points of an input (assumes a validated declaration). Never raises,
+    whatever the declaration: a step too fine for a float ratio gives a huge count."""
     if v.grid.kind == "step":
-        n = int(round(width / v.grid.value))
+        with np.errstate(all="ignore"):
+            ratio = (v.hi - v.lo) / v.grid.value if v.grid.value > 0 else math.inf
+        n = _whole(ratio)
         return n if v.role == "state" else n + 1
-    return int(v.grid.value)
+    return _whole(v.grid.value)
 
 
 def grid_step(v: VariableDecl) -> float:
     if v.grid.kind == "step":
         return v.grid.value
-    intervals = int(v.grid.value) if v.grid.kind == "cells" else int(v.grid.value) - 1
-    return (v.hi - v.lo) / intervals
+    intervals = _whole(v.grid.value) if v.grid.kind == "cells" else _whole(v.grid.value) - 1
+    return (v.hi - v.lo) / max(1, intervals)
 
 
 def _check_grid(v: VariableDecl, out: Collector) -> None:
@@ -214,6 +225,11 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
         return
     g = v.grid
     width = v.hi - v.lo
+    if not math.isfinite(width):
+        out.error(f"the range [{E.format_number(v.lo)}, {E.format_number(v.hi)}] of {what} '{v.name}' is too "
+                  "wide: hi - lo exceeds the largest floating-point number (about 1.8e308)", v.range_span,
+                  code="E105", hint="write a range whose width is a finite number")
+        return
     if v.role == "input" and g.kind == "cells":
         out.error(f"inputs are grid points, not cells: '{v.name}' cannot use 'cells'", g.span, code="E207",
                   hint=f"write 'points {E.format_number(g.value + 1)}' (cells + 1) or 'step {E.format_number(width / g.value) if g.value > 0 else 'S'}'")
@@ -228,10 +244,16 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
                       code="E204")
             return
         ratio = width / g.value
+        unit = "cells" if v.role == "state" else "intervals between grid points"
+        if not ratio <= MAX_COUNT:  # inf for a subnormal step
+            out.error(f"step {E.format_number(g.value)} divides [{E.format_number(v.lo)}, {E.format_number(v.hi)}] "
+                      f"into {ratio:.6g} {unit}, more than {MAX_COUNT}", g.value_span, code="E107",
+                      hint=f"a grid has at most {MAX_COUNT} (10^6) {unit} per dimension: "
+                           f"a step of at least {width / MAX_COUNT:.6g}")
+            return
         n = round(ratio)
         if n < 1 or abs(ratio - n) > GRID_TOLERANCE * max(1.0, ratio):
             n = max(1, n)
-            unit = "cells" if v.role == "state" else "intervals between grid points"
             out.error(f"step {E.format_number(g.value)} does not divide [{E.format_number(v.lo)}, "
                       f"{E.format_number(v.hi)}]: (hi - lo) / step = {ratio:.6g} is not a whole number",
                       g.value_span, code="E205",
@@ -242,6 +264,9 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
         out.error(f"'{g.kind}' takes a whole number >= {minimum}, not {E.format_number(g.value)}",
                   g.value_span, code="E206",
                   hint="an input grid has at least its two end points" if g.kind == "points" else None)
+    elif g.value > MAX_COUNT:
+        out.error(f"'{g.kind} {E.format_number(g.value)}' exceeds the largest count, {MAX_COUNT}", g.value_span,
+                  code="E107", hint=f"a grid has at most {MAX_COUNT} (10^6) {g.kind} per dimension")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -332,6 +357,10 @@ def _check_data_file(model_dir: Path, path: str, span: Span | None, required: li
     except (OSError, UnicodeDecodeError) as exc:
         out.error(f"cannot read {what} file {path}: {exc}", span, code="E242")
         return
+    except csv.Error as exc:  # a field over csv's size limit (128 KiB), a NUL byte
+        out.error(f"cannot read {what} file {path}, line 1: {exc}", span, code="E242",
+                  hint="the first line is a header of column names, e.g. " + ",".join(required))
+        return
     if not header:
         out.error(f"{what} file {path} is empty; it needs a header line", span, code="E242",
                   hint="columns: " + ",".join(required))
@@ -365,8 +394,13 @@ def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Co
             "float": isinstance(v, float) and v > 0 and math.isfinite(v),
             "ints": isinstance(v, tuple) and len(v) > 0 and all(x == int(x) and x >= 1 for x in v),
         }[kind]
+        cap = MAX_SEED if kind == "seed" else MAX_COUNT
         if not ok:
             out.error(f"guide key '{e.key}' takes {description}", e.value_span, code="E251")
+        elif kind in ("int", "seed", "ints") and max(v if isinstance(v, tuple) else (v,)) > cap:
+            out.error(f"guide key '{e.key}' takes at most {cap}, not "
+                      f"{E.format_number(max(v if isinstance(v, tuple) else (v,)))}", e.value_span, code="E107",
+                      hint=f"guide counts are at most {MAX_COUNT} (10^6), a seed at most 2^32 - 1")
         elif kind == "path":
             _check_data_file(model_dir, str(v), e.value_span, columns, "expert", out)
 

@@ -27,6 +27,7 @@ from scipy import stats
 from .abstraction import UniformGrid
 from .automaton import Automaton
 from .gp import GPError, of_model as gp_of_model
+from .limits import check_samples
 from .model import Model
 from .semantics import holds
 from .spec import Spec
@@ -127,6 +128,7 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
     """Trajectories of the continuous closed loop from uniform initial states of init. With a GP
     error (``gp``, default the model's own) the step is the GP posterior model's:
     ``f + μ_g + sqrt(σ² + σ_g²) ξ``."""
+    check_samples(samples)  # E606 before the paths exist
     progress = progress or (lambda what, done, total: None)
     gp = gp if gp is not None else gp_of_model(model)
     grid = UniformGrid.of(model)

@@ -19,15 +19,16 @@ from typing import Sequence
 
 import numpy as np
 
-from .abstraction import UniformGrid
+from .abstraction import UniformGrid, label_cells
 from .automaton import Automaton, to_automaton
 from .certificate import sha256, unpack_controller
 from .diagnostics import InputFileError
 from .formula import to_source as format_formula
 from .model import Model, load_model
+from .product import Product
 from .montecarlo import rollout
 from .spec import Spec, load_spec
-from .verify import read_certificate
+from .verify import default_roots, load_controller, read_certificate, resolve_file
 
 MAX_DRAWN_STATES = 30
 # region outlines: none of them green or red, which mark satisfying and failing trajectories
@@ -63,6 +64,24 @@ def _png(fig) -> bytes:
 
     plt.close(fig)
     return buf.getvalue()
+
+
+def _fmt_value(v: float | None, spec: str = ".6g") -> str:
+    return "unavailable" if v is None else format(v, spec)
+
+
+def _lipschitz_text(m: dict) -> str:
+    """Where the margin's L_f came from: derived, declared and checked, refuted or unchecked."""
+    if m["lipschitz_f"] is None:
+        return f"unavailable: {m['lipschitz_unavailable']}"
+    text = f"{m['lipschitz_f']:.6g}"
+    if m["lipschitz_declared"] is None:
+        return text + " (interval bound of the Jacobian)"
+    if m["lipschitz_derived"] is None:
+        return text + f" (declared; cannot be checked: {m['lipschitz_unavailable']})"
+    if m["lipschitz_declared"] < m["lipschitz_derived"]:
+        return text + f" (the sound bound; the declared {m['lipschitz_declared']:.6g} is below it)"
+    return text + f" (declared; at least the sound bound {m['lipschitz_derived']:.6g})"
 
 
 def _fmt(x: object) -> str:
@@ -283,30 +302,50 @@ def _automaton_figure(automaton: Automaton) -> Figure | None:
     return Figure("The specification's automaton", caption, _png(fig))
 
 
+def _is_finite_probability(a: np.ndarray) -> bool:
+    return bool(np.all(np.isfinite(a)) and np.all((a >= 0) & (a <= 1)))
+
+
 def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict[str, float] | None = None,
-          trajectories: int = 30, seed: int = 0, figures: bool = True) -> Report:
-    """The report of the certificate at ``path``."""
+          trajectories: int = 30, seed: int = 0, figures: bool = True,
+          roots: Sequence[Path] = ()) -> Report:
+    """The report of the certificate at ``path``; ``roots``: folders its files may lie in besides the
+    default ones (:func:`~nnsynth_spec.verify.resolve_file`)."""
     path = Path(path)
     data = read_certificate(path)
     folder = path.parent
     files = data["files"]
     warnings = []
     resolved = {}
+    roots = (*default_roots(path), *(Path(r).resolve() for r in roots))
     for name in ("model", "spec", "controller"):
-        p = folder / files[name]["path"]
-        if not p.is_file():
-            raise InputFileError(f"the certificate's {name} file {p} is missing", code="E001",
+        if name not in files:
+            raise InputFileError(f"the certificate names no {name} file", code="E504",
                                  hint="the report needs the files the certificate names")
+        p = resolve_file(folder, files[name], name, roots)
         if sha256(p) != files[name]["sha256"]:
             warnings.append(f"{p} was changed since the certificate was written: run nnsynth-check verify")
         resolved[name] = p
     model = load_model(resolved["model"])
     spec = load_spec(resolved["spec"], model)
-    with np.load(resolved["controller"]) as z:
-        arrays = {k: z[k] for k in z.files}
+    from .limits import default_memory_budget, plan_report
+
+    # the caps, the labels, the controller's arrays and the drawn trajectories (E601-E606)
+    plan_report(model, spec, default_memory_budget(), trajectories=trajectories if figures else 0)
+    H, N = spec.horizon, model.n_cells
+    arrays = load_controller(resolved["controller"], {
+        "controller": ((H, None, N), "iu"), "layers": ((H + 1, None), "iu"), "v_init": ((N,), "f"),
+        "v_lo": ((N,), "f"), "init_mask": ((N,), "b"), "candidates": ((H, N, None), "iu")})
     controller, layers = unpack_controller(arrays["controller"], arrays["layers"])
     grid = UniformGrid.of(model)
     automaton = to_automaton(spec)
+    product = Product.build(automaton, spec.horizon, label_cells(grid, spec))
+    if layers != tuple(product.layers) or any(np.any((c < 0) | (c >= model.n_inputs)) for c in controller):
+        raise InputFileError(f"{resolved['controller']} does not fit the model's grid and the spec's product",
+                             code="E503", hint="run nnsynth-check verify on the certificate")
+    if not all(_is_finite_probability(arrays[k]) for k in ("v_init", "v_lo")):
+        raise InputFileError(f"{resolved['controller']}: V or V_lo holds values outside [0, 1]", code="E503",
+                             hint="run nnsynth-check verify on the certificate")
     m, iv, mc = data["margin"], data["interval"], data["monte_carlo"]
     p = data["threshold"]["probability"]
     which = "everywhere" if data["threshold"]["everywhere"] else "on the average over init"
@@ -314,11 +353,11 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
     summary = [
         ("verdict", f"{data['verdict']}: {data['reason']}"),
         ("V_avg (abstraction)", f"{data['v_avg']:.6f} (min {data['v_min']:.6f}, max {data['v_max']:.6f})"),
-        ("margin ς (Theorem 1)", f"{m['value']:.4g}: {'holds' if m['verdict'] else 'fails'} — {m['reason']}"),
+        ("margin ς (Theorem 1)", f"{_fmt_value(m['value'])}: {'holds' if m['verdict'] else 'fails'} — {m['reason']}"),
         ("V_lo (sound bound)", f"avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}: "
                                f"{'holds' if iv['verdict'] else 'fails'} — {iv['reason']}"),
     ]
-    if mc is not None:
+    if mc["samples"]:
         summary.append(("Monte Carlo", f"{mc['successes']} of {mc['samples']} trajectories: "
                                        f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% "
                                        f"Clopper–Pearson), consistent with V_lo"))
@@ -341,9 +380,9 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
                        ("seconds", _fmt(data["synthesis"].get("seconds")))]),
         ("Margin (paper, Theorem 1)", [
             ("λ (cell diameter)", f"{m['lambda']:.6g}"), ("H", str(m["horizon"])), ("𝒜 (measure of X)", f"{m['measure']:.6g}"),
-            ("L_f", f"{m['lipschitz_f']:.6g}" + (" (declared)" if m["lipschitz_declared"] else " (interval bound of the Jacobian)")),
-            ("L_τ", f"{m['l_tau']:.6g}"), ("ς = λ·H·𝒜·L_τ", f"{m['value']:.6g}" + (" — vacuous (≥ 1)" if m["vacuous"] else "")),
-            ("needed λ", f"{m['needed_lambda']:.3g}" + (f" (about {m['needed_cells']:.3g} cells)" if m["needed_cells"] else "")),
+            ("L_f", _lipschitz_text(m)),
+            ("L_τ", _fmt_value(m["l_tau"])), ("ς = λ·H·𝒜·L_τ", _fmt_value(m["value"]) + (" — vacuous (≥ 1)" if m["vacuous"] else "")),
+            ("needed λ", _fmt_value(m["needed_lambda"], ".3g") + (f" (about {m['needed_cells']:.3g} cells)" if m["needed_cells"] else "")),
             ("verdict", ("holds: " if m["verdict"] else "fails: ") + m["reason"])]),
         ("Sound interval bound", [
             ("verification grid", f"each cell split {iv['refine']} ways per dimension" if iv["refine"] > 1 else "the synthesis grid"),
@@ -352,7 +391,7 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
             ("seconds", f"{iv['seconds']:.2f}"),
             ("verdict", ("holds: " if iv["verdict"] else "fails: ") + iv["reason"])]),
     ]
-    if mc is not None:
+    if mc["samples"]:
         sections.append(("Monte Carlo", [("samples, seed", f"{mc['samples']}, {mc['seed']}"),
                                          ("successes", str(mc["successes"])),
                                          ("interval", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] at {100 * mc['confidence']:.0f}%"),

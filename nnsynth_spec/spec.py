@@ -21,7 +21,7 @@ from .diagnostics import Collector, DiagnosticWarning, Source, Span, SpecError, 
 from .model import Model, check_expression
 from .numeric import to_numpy
 from .syntax import (
-    BoxConstraint, Constraint, HorizonDecl, InitDecl, ProbabilityDecl, RegionDecl,
+    MAX_COUNT, BoxConstraint, Constraint, HorizonDecl, InitDecl, ProbabilityDecl, RegionDecl,
     RequireDecl, SpecFile, parse_spec_source,
 )
 
@@ -85,6 +85,8 @@ class Spec:
     state_names: tuple[str, ...]
     source: Source | None = field(default=None, compare=False, repr=False)
     warnings: tuple[DiagnosticWarning, ...] = field(default=(), compare=False, repr=False)
+    # where the horizon's number is written (None: no horizon line); messages about its size point here
+    horizon_span: Span | None = field(default=None, compare=False, repr=False)
 
     @property
     def region_names(self) -> tuple[str, ...]:
@@ -161,13 +163,15 @@ def affine_form(expr: E.Expr, states: Sequence[str]) -> tuple[np.ndarray, float]
             parts = [go(a) for a in e.args]
             if any(c.any() for c, _ in parts):
                 raise _NotAffine(e, f"{e.func}(...) of a term that depends on the state")
-            v = float(to_numpy(e, [])())
+            # the arguments' folded values: an argument such as 0 * x2 names a state yet is constant
+            v = float(to_numpy(E.Call(e.func, tuple(E.Num(d) for _, d in parts)), [])())
             if not math.isfinite(v):
                 raise _NotAffine(e, "a function value that is not a finite number")
             return const(v)
         raise TypeError(f"not an expression: {e!r}")
 
-    return go(expr)
+    with np.errstate(all="ignore"):  # an overflow gives inf, which _halfspaces refuses (E306)
+        return go(expr)
 
 
 def _halfspaces(region: RegionDecl, states: Sequence[str], out: Collector) -> tuple[HalfSpace, ...]:
@@ -189,7 +193,13 @@ def _halfspaces(region: RegionDecl, states: Sequence[str], out: Collector) -> tu
                       f"{exc.why}", exc.node.span, code="E306",
                       hint="regions are conjunctions of 'x in [lo, hi]' and affine constraints a*x + b*y <= c")
             continue
-        coeffs, bound = cl - cr, dr - dl
+        with np.errstate(all="ignore"):
+            coeffs, bound = cl - cr, dr - dl
+        if not (np.all(np.isfinite(coeffs)) and math.isfinite(bound)):
+            out.error(f"a constraint of region '{region.name}' has a coefficient or a bound that is not a finite "
+                      "number", c.span, code="E306",
+                      hint="the numbers of an affine constraint must stay below about 1.8e308")
+            continue
         if c.op in (">=", ">"):
             coeffs, bound = -coeffs, -bound
         if not coeffs.any():
@@ -298,12 +308,20 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
         if h != int(h) or h < 0:
             out.error(f"the horizon is a whole number of steps >= 0, not {E.format_number(h)}",
                       horizon.value_span, code="E312")
+        elif h > MAX_COUNT:
+            out.error(f"the horizon {E.format_number(h)} exceeds the largest number of steps, {MAX_COUNT}",
+                      horizon.value_span, code="E107",
+                      hint=f"steps, bounds and horizons are at most {MAX_COUNT} (10^6)")
         else:
             resolved_horizon = int(h)
-            if depth is not None and resolved_horizon < depth:
-                out.error(f"horizon {resolved_horizon} is shorter than the formula's bounded depth {depth}",
-                          horizon.value_span, code="E313",
-                          hint=f"use horizon {depth} or more, or drop the line (it defaults to the depth)")
+            # one rule for every formula: no bounded window may be cut by the end of the trace
+            needed = L.required_horizon(require.formula) if require is not None else 0
+            if resolved_horizon < needed:
+                what = (f"the formula's bounded depth {depth}" if depth is not None else
+                        f"step {needed}, which the formula's bounded windows reach")
+                out.error(f"horizon {resolved_horizon} is shorter than {what}", horizon.value_span, code="E313",
+                          hint=f"use horizon {needed} or more" + (
+                              ", or drop the line (it defaults to the depth)" if depth is not None else ""))
     elif require is not None:
         if depth is None:
             out.error("the formula has an unbounded temporal operator, so the horizon must be given",
@@ -324,6 +342,7 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
         horizon_declared=horizon is not None, init=init.formula if init is not None else None,
         threshold=Threshold(probability.value, probability.everywhere), state_names=tuple(states),
         source=source, warnings=tuple(out.warnings),
+        horizon_span=horizon.value_span if horizon is not None else None,
     )
 
 

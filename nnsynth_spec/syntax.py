@@ -9,17 +9,32 @@ meaning (declared names, grids, noise, ...) are the next stage's: :mod:`nnsynth_
 from __future__ import annotations
 
 import functools
+import math
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Union
 
-from lark import Lark, Token, Transformer, v_args
+from lark import Lark, Token, Transformer, Tree, v_args
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, VisitError
+from lark.visitors import Discard
 from lark.lexer import PatternStr
 
 from . import expr as E
 from . import formula as L
 from .diagnostics import Diagnostic, Source, Span, SyntaxDiagnostic, suggest
+
+# ---------------------------------------------------------------------------------------------
+# Limits (docs/language.md, "Limits")
+
+# The most levels an expression or a formula may nest: every operator, function call, '-' or '!'
+# is one level, X[k] is k levels (it means k nested X). Everything after the parser (the builder,
+# simplification, derivatives, interval evaluation, compiled closures, the automaton) recurses over
+# the tree, so the cap keeps it far below Python's recursion limit, derivatives included.
+MAX_NESTING = 100
+# The largest whole number of steps, cells or points, or guide count a file may write (E107).
+MAX_COUNT = 10**6
+
 
 # ---------------------------------------------------------------------------------------------
 # Declarations of the two file kinds. Spans never take part in equality.
@@ -230,7 +245,122 @@ def _parser(kind: str) -> Lark:
                     "spec": ("ltl.lark", ["start", "formula_only"])}[kind]
     path = grammar_dir() / name
     return Lark.open(str(path), parser="lalr", propagate_positions=True, maybe_placeholders=True,
-                     start=starts)
+                     start=starts, tree_class=_DepthTree)
+
+
+# ---------------------------------------------------------------------------------------------
+# Nesting depth, measured while the parser builds the tree
+
+# The rules that nest (one level each); every other rule (declarations, argument lists, bounds)
+# passes its children's depth through.
+_NESTING_RULES = frozenset({
+    "expr__number", "expr__name", "expr__call", "expr__add", "expr__sub", "expr__mul", "expr__div",
+    "expr__pow", "expr__neg",
+    "true", "false", "atom", "not_", "finally_", "globally", "next_", "until", "release", "weak_until",
+    "and_", "or_", "implies", "iff",
+})
+# prefix operators: the operator's own character, written before the first child
+_PREFIX = {"expr__neg": "-", "not_": "!", "next_": "X", "finally_": "F", "globally": "G"}
+
+
+class _TooDeep(Exception):
+    def __init__(self, node: Tree, depth: int) -> None:
+        self.node, self.depth = node, depth
+
+
+def _next_steps(children: list) -> int:
+    """The k of X[k] (1 for a plain X, and for a k the builder refuses: E104, E105, E107)."""
+    steps = children[0] if children else None
+    if not isinstance(steps, Tree) or not steps.children:
+        return 1
+    number = steps.children[0]
+    if not isinstance(number, Tree) or number.data != "expr__positive":
+        return 1
+    try:
+        k = float(number.children[0])
+    except (ValueError, IndexError):
+        return 1
+    return int(k) if math.isfinite(k) and k == int(k) and 1 <= k <= MAX_COUNT else 1
+
+
+class _DepthTree(Tree):
+    """A Lark tree that knows its nesting depth. The LALR parser builds trees bottom-up, without
+    recursion, so the first node nested deeper than MAX_NESTING stops the parse at once: a sum of
+    50 000 terms fails after MAX_NESTING of them, and nothing recursive ever sees the deep tree."""
+
+    def __init__(self, data: str, children: list, meta: Any = None) -> None:
+        super().__init__(data, children, meta)
+        depth = 0
+        for c in children:
+            if isinstance(c, Tree):
+                d = getattr(c, "depth", 0)
+                if d > depth:
+                    depth = d
+        if data in _NESTING_RULES:
+            depth += _next_steps(children) if data == "next_" else 1
+            if depth > MAX_NESTING:
+                raise _TooDeep(self, depth)
+        self.depth = depth
+
+
+def _position(item: Any, end: bool = False) -> tuple[int, int, int] | None:
+    """(line, column, offset) where a child tree or token starts (or ends)."""
+    if isinstance(item, Token):
+        if end:
+            return (item.end_line, item.end_column, item.end_pos) if item.end_line is not None else None
+        return (item.line, item.column, item.start_pos)
+    if isinstance(item, Tree) and not item.meta.empty:
+        m = item.meta
+        return (m.end_line, m.end_column, m.end_pos) if end else (m.line, m.column, m.start_pos)
+    return None
+
+
+def _too_deep(exc: _TooDeep, source: Source) -> SyntaxDiagnostic:
+    node = exc.node
+    data = str(node.data)
+    children = [c for c in node.children if c is not None]
+    first = next((p for p in map(_position, children) if p is not None), None)
+    last = next((p for p in (_position(c, end=True) for c in reversed(children)) if p is not None), None)
+    span = None
+    if first is not None:
+        line, column, offset = first
+        op = _PREFIX.get(data)
+        if op is not None:  # point at the operator: the last character before the first child
+            text = source.text
+            i = offset - 1
+            while True:  # back over white space and comments
+                while i >= 0 and text[i] in " \t\f\r\n":
+                    i -= 1
+                line_start = text.rfind("\n", 0, i + 1) + 1 if i >= 0 else 0
+                hash_at = text.find("#", line_start, i + 1)
+                if i < 0 or hash_at < 0:
+                    break
+                i = hash_at - 1
+            if i >= 0 and text[i] == op:
+                line = text.count("\n", 0, i) + 1
+                column = i - line_start + 1
+        end_line, end_column = (last[0], last[1]) if last is not None else (line, column + 1)
+        if (end_line, end_column) <= (line, column):
+            end_line, end_column = line, column + 1
+        span = Span(source, line, column, end_line, end_column)
+    what = "expression" if data.startswith("expr__") else "formula"
+    if data == "next_" and _next_steps(node.children) > 1:
+        hint = ("X[k] f is k nested X: write F[k,k] f, which means the same and does not nest")
+    elif data == "next_":
+        hint = "X X ... X f (k times) nests k levels: write F[k,k] f, which means the same and does not nest"
+    elif data in ("expr__add", "expr__sub", "expr__mul", "expr__div"):
+        hint = ("each term of a long sum or product is one more level: group the terms in parentheses, "
+                "(a + b + ...) + (c + d + ...)")
+    elif data in ("and_", "or_"):
+        hint = "each operand of a long '&' or '|' chain is one more level: group them, (a & b & ...) & (c & ...)"
+    elif data == "expr__neg":
+        hint = "'- -x' is 'x': drop pairs of '-'"
+    elif data == "not_":
+        hint = "'!!f' is 'f': drop pairs of '!'"
+    else:
+        hint = f"split the {what}: nnsynth reads at most {MAX_NESTING} nested levels"
+    return SyntaxDiagnostic(f"this {what} nests more than {MAX_NESTING} levels deep", span, code="E106",
+                            hint=hint)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -256,25 +386,53 @@ class _Builder(Transformer):
         super().__init__()
         self.source = source
 
+    def transform(self, tree: Tree) -> Any:
+        """Lark's Transformer.transform without its recursion (two Python frames per level of the
+        tree): the same callbacks, called in post-order from an explicit stack."""
+        values: list[Any] = []
+        stack: list[tuple[Any, bool]] = [(tree, False)]
+        while stack:
+            node, children_done = stack.pop()
+            if not isinstance(node, Tree):
+                values.append(self._call_userfunc_token(node) if isinstance(node, Token) else node)
+            elif not children_done:
+                stack.append((node, True))
+                stack.extend((c, False) for c in reversed(node.children))
+            else:
+                n = len(node.children)
+                children = [c for c in values[len(values) - n:] if c is not Discard]
+                del values[len(values) - n:]
+                values.append(self._call_userfunc(node, children))
+        return values[0]
+
     def _s(self, meta: Any) -> Span | None:
         return _meta_span(self.source, meta)
 
     def _t(self, tok: Token) -> Span:
         return _tok_span(self.source, tok)
 
+    def _float(self, tok: Token) -> float:
+        """The value of a NUMBER token; E105 where it is not a finite 64-bit float (1e400)."""
+        value = float(tok)
+        if not math.isfinite(value):
+            raise SyntaxDiagnostic(f"the number {str(tok)[:40]} is out of range: it exceeds the largest "
+                                   "floating-point number (about 1.8e308)", self._t(tok), code="E105",
+                                   hint="numbers are 64-bit floats: write one of magnitude below 1.8e308")
+        return value
+
     # signed literals
     @v_args(meta=True)
     def expr__positive(self, meta: Any, items: list) -> Number:
-        return Number(float(items[0]), self._s(meta))
+        return Number(self._float(items[0]), self._s(meta))
 
     @v_args(meta=True)
     def expr__negative(self, meta: Any, items: list) -> Number:
-        return Number(-float(items[0]), self._s(meta))
+        return Number(-self._float(items[0]), self._s(meta))
 
     # expressions
     @v_args(meta=True)
     def expr__number(self, meta: Any, items: list) -> E.Expr:
-        return E.Num(float(items[0]), span=self._s(meta))
+        return E.Num(self._float(items[0]), span=self._s(meta))
 
     @v_args(meta=True)
     def expr__name(self, meta: Any, items: list) -> E.Expr:
@@ -374,6 +532,10 @@ class _Builder(Transformer):
         if count != int(count) or count < 0:
             raise SyntaxDiagnostic(f"X[k] needs a whole number of steps k >= 0, not {E.format_number(count)}",
                                    where, code="E104", hint="for example X[2] f, meaning X X f")
+        if count > MAX_COUNT:
+            raise SyntaxDiagnostic(f"X[{E.format_number(count)}] exceeds the largest number of steps, "
+                                   f"{MAX_COUNT}", where, code="E107",
+                                   hint=f"steps, bounds and horizons are at most {MAX_COUNT} (10^6)")
         out = arg
         for _ in range(int(count)):
             out = L.Next(out, span=self._s(meta))
@@ -387,6 +549,10 @@ class _Builder(Transformer):
             if n.value != int(n.value) or n.value < 0:
                 raise SyntaxDiagnostic(f"interval bounds are whole steps >= 0, not {E.format_number(n.value)}",
                                        n.span, code="E102", hint="write bounds as [a,b] with 0 <= a <= b")
+            if n.value > MAX_COUNT:
+                raise SyntaxDiagnostic(f"the interval bound {E.format_number(n.value)} exceeds the largest "
+                                       f"number of steps, {MAX_COUNT}", n.span, code="E107",
+                                       hint=f"steps, bounds and horizons are at most {MAX_COUNT} (10^6)")
         if lo.value > hi.value:
             raise SyntaxDiagnostic(f"empty interval [{int(lo.value)},{int(hi.value)}]: the lower bound exceeds the upper",
                                    span, code="E103", hint=f"did you mean [{int(hi.value)},{int(lo.value)}]?")
@@ -528,6 +694,8 @@ def _run(kind: str, source: Source, start: str, builder: _Builder) -> Any:
         tree = parser.parse(source.text, start=start)
     except UnexpectedInput as exc:
         raise _syntax_error(exc, source, parser, kind) from None
+    except _TooDeep as exc:
+        raise _too_deep(exc, source) from None
     try:
         return builder.transform(tree)
     except VisitError as exc:  # a Diagnostic raised inside a rule arrives wrapped
@@ -637,6 +805,11 @@ def _character_hint(char: str, text: str, pos: int) -> str | None:
         return "a prime (') only follows a state name on the left of a dynamics equation"
     if char in "~&|" and text[pos:pos + 2] in ("&&", "||"):
         return "write '&' and '|' (one character)"
+    if char.isdigit():
+        return "numbers are written in ASCII digits 0-9"
+    if unicodedata.category(char) in ("Cc", "Cf", "Zs", "Zl", "Zp"):
+        return (f"an invisible character (U+{ord(char):04X}): delete it; only spaces, tabs and line breaks "
+                "separate words, and only \\n ends a line")
     return None
 
 

@@ -35,14 +35,15 @@ def toy_certificate(folder, *, refine: int, samples: int, seed: int):
 
 
 @pytest.fixture
-def written(tmp_path):
+def written(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # verify reads files below the current folder or the certificate's
     return toy_certificate(tmp_path, refine=2, samples=2000, seed=5)
 
 
 def test_schema_has_the_documented_keys(written):
     path, cert, _, _ = written
     data = json.loads(path.read_text())
-    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 1
+    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 2
     assert {"v_avg", "margin", "interval", "monte_carlo", "verdict", "files", "tool", "system",
             "synthesis", "threshold"} <= set(data)
     assert {"lambda", "horizon", "measure", "lipschitz_f", "l_tau", "value", "verdict"} <= set(data["margin"])
@@ -131,7 +132,8 @@ def test_an_edited_verdict_is_rejected(written):
     data["certified"] = not data["certified"]
     data["verdict"] = "certified" if data["certified"] else "not certified"
     path.write_text(json.dumps(data))
-    assert "but the re-derived verdict is" in _failures(path)
+    assert "certified is True in the certificate but False re-derived" in _failures(path) or \
+        "certified is False in the certificate but True re-derived" in _failures(path)
 
 
 def test_a_truncated_certificate_is_a_diagnostic(written):
@@ -160,7 +162,8 @@ def test_a_moved_file_is_named(written):
     assert "reach.ltl is missing" in _failures(path)
 
 
-def test_cli_run_writes_and_verify_reads(tmp_path):
+def test_cli_run_writes_and_verify_reads(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     out, err = io.StringIO(), io.StringIO()
     mp, sp = tmp_path / "plane.nnm", tmp_path / "reach.ltl"
     mp.write_text(PLANE.format(cutoff="cutoff probability 0.01"))
@@ -194,5 +197,11 @@ def test_robot_margin_parts_and_needed_grid():
     assert s["needed_lambda"] == pytest.approx(lam_needed, rel=1e-12)
     assert s["needed_cells"] == pytest.approx(1600 * (math.sqrt(0.5) / lam_needed) ** 2, rel=1e-9)
     assert not s["verdict"] and s["vacuous"] and "vacuous" in s["reason"]
-    declared = margin_section(margin(model, spec.horizon, 1e-7), 0.98, 0.9, model, False, 0.0)
-    assert declared["lipschitz_declared"] and declared["verdict"]  # ς ≈ 1e-4 with L_f = 1e-7
+    # a declared L_f below the sound bound is refuted: ς uses the bound, and the verdict cannot change
+    refuted = margin_section(margin(model, spec.horizon, 1e-7), 0.98, 0.9, model, False, 0.0)
+    assert refuted["lipschitz_declared"] == 1e-7 and refuted["lipschitz_f"] == mg.lipschitz_f
+    assert not refuted["verdict"] and "below the sound bound" in refuted["reason"]
+    assert refuted["lipschitz_source"].startswith("derived")
+    # a larger one is a Lipschitz constant too: used, and still sound
+    larger = margin_section(margin(model, spec.horizon, 10 * mg.lipschitz_f), 0.98, 0.9, model, False, 0.0)
+    assert larger["lipschitz_f"] == 10 * mg.lipschitz_f and larger["sound"] and larger["lipschitz_source"] == "declared"

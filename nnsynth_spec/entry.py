@@ -1,0 +1,47 @@
+"""The ``nnsynth-check`` executable: the command line behind a guard that nothing can get past.
+
+This module imports nothing heavy, so that an interrupt (Ctrl-C) at any moment — during the imports
+of numpy, torch and the rest too — ends with one line and exit status 130, never a traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+INTERRUPTED = 130
+MESSAGE = ("interrupted: stopped cleanly. Files are written whole or not at all; a certificate.json in "
+           "the output folder exists only once everything it names is complete.")
+
+
+def interrupted() -> int:
+    """Say so once; a second Ctrl-C while saying it changes nothing."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        print(MESSAGE, file=sys.stderr, flush=True)
+    except (OSError, ValueError):  # stderr closed or a broken pipe: the status says it
+        pass
+    return INTERRUPTED
+
+
+def main() -> None:
+    try:
+        from .cli import main as run
+
+        code = run()
+    except KeyboardInterrupt:
+        code = interrupted()
+    try:
+        sys.stdout.flush()
+    except (OSError, ValueError, KeyboardInterrupt):  # a reader that went away (| head) is no error
+        pass
+    # skip the interpreter's shutdown, where a late interrupt would print "Exception ignored ..."
+    # after our one line; everything we wrote is flushed and every file is complete by now
+    sys.stderr.flush()
+    os._exit(code)
+
+
+if __name__ == "__main__":
+    main()
