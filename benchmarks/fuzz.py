@@ -578,6 +578,15 @@ def _worker(conn, home: str) -> None:
     from nnsynth_spec.cli import main
 
     warnings.simplefilter("ignore")
+    # Warm up: a parse and a full run of seed files, so that no run pays for lazy imports and caches.
+    warm = Path(home) / "warm-up"
+    warm.mkdir(exist_ok=True)
+    (warm / "m.nnm").write_text(MODEL_SEEDS["tiny"])
+    (warm / "s.ltl").write_text(SPEC_SEEDS["reach-avoid"])
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        main(["parse", str(warm / "s.ltl"), "--model", str(warm / "m.nnm")], out=io.StringIO(), err=io.StringIO())
+        main([str(warm / "m.nnm"), str(warm / "s.ltl"), "--exhaustive", "--mc", "200", "--refine", "1",
+              "--no-report", "--quiet", "--out", str(warm / "out")], out=io.StringIO(), err=io.StringIO())
     import nnsynth_spec
 
     conn.send(("ready", str(Path(nnsynth_spec.__file__).parent)))
@@ -590,16 +599,26 @@ def _worker(conn, home: str) -> None:
             Path(name).write_bytes(data)
         shutil.rmtree(out_dir, ignore_errors=True)
         out, err, stray = io.StringIO(), io.StringIO(), io.StringIO()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             with contextlib.redirect_stdout(stray), contextlib.redirect_stderr(stray):
                 rc = main(argv, out=out, err=err)
         except BaseException:  # noqa: BLE001 - an exception escaping main is a finding
             rc = None
             err.write("escaped main(): " + traceback.format_exc())
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         shutil.rmtree(out_dir, ignore_errors=True)
-        conn.send(("done", rc, seconds, err.getvalue()[:8_000_000], stray.getvalue()[-20_000:]))
+        conn.send(("done", rc, seconds, cpu, err.getvalue()[:8_000_000], stray.getvalue()[-20_000:]))
+
+
+def _cpu(pid: int) -> float:
+    """CPU seconds (user + system) a process has used so far."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
 def _rss(pid: int) -> int:
@@ -629,7 +648,7 @@ class Slot:
         child.close()
         self.ready = False
         self.job = None
-        self.started = 0.0
+        self.started = self.cpu0 = 0.0
         self.jobs_done = 0
 
     def kill(self) -> None:
@@ -651,6 +670,8 @@ class Run:
     stage: str  # "parse" or "full"
     rc: int | None = None
     seconds: float = 0.0
+    cpu: float = 0.0  # CPU seconds of the run (a run over the limit on a busy machine may have had little)
+    retried: bool = False  # killed over the time limit once and run again
     err: str = ""
     stray: str = ""
     killed: str | None = None  # "time" or "memory"
@@ -700,7 +721,7 @@ def check_run(run: Run, files: dict[str, bytes], limit: float) -> None:
     """Fill in run.problems and run.signature (None when the run is fine)."""
     err = run.err
     if run.killed == "time":
-        run.problems.append(f"over {limit:g} s")
+        run.problems.append(f"over {limit:g} s (twice; {run.cpu:.1f} CPU seconds in the second)")
         run.signature = f"over {limit:g} s ({run.stage})"
         return
     if run.killed == "memory":
@@ -749,12 +770,15 @@ def check_run(run: Run, files: dict[str, bytes], limit: float) -> None:
         if problem:
             text = data.decode("utf-8", "replace")
             culprits = [repr(c) for c in SPLITLINES_ONLY if c in text.replace("\r\n", "\n")]
-            run.problems.append(f"wrong quoted line: {problem} ({m['code']} at {n}:{m['col']})")
-            run.signature = run.signature or (f"wrong quoted line: {problem.split(' (')[0].split(' for')[0]}"
-                                              f" (file has {', '.join(culprits) or 'no odd line break'})")
+            run.problems.append(f"wrong quoted line: {problem} ({m['code']} at {n}:{m['col']}; file has "
+                                f"{', '.join(culprits) or 'no odd line break'})")
+            kind = re.sub(r"\d+", "N", problem.split(" (")[0])
+            run.signature = run.signature or (f"wrong quoted line: {kind} (" + (
+                "the file has a line break of str.splitlines other than \\n" if culprits else "no odd line break") + ")")
     if run.rc == 2:
         if found_error is None:
-            first = next((line for line in lines if line.strip()), "")
+            first = next((line for line in lines if line.startswith("error")),
+                         next((line for line in lines if line.strip()), ""))
             run.problems.append("exit 2 without an error[E...] code")
             run.signature = run.signature or f"exit 2 without a code: {_norm(first)}"
         elif found_error[1] is None and found_error[0] not in UNLOCATED_OK:
@@ -778,7 +802,8 @@ def write_failure(folder: Path, case: Case, runs: list[Run]) -> Path:
                                               encoding="utf-8", errors="backslashreplace")
     meta = {"case": case.index, "mutated": case.target, "model_seed": case.model_seed, "spec_seed": case.spec_seed,
             "mutations": case.mutations,
-            "runs": [{"stage": r.stage, "exit": r.rc, "seconds": round(r.seconds, 3), "killed": r.killed,
+            "runs": [{"stage": r.stage, "exit": r.rc, "seconds": round(r.seconds, 3), "cpu": round(r.cpu, 3),
+                      "retried": r.retried, "killed": r.killed,
                       "problems": r.problems, "signature": r.signature} for r in runs],
             "reproduce": [f"nnsynth-check parse {MODEL_NAME}" if case.target == "model"
                           else f"nnsynth-check parse {SPEC_NAME} --model {MODEL_NAME}",
@@ -798,15 +823,26 @@ class Pool:
 
     def run_all(self, jobs, on_result, stop=lambda: False) -> None:
         """jobs: iterable of (key, stage, builder(home) -> job); on_result(key, Run). Once stop() is
-        true no further job starts; those under way finish."""
-        queue = deque(jobs)
-        while (queue and not stop()) or any(s.job for s in self.slots):
+        true no further job starts; those under way finish. A run killed over the time limit is run
+        once more (the machine may have been busy); only a second kill counts."""
+        jobs = iter(jobs)
+        retries: deque = deque()
+
+        def next_job():
+            if retries:
+                return retries.popleft()
+            item = next(jobs, None)
+            return None if item is None else (*item, False)
+
+        pending = next_job()
+        while (pending is not None and not stop()) or any(s.job for s in self.slots):
             for s in self.slots:
-                if s.ready and s.job is None and queue and not stop():
-                    key, stage, build = queue.popleft()
-                    s.job = (key, stage)
+                if s.ready and s.job is None and pending is not None and not stop():
+                    key, stage, build, retried = pending
+                    s.job = (key, stage, build, retried)
                     s.conn.send(build(s.home))
-                    s.started = time.perf_counter()
+                    s.started, s.cpu0 = time.perf_counter(), _cpu(s.proc.pid)
+                    pending = next_job()
             ready = wait([s.conn for s in self.slots], timeout=0.05)
             now = time.perf_counter()
             for s in self.slots:
@@ -820,8 +856,8 @@ class Pool:
                                 raise SystemExit("the workers cannot start: importing nnsynth fails "
                                                  "(see the traceback above)")
                         if s.job:
-                            key, stage = s.job
-                            on_result(key, Run(key, stage, rc=None, seconds=now - s.started,
+                            key, stage, _, retried = s.job
+                            on_result(key, Run(key, stage, rc=None, seconds=now - s.started, retried=retried,
                                                err="worker died", killed=None))
                         s.restart()
                         continue
@@ -829,11 +865,11 @@ class Pool:
                         s.ready, s.failed_starts = True, 0
                         self.package = msg[1]
                         continue
-                    _, rc, seconds, err, stray = msg
-                    key, stage = s.job
+                    _, rc, seconds, cpu, err, stray = msg
+                    key, stage, _, retried = s.job
                     s.job = None
                     s.jobs_done += 1
-                    on_result(key, Run(key, stage, rc, seconds, err, stray))
+                    on_result(key, Run(key, stage, rc, seconds, cpu, retried, err, stray))
                     if _rss(s.proc.pid) > self.max_rss // 2 or s.jobs_done >= 400:
                         s.restart()  # recycle a worker that grew
                 elif s.job is not None:
@@ -843,8 +879,14 @@ class Pool:
                     elif _rss(s.proc.pid) > self.max_rss:
                         killed = "memory"
                     if killed:
-                        key, stage = s.job
-                        on_result(key, Run(key, stage, None, now - s.started, "", killed=killed))
+                        key, stage, build, retried = s.job
+                        cpu = _cpu(s.proc.pid) - s.cpu0
+                        if killed == "time" and not retried:
+                            retries.append((key, stage, build, True))
+                            if pending is None:
+                                pending = next_job()
+                        else:
+                            on_result(key, Run(key, stage, None, now - s.started, cpu, retried, "", killed=killed))
                         s.restart()
 
     def close(self) -> None:
@@ -961,6 +1003,7 @@ def print_table(args, runs: list[Run], failing: int, signatures: Counter, exampl
         ("wrong quoted lines", lambda r: any(p.startswith("wrong quoted line") for p in r.problems)),
         ("exit 2 without a position", lambda r: any(p.startswith("exit 2 without a position") for p in r.problems)),
         ("exit 2 without a code", lambda r: any(p.startswith("exit 2 without an error") for p in r.problems)),
+        (f"killed over {args.limit:g} s once, then finished", lambda r: r.retried and not r.killed),
         ("exit 2 E001 not UTF-8 (no position)", lambda r: r.rc == 2 and "error[E001]" in r.err and "UTF-8" in r.err),
     ]
     print("| | parse | full run | all |")
@@ -970,6 +1013,8 @@ def print_table(args, runs: list[Run], failing: int, signatures: Counter, exampl
     secs = " | ".join(f"{max((r.seconds for r in rs), default=0):.2f}" for rs in stages.values())
     mean = " | ".join(f"{sum(r.seconds for r in rs) / max(1, len(rs)):.3f}" for rs in stages.values())
     print(f"| max seconds | {secs} |")
+    cpus = " | ".join(f"{max((r.cpu for r in rs), default=0):.2f}" for rs in stages.values())
+    print(f"| max CPU seconds | {cpus} |")
     print(f"| mean seconds | {mean} |")
     print(f"\nfailing cases: {failing} of {n_cases} (written to {args.failures})\n")
     if signatures:

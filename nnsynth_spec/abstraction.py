@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from . import formula as L
-from .diagnostics import DiagnosticWarning, ResourceError
+from .diagnostics import DiagnosticWarning, ResourceError, SpecError
 from .limits import MAX_PARTIAL_REGIONS
 from .model import Model, format_model, grid_count, model_from_text
 from .spec import Region, Spec, format_spec, spec_from_text
@@ -248,7 +248,12 @@ def init_cells(spec: Spec, labelling: Labelling) -> np.ndarray:
         return np.ones(labelling.n_cells, dtype=bool)
     group, masks = labelling.groups()
     ok = np.array([any(_holds_now(spec.init, m, labelling.regions) for m in ms) for ms in masks], dtype=bool)
-    return ok[group]
+    mask = ok[group]
+    if not mask.any():  # V_avg would be the mean of nothing
+        raise SpecError("init selects no cell of the grid", spec.init.span, code="E319",
+                        hint="init is a Boolean combination of regions that some cell must meet; check the "
+                             "regions it names against the grid")
+    return mask
 
 
 def _holds_now(f: L.Formula, mask: int, regions: Sequence[str]) -> bool:

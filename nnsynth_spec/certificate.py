@@ -90,6 +90,11 @@ def unpack_controller(psi: np.ndarray, live: np.ndarray) -> tuple[tuple[np.ndarr
     return controller, layers
 
 
+def _number(x: float) -> float | None:
+    """A float as JSON can hold it: null when it overflowed (a box too large for λ or 𝒜 to be one)."""
+    return float(x) if math.isfinite(x) else None
+
+
 def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: bool, seconds: float) -> dict:
     """The margin as the certificate states it: every number of ς, where L_f came from, the verdict
     (which only a sound ς can carry, :attr:`Margin.sound`) and a reason in words."""
@@ -102,12 +107,13 @@ def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: boo
     else:
         source = "declared" if mg.declared else "derived"
     if mg.value is None:
-        reason = f"unavailable: no sound L_f ({mg.unavailable}); declare one with --lipschitz to see ς"
+        reason = f"unavailable: {mg.unavailable}" + (
+            "; declare one with --lipschitz to see ς" if mg.lipschitz_f is None else "")
     elif holds:
         reason = f"{which} {v:.6f} >= p + ς = {p:g} + {mg.value:.4g}"
     elif not mg.sound:
         why = (f"it rests on a declared L_f that nnsynth cannot check ({mg.unavailable})" if mg.unavailable
-               else "L_τ is estimated, not a proven bound, for a GP model error")
+               else "L_τ is estimated, not a proven bound, for a GP model error")  # unavailable: no sound L_f
         reason = f"ς = {mg.value:.4g} for information only: {why}"
     elif v <= p:
         reason = f"{which} {v:.6f} does not exceed p = {p:g}: no margin can hold"
@@ -117,7 +123,7 @@ def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: boo
     if mg.refuted:
         reason += (f"; the declared L_f = {mg.lipschitz_declared:.6g} is below the sound bound "
                    f"{mg.lipschitz_derived:.6g}, which ς uses instead")
-    return {"lambda": mg.cell_diameter, "horizon": mg.horizon, "measure": mg.measure,
+    return {"lambda": _number(mg.cell_diameter), "horizon": mg.horizon, "measure": _number(mg.measure),
             "lipschitz_f": mg.lipschitz_f, "lipschitz_source": source,
             "lipschitz_declared": mg.lipschitz_declared, "lipschitz_derived": mg.lipschitz_derived,
             "lipschitz_unavailable": mg.unavailable, "sound": mg.sound,

@@ -18,7 +18,7 @@ BOM = "\ufeff"
 
 
 def split_lines(text: str) -> list[str]:
-    """The lines of ``text`` as the parser counts them: split at "\n" only (never at \f, \v,
+    r"""The lines of ``text`` as the parser counts them: split at "\n" only (never at \f, \v,
     \x1c-\x1e, \x85, \u2028 or \u2029, which str.splitlines also takes), a CR of CRLF dropped."""
     return [line[:-1] if line.endswith("\r") else line for line in text.split("\n")]
 
@@ -37,11 +37,13 @@ class Source:
             object.__setattr__(self, "text", self.text[len(BOM):])
 
     @classmethod
-    def read(cls, path: str | Path) -> "Source":
+    def read(cls, path: str | Path, *, max_bytes: int = MAX_FILE_BYTES) -> "Source":
+        """The file's text; E001 when it cannot be read or is not UTF-8, E008 when it holds more than
+        ``max_bytes`` (found after reading at most that many bytes and one)."""
         p = Path(path)
         try:
             with p.open("rb") as fh:
-                data = fh.read(MAX_FILE_BYTES + 1)  # never more: a huge file is refused unread
+                data = fh.read(max_bytes + 1)  # never more: a huge file is refused unread
         except FileNotFoundError:
             raise InputFileError(f"no such file: {p}", hint="check the path", code="E001") from None
         except IsADirectoryError:
@@ -50,9 +52,10 @@ class Source:
             raise InputFileError(f"cannot read {p}: {exc.strerror}", code="E001") from None
         except ValueError as exc:  # a path with a NUL byte
             raise InputFileError(f"cannot read {p}: {exc}", code="E001") from None
-        if len(data) > MAX_FILE_BYTES:
-            raise InputFileError(f"{p} is larger than {MAX_FILE_BYTES // (1 << 20)} MiB, the most a model or "
-                                 "specification file may hold", code="E008",
+        if len(data) > max_bytes:
+            size = f"{max_bytes >> 20} MiB" if max_bytes % (1 << 20) == 0 else f"{max_bytes} bytes"
+            raise InputFileError(f"{p} is larger than {size}, the most nnsynth reads from one input file",
+                                 code="E008",
                                  hint="a model or specification is a few lines of text; is this the right file?")
         try:
             text = data.decode("utf-8")

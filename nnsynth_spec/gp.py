@@ -261,12 +261,21 @@ def fit(path: Path, states: Sequence[str], inputs: Sequence[str], *, seed: int =
 
 def from_hyperparameters(path: Path, states: Sequence[str], inputs: Sequence[str], params: Sequence[dict],
                          seed: int = 0) -> GPError:
-    """The posterior for given hyperparameters (a certificate's), with no optimisation."""
+    """The posterior for given hyperparameters (a certificate's), with no optimisation; the log
+    marginal likelihood is computed for them, not taken from ``params``."""
     z, g = load_data(Path(path), states, inputs)
+    if len(params) != len(states):
+        raise ValueError(f"{len(params)} sets of hyperparameters for {len(states)} state dimensions")
     dims = []
     for i, p in enumerate(params):
-        dims.append(_posterior(z, g[:, i], np.asarray(p["lengthscales"]), float(p["signal_variance"]),
-                               float(p["noise_variance"]), float(p.get("log_marginal_likelihood", float("nan")))))
+        ell = np.asarray(p["lengthscales"], dtype=np.float64)
+        s2, noise = float(p["signal_variance"]), float(p["noise_variance"])
+        if ell.shape != (z.shape[1],) or not (np.all(ell > 0) and s2 > 0 and noise > 0) or not np.all(
+                np.isfinite([*ell, s2, noise])):
+            raise ValueError(f"the hyperparameters of dimension {i} are not {z.shape[1]} length scales and two "
+                             "variances, all finite and > 0")
+        theta = np.concatenate([np.log(ell), [math.log(s2), math.log(noise)]])
+        dims.append(_posterior(z, g[:, i], ell, s2, noise, -_nll(theta, z, g[:, i])[0]))
     digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
     return GPError(Path(path), digest, (*states, *inputs), z, tuple(dims), 0.0, seed)
 

@@ -14,7 +14,8 @@ E607 the certificate's refinement · E608 the export's size.
 The estimates are upper bounds of the arrays the code allocates (they are tested against measured
 allocations), with two exceptions that the code itself keeps small by chunking: windows that depend
 on the dynamics (the interval bound's, a GP error's), and the engine's optional transition cache,
-which it fills only within the budget. Pure: nothing here prints or reads more than /proc.
+which it fills only within the budget. Pure: nothing here prints; it reads only /proc, the cgroup's
+limit and the free disk space.
 """
 
 from __future__ import annotations
@@ -216,26 +217,31 @@ def check_sizes(model: "Model", spec: "Spec | None" = None) -> None:
         check_horizon(spec)
 
 
-def check_samples(samples: int, span: Span | None = None, option: str = "--mc") -> None:
+EDITED_HINT = ("nnsynth-check never writes such a certificate: it was edited or written by another tool; "
+               "certify again with nnsynth-check MODEL SPEC")
+
+
+def check_samples(samples: int, span: Span | None = None, option: str = "--mc", hint: str | None = None) -> None:
     if samples > MAX_SAMPLES:
         raise ResourceError(f"{samples:,} Monte Carlo trajectories are more than the {MAX_SAMPLES:,} nnsynth "
                             "simulates", span, code="E606",
-                            hint=f"use {option} {MAX_SAMPLES:,} or fewer: 10 000 give the success rate "
-                                 "to about ±1.3% at 99%")
+                            hint=hint or f"use {option} {MAX_SAMPLES} or fewer: 10000 give the success rate "
+                                         "to about ±1.3% at 99%")
 
 
-def check_refine(model: "Model", refine: int, span: Span | None = None, option: str = "--refine") -> int:
+def check_refine(model: "Model", refine: int, span: Span | None = None, option: str = "--refine",
+                 hint: str | None = None) -> int:
     """The cap on the refinement and on its grid; returns the refined grid's cells."""
     if refine > MAX_REFINE:
         raise ResourceError(f"a refinement of {refine:,} per dimension is more than the {MAX_REFINE} nnsynth "
                             "splits a cell into", span, code="E607",
-                            hint=f"use {option} {MAX_REFINE} or less (the default, auto, keeps the "
-                                 "verification grid within 10 000 cells)")
+                            hint=hint or f"use {option} {MAX_REFINE} or less (the default, auto, keeps the "
+                                         "verification grid within 10000 cells)")
     fine = model.n_cells * refine ** len(model.states)
     if fine > MAX_CELLS:
         raise ResourceError(f"{option} {refine} splits the {model.n_cells:,} cells into {fine:,}, more than "
                             f"the {MAX_CELLS:,} nnsynth works with", span, code="E607",
-                            hint=f"use a smaller {option}")
+                            hint=hint or f"use a smaller {option}")
     return fine
 
 
@@ -391,7 +397,8 @@ class ProductBound:
         return sum(self.columns) + self.initial_columns
 
 
-def product_bound(automaton: "Automaton", horizon: int, partial: Iterable[str] = ()) -> ProductBound:
+def product_bound(automaton: "Automaton", horizon: int, partial: Iterable[str] = (),
+                  span: Span | None = None) -> ProductBound:
     """The layers of the product, following every letter (a labelling only removes letters, so these
     layers hold the real ones); E604 past MAX_PRODUCT_STATES. Stops early once a layer repeats."""
     import numpy as np
@@ -418,7 +425,7 @@ def product_bound(automaton: "Automaton", horizon: int, partial: Iterable[str] =
             raise ResourceError(
                 f"the product of the automaton and the {horizon:,} time steps has more than "
                 f"{MAX_PRODUCT_STATES:,} live (step, state) pairs ({len(automaton):,} automaton states)",
-                None, code="E604",
+                span, code="E604",
                 hint="shorten the horizon or the formula's intervals: each live pair is one pass of the "
                      "dynamic program over every cell")
         live += [len(layer)] * repeat
@@ -483,15 +490,22 @@ def means_bytes(rows: int, g: Geometry) -> int:
     return rows * (F8 * (2 * (g.n + g.m) + g.n * (2 + g.depth)) + g.n)
 
 
-def dimension_tables_bytes(g: Geometry) -> int:
-    """engine.DimensionTable: per key a start, a window of probabilities, inside and kept masses,
-    and while it is built the key's cell, input and mean."""
+def kernel_bytes(rows: int, width: int) -> int:
+    """kernel.window_probabilities and mass_accounting along one dimension: about 14 (rows, width)
+    arrays live at once (the window's indices and edges, the normal CDF's terms, the result)."""
+    return rows * (F8 * 14 * width + 64)
+
+
+def dimension_tables_bytes(g: Geometry) -> tuple[int, int]:
+    """engine.DimensionTable: (resident, build peak): per key a start, a window of probabilities,
+    inside and kept masses; while one is built, its keys' cells, inputs, means and kernel."""
     if not g.table_keys:
-        return 0
-    total = 0
+        return 0, 0
+    resident, build = 0, 0
     for k, i in zip(g.table_keys, g.u_dims):
-        total += k * (F8 * (g.widths[i] + 3) + F8 * (2 * (g.n + g.m) + g.n + 4) + 8 * 4) + means_bytes(k, g)
-    return total
+        resident += k * F8 * (g.widths[i] + 3)
+        build = max(build, k * F8 * 3 * (g.n + g.m) + means_bytes(k, g) + kernel_bytes(k, g.widths[i]))
+    return resident, build
 
 
 def run_bytes(live: Sequence[int], n_cells: int, counts: Sequence[int], widths: Sequence[int],
@@ -524,14 +538,15 @@ def problem_estimate(g: Geometry, pb: ProductBound, budget: int) -> tuple[int, i
     """(build peak, resident bytes, parts) of engine.Problem, then what its exhaustive DP adds."""
     N, n, A, m = g.N, g.n, g.A, g.m
     cmax = max([int(c) for c in pb.columns] + [pb.initial_columns, 1])
+    tables, tables_build = dimension_tables_bytes(g)
     parts = {
         "labels": labels_resident(N),
         "cell centres and indices": 2 * N * n * F8 + 4 * A * m * F8,
         "successor tables": tables_resident(N, pb),
-        "kernel tables": dimension_tables_bytes(g),
+        "kernel tables": tables,
     }
     resident = sum(parts.values())
-    build = max(labelling_peak(N, n), resident + max(grouping_peak(N, cmax), bounds_peak(N, n)))
+    build = max(labelling_peak(N, n), resident + max(grouping_peak(N, cmax), bounds_peak(N, n), tables_build))
     return build, resident, parts
 
 
@@ -547,9 +562,11 @@ def synthesis_estimate(g: Geometry, pb: ProductBound, budget: int, *, exhaustive
     smax = pb.widest
     parts["value arrays"] = pb.rows * N * F8
     parts["controller"] = pb.live_pairs * N * F8
-    # the step's arrays, the state-only contraction, and every cell's mean (the X kernel, the masses)
+    # the step's arrays, the state-only contraction, and every cell's mean and state-only kernel
+    # (engine.Problem.x_kernel, built once)
+    x_kernel = means_bytes(N, g) + 2 * N * F8 + max([kernel_bytes(N, g.widths[i]) for i in g.x_dims] + [0])
     parts["prepared step"] = (run - parts["value arrays"] + _x_stage_bytes(g, smax) + N * F8 * (3 * smax + cmax)
-                              + means_bytes(N, g) + 2 * N * F8)
+                              + x_kernel)
     if not exhaustive:
         parts.update(_guided_parts(g, pb, local_actions, hidden, budget))
     peak = max(build, resident + sum(v for k, v in parts.items() if k not in (
@@ -574,22 +591,23 @@ def _guided_parts(g: Geometry, pb: ProductBound, local_actions: int | None, hidd
     feat = (n + 1) * (1 + 2 * FREQUENCIES) + (W if W > 1 else 0)
     layer_sizes = [feat, *widths, sum(g.input_counts)]
     params = sum(a * b + b for a, b in zip(layer_sizes, layer_sizes[1:]))
+    # Project: the lattice's features through the network, then its proposals' windows; the local DP:
+    # the sorted candidates, their pair ids and np.unique's sort, the preferred actions' check
     features = rows * (4 * feat + 4 * (n + 1) * FREQUENCIES * 3 + 8 * (n + 2) * 2)
     forward = rows * 4 * 2 * max(layer_sizes[1:])
     windows = rows * K * F8 * (m + 4) + rows * m * F8 * 2
-    search = rows * K * F8 * 4 + rows * W * K
+    search = rows * K * F8 * 5 + rows * W * K
     parts = {
         "network": 16 * params,
-        "guided lattice and windows": features + forward + max(windows, search),
+        "guided lattice and windows": max(features + forward, windows, search),
         "kept results": pb.rows * N * F8 + pb.live_pairs * N * F8 + rows * K * F8,  # the best round's
     }
     factor = max(1, math.ceil((N / 2000) ** (1 / n)))
-    if factor > 1:
+    if factor > 1:  # the bootstrap's coarse problem and its result stay while the loop runs
         coarse = Geometry(tuple(max(1, c // factor) for c in g.counts), g.input_counts, g.widths, g.u_dims,
-                          g.x_dims, g.table_keys)
+                          g.x_dims, g.table_keys, g.depth)
         _, c_res, _ = problem_estimate(coarse, pb, budget)
-        parts["coarse bootstrap"] = c_res + run_bytes(pb.live, coarse.N, coarse.counts, coarse.widths, g.u_dims,
-                                                      g.x_dims, chunk_elements(budget))
+        parts["coarse bootstrap"] = c_res + (pb.rows + pb.live_pairs) * coarse.N * F8
     return parts
 
 
@@ -606,13 +624,14 @@ def monte_carlo_bytes(samples: int, horizon: int, n: int, m: int, regions: int) 
 
 def _evaluation_bytes(g: Geometry, pb: ProductBound) -> int:
     """bound.evaluate of the interval kind: two value arrays per layer, the cells' corners and centres,
-    one chunk of window temporaries."""
+    one chunk of window temporaries (about 32 arrays of its pairs x window cells: the bounds, the
+    successors, the ordering algorithm's sorts and sums)."""
     from .bound import CHUNK_ELEMENTS
 
     guess = math.prod(min(w + 3, c) for w, c in zip(g.widths, g.counts))
     cells = min(g.N, max(1, CHUNK_ELEMENTS // max(1, guess)))
     return (2 * pb.rows * g.N * F8 + 3 * g.N * g.n * F8 + bounds_peak(g.N, g.n) + 2 * g.A * g.m * F8
-            + 24 * F8 * cells * guess + 2 * means_bytes(cells, g) + g.N * F8 * 4 * pb.widest)
+            + 32 * F8 * cells * guess + 2 * means_bytes(cells, g) + g.N * F8 * 4 * pb.widest)
 
 
 def _abstraction_bytes(g: Geometry, pb: ProductBound) -> tuple[int, int]:
@@ -661,7 +680,8 @@ def export_estimate(g: Geometry, pb: ProductBound, actions_per_cell: int) -> Est
     build, resident = _abstraction_bytes(g, pb)
     window = math.prod(g.widths)
     pairs = g.N * actions_per_cell
-    step = pairs * (F8 * (2 * g.n + sum(g.widths)) + window * 60) + means_bytes(pairs, g)
+    step = (pairs * (F8 * (2 * g.n + sum(g.widths)) + window * 60) + means_bytes(pairs, g)
+            + kernel_bytes(pairs, max(g.widths)))
     rows = 24 * transitions + 24 * choices
     merge = 128 * transitions + 16 * choices
     parts = {"abstraction": resident + 3 * g.N * g.n * F8, "one step's windows": step,
@@ -719,8 +739,8 @@ def _synthesis_hint(model: "Model", spec: "Spec") -> str:
 
 
 def plan_structure(model: "Model", spec: "Spec", budget: int, *, floor: bool = True) -> Plan:
-    """Caps, a floor of the memory every run needs, then the automaton (E604) and the product's
-    layers: everything later estimates need. Nothing large exists yet."""
+    """Caps, a floor of the memory every run (and verify) needs, then the automaton (E604) and the
+    product's layers: everything later estimates need. Nothing large exists yet."""
     check_sizes(model, spec)
     g = Geometry.of(model)
     plan = Plan(budget)
@@ -728,7 +748,7 @@ def plan_structure(model: "Model", spec: "Spec", budget: int, *, floor: bool = T
         plan.estimates.append(check_budget(_floor_estimate(g, spec.horizon), budget, cells_span(model),
                                            _synthesis_hint(model, spec)))
     plan.automaton = build_automaton(spec)
-    plan.product = product_bound(plan.automaton, spec.horizon, possibly_partial(model, spec))
+    plan.product = product_bound(plan.automaton, spec.horizon, possibly_partial(model, spec), horizon_span(spec))
     return plan
 
 
@@ -768,8 +788,8 @@ def _certificate_hint(refine: int, samples: int, refine_option: str = "--refine"
 def plan_certificate(model: "Model", spec: "Spec", budget: int, *, refine: int, samples: int,
                      refine_span: Span | None = None, samples_span: Span | None = None) -> Plan:
     """``verify``: a certificate's refinement and samples come from its JSON (E606, E607, E605)."""
-    check_samples(samples, samples_span, option="monte_carlo.samples")
-    check_refine(model, refine, refine_span, option="interval.refine")
+    check_samples(samples, samples_span, option="monte_carlo.samples", hint=EDITED_HINT)
+    check_refine(model, refine, refine_span, option="interval.refine", hint=EDITED_HINT)
     plan = plan_structure(model, spec, budget)
     cert = certificate_estimate(model, spec, plan.product, refine=refine, samples=samples)
     span = refine_span if refine > 1 and cert.parts.get(f"interval bound (refined {refine}x)", 0) >= \
@@ -783,8 +803,9 @@ def plan_certificate(model: "Model", spec: "Spec", budget: int, *, refine: int, 
 def plan_report(model: "Model", spec: "Spec", budget: int, *, trajectories: int) -> Plan:
     """``report``: the labels and product, the controller's arrays (int32 read, int64 unpacked), the
     heat maps, the drawn trajectories."""
-    check_samples(trajectories, option="--trajectories")
-    plan = plan_structure(model, spec, budget)
+    check_samples(trajectories, option="--trajectories",
+                  hint="draw a few dozen --trajectories (the default, 30, shows the closed loop's spread)")
+    plan = plan_structure(model, spec, budget, floor=False)
     g = Geometry.of(model)
     entries = spec.horizon * plan.product.widest * g.N
     parts = {"labels": labelling_peak(g.N, g.n), "controller": 12 * entries + 8 * g.N * F8,
@@ -805,7 +826,7 @@ def plan_automaton(model: "Model", spec: "Spec", budget: int) -> Plan:
     plan.estimates.append(check_budget(e, budget, cells_span(model),
                                        f"use fewer cells (a coarser step; the grid has {N:,})"))
     plan.automaton = build_automaton(spec)
-    plan.product = product_bound(plan.automaton, spec.horizon, possibly_partial(model, spec))
+    plan.product = product_bound(plan.automaton, spec.horizon, possibly_partial(model, spec), horizon_span(spec))
     return plan
 
 
@@ -813,13 +834,13 @@ def plan_export(model: "Model", spec: "Spec", budget: int, *, actions_per_cell: 
                 output: Path | None = None) -> Plan:
     """``export``: caps, the transitions (E608), the memory (E605), the disk the file needs (E608).
     ``actions_per_cell``: every input (None), a guided run's window size, or 1 (a controller)."""
-    plan = plan_structure(model, spec, budget)
+    plan = plan_structure(model, spec, budget, floor=False)
     g = Geometry.of(model)
     K = g.A if actions_per_cell is None else actions_per_cell
     states, choices, transitions = export_sizes(g, plan.product, K)
     hint = ("export a controller's Markov chain (--controller CERT) or a guided run's windows (--actions "
             "guided), or use fewer cells, input points or a shorter horizon")
-    if transitions > MAX_EXPORT_TRANSITIONS or choices * states >= 1 << 62:
+    if transitions > MAX_EXPORT_TRANSITIONS:  # (which also keeps choice x state keys within int64)
         raise ResourceError(f"the export would have {states:,} states, {choices:,} choices and up to "
                             f"{transitions:,} transitions, more than the {MAX_EXPORT_TRANSITIONS:,} nnsynth "
                             "writes", cells_span(model), code="E608", hint=hint)

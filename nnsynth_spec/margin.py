@@ -68,7 +68,8 @@ class Margin:
     @property
     def sound(self) -> bool:
         """ς rests on a derived L_f (the declared one, when used, is at least it) and a proven L_τ."""
-        return self.value is not None and self.lipschitz_derived is not None and not self.estimated
+        return (self.value is not None and self.lipschitz_derived is not None and not self.estimated
+                and self.unavailable is None)
 
     def holds(self, v_avg: float, p: float) -> bool:
         """Theorem 1's condition V_avg ≥ p + ς, with a sound ς only."""
@@ -145,12 +146,18 @@ def margin(model: Model, horizon: int, lipschitz_f: float | None = None, gp=None
     else:
         used = max(float(lipschitz_f), lf_derived)
     l_tau = value = None
+    unavailable = None if derived.unavailable is None else f"no sound L_f: {derived.unavailable}"
     if used is not None:
         sigma = np.array(model.std, dtype=np.float64)
         n = sigma.size
-        with np.errstate(over="ignore"):
-            l_tau = float(used * math.exp(-0.5) / (float(sigma.min()) * (2 * math.pi) ** (n / 2)
-                                                    * float(np.prod(sigma))))
-            value = float(lam * horizon * measure * l_tau)
-    return Margin(lam, horizon, measure, used, None if lipschitz_f is None else float(lipschitz_f),
-                  lf_derived, derived.unavailable, l_tau, value, gp is not None)
+        with np.errstate(all="ignore"):
+            scale = np.float64(sigma.min()) * np.float64(2 * math.pi) ** (n / 2) * np.prod(sigma)
+            l_tau = float(np.float64(used) * math.exp(-0.5) / scale) if scale > 0 else math.inf
+            value = float(np.float64(lam) * horizon * np.float64(measure) * l_tau)
+        if not (math.isfinite(l_tau) and math.isfinite(value) and math.isfinite(lam) and math.isfinite(measure)):
+            # tiny noise or a huge box: ς is beyond floating point, far above 1 (vacuous)
+            l_tau = value = None
+            unavailable = "ς = λ·H·𝒜·L_τ overflows a float (far above 1: the margin is vacuous)"
+    return Margin(lam, horizon, measure, used,
+                  None if lipschitz_f is None else float(lipschitz_f), lf_derived, unavailable, l_tau, value,
+                  gp is not None)

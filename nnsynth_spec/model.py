@@ -14,7 +14,7 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -232,7 +232,7 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
         return
     if v.role == "input" and g.kind == "cells":
         out.error(f"inputs are grid points, not cells: '{v.name}' cannot use 'cells'", g.span, code="E207",
-                  hint=f"write 'points {E.format_number(g.value + 1)}' (cells + 1) or 'step {E.format_number(width / g.value) if g.value > 0 else 'S'}'")
+                  hint=f"write 'points {E.format_number(g.value + 1)}' (cells + 1) or 'step {f'{width / g.value:.6g}' if g.value > 0 else 'S'}'")
         return
     if v.role == "state" and g.kind == "points":
         out.error(f"states are divided into cells, not points: '{v.name}' cannot use 'points'", g.span,
@@ -270,6 +270,28 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# Hints that scale: a file with thousands of names and mistakes is still checked in linear time
+
+HINTED_ERRORS = 100  # "did you mean" (difflib, linear in the names) for the first errors of a pass only
+
+
+def suggest_name(out: Collector, name: str, candidates: Iterable[str], *, otherwise: str | None = None
+                 ) -> str | None:
+    """did_you_mean, for the first HINTED_ERRORS errors of ``out``; ``otherwise`` after them."""
+    if len(out.errors) >= HINTED_ERRORS:
+        return otherwise
+    return did_you_mean(name, candidates, otherwise=otherwise)
+
+
+def listing(names: Iterable[str], limit: int = 12) -> str:
+    """'a, b, c' — the first ``limit`` names, and how many there are when there are more."""
+    names = list(names)
+    if len(names) <= limit:
+        return ", ".join(names)
+    return ", ".join(names[:limit]) + f", ... ({len(names)} in all)"
+
+
+# ---------------------------------------------------------------------------------------------
 # Expressions: names and functions
 
 
@@ -287,14 +309,14 @@ def check_expression(expr: E.Expr, allowed: Mapping[str, str], out: Collector, *
             if e.id in E.FUNCTIONS:
                 out.error(f"'{e.id}' is a function; call it with arguments: {e.id}(...)", e.span, code="E223")
             elif e.id not in allowed:
-                hint = extra_hint(e.id) or did_you_mean(e.id, allowed, otherwise=(
-                    f"{context} may use: {', '.join(allowed)}" if allowed else None))
+                hint = extra_hint(e.id) or suggest_name(out, e.id, allowed, otherwise=(
+                    f"{context} may use: {listing(allowed)}" if allowed else None))
                 out.error(f"unknown name '{e.id}' in {context}", e.span, code="E220", hint=hint)
         elif isinstance(e, E.Call):
             arity = E.FUNCTIONS.get(e.func)
             if arity is None:
                 out.error(f"unknown function '{e.func}'", _name_span(e), code="E221",
-                          hint=did_you_mean(e.func, E.FUNCTIONS,
+                          hint=suggest_name(out, e.func, E.FUNCTIONS,
                                             otherwise="functions: " + ", ".join(E.FUNCTIONS)))
             elif len(e.args) != arity:
                 plural = "argument" if arity == 1 else "arguments"
@@ -445,14 +467,15 @@ def build_model(file: ModelFile) -> Model:
 
     # constants: numbers and earlier constants only; evaluated here, once
     constant_values: dict[str, float] = {}
+    ok_names: dict[str, str] = {}  # the constants with a value so far (kept as we go: no O(n^2))
+    constant_names = {d.name for d in constants}
+    var_names = {v.name for v in variables}
     for c in constants:
-        ok_names = {k: "constant" for k in constant_values}
         before = len(out.errors)
-        later = {d.name for d in constants} - set(constant_values) - {c.name}
-        var_names = {v.name for v in variables}
         check_expression(c.expr, ok_names, out, context=f"constant '{c.name}'",
                          extra_hint=lambda n: (f"'{n}' is declared after '{c.name}'; constants may use only "
-                                               "earlier constants" if n in later else
+                                               "earlier constants" if n in constant_names and n != c.name
+                                               and n not in constant_values else
                                                "constants may use numbers and earlier constants only, "
                                                "not states or inputs" if n in var_names else None))
         if len(out.errors) > before:
@@ -461,7 +484,9 @@ def build_model(file: ModelFile) -> Model:
         if not math.isfinite(value):
             out.error(f"constant '{c.name}' is not a finite number ({value})", c.expr.span, code="E225")
             continue
-        constant_values.setdefault(c.name, value)
+        if c.name not in constant_values:
+            constant_values[c.name] = value
+            ok_names[c.name] = "constant"
 
     # single blocks
     dynamics_blocks = [d for d in file.declarations if isinstance(d, DynamicsBlock)]
@@ -477,6 +502,7 @@ def build_model(file: ModelFile) -> Model:
 
     state_names = [s.name for s in states]
     input_names = [u.name for u in inputs]
+    state_set, input_set = set(state_names), set(input_names)
     expr_names = {**{k: "constant" for k in constant_values}, **{s: "state" for s in state_names},
                   **{u: "input" for u in input_names}}
 
@@ -492,15 +518,15 @@ def build_model(file: ModelFile) -> Model:
                 out.error(f"'{eq.target}' has two equations (first at line {by_target[eq.target].span.line})",
                           eq.target_span, code="E215", hint="keep one")
                 continue
-            if eq.target not in state_names:
-                if eq.target in input_names or eq.target in constant_values:
-                    what = "an input" if eq.target in input_names else "a constant"
+            if eq.target not in state_set:
+                if eq.target in input_set or eq.target in constant_values:
+                    what = "an input" if eq.target in input_set else "a constant"
                     out.error(f"'{eq.target}' is {what}; only states have equations", eq.target_span,
                               code="E214")
                 else:
                     out.error(f"equation for undeclared state '{eq.target}'", eq.target_span, code="E213",
-                              hint=did_you_mean(eq.target, state_names,
-                                                otherwise="states: " + ", ".join(state_names)))
+                              hint=suggest_name(out, eq.target, state_names,
+                                                otherwise="states: " + listing(state_names)))
                 continue
             by_target[eq.target] = eq
             check_expression(eq.expr, expr_names, out, context=f"the equation of {eq.target}'")

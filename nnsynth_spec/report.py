@@ -353,7 +353,8 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
     summary = [
         ("verdict", f"{data['verdict']}: {data['reason']}"),
         ("V_avg (abstraction)", f"{data['v_avg']:.6f} (min {data['v_min']:.6f}, max {data['v_max']:.6f})"),
-        ("margin ς (Theorem 1)", f"{_fmt_value(m['value'])}: {'holds' if m['verdict'] else 'fails'} — {m['reason']}"),
+        ("margin ς (Theorem 1)", ("" if m["value"] is None else f"{m['value']:.4g}: ")
+         + f"{'holds' if m['verdict'] else 'fails'} — {m['reason']}"),
         ("V_lo (sound bound)", f"avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}: "
                                f"{'holds' if iv['verdict'] else 'fails'} — {iv['reason']}"),
     ]

@@ -17,8 +17,8 @@ import numpy as np
 
 from . import expr as E
 from . import formula as L
-from .diagnostics import Collector, DiagnosticWarning, Source, Span, SpecError, did_you_mean
-from .model import Model, check_expression
+from .diagnostics import Collector, DiagnosticWarning, Source, Span, SpecError
+from .model import Model, check_expression, listing, suggest_name
 from .numeric import to_numpy
 from .syntax import (
     MAX_COUNT, BoxConstraint, Constraint, HorizonDecl, InitDecl, ProbabilityDecl, RegionDecl,
@@ -174,13 +174,15 @@ def affine_form(expr: E.Expr, states: Sequence[str]) -> tuple[np.ndarray, float]
         return go(expr)
 
 
-def _halfspaces(region: RegionDecl, states: Sequence[str], out: Collector) -> tuple[HalfSpace, ...]:
+def _halfspaces(region: RegionDecl, states: Sequence[str], out: Collector,
+                index: dict[str, int] | None = None) -> tuple[HalfSpace, ...]:
     n = len(states)
+    index = index if index is not None else {s: i for i, s in enumerate(states)}
     result: list[HalfSpace] = []
     for c in region.constraints:
         if isinstance(c, BoxConstraint):
             lo = np.zeros(n)
-            i = states.index(c.state)
+            i = index[c.state]
             lo[i] = -1.0
             hi = np.zeros(n)
             hi[i] = 1.0
@@ -215,11 +217,13 @@ def _halfspaces(region: RegionDecl, states: Sequence[str], out: Collector) -> tu
 
 
 def _check_formula_atoms(f: L.Formula, regions: Sequence[str], out: Collector, where: str) -> None:
+    known = set(regions)
+
     def visit(g: L.Formula) -> None:
-        if isinstance(g, L.Atom) and g.name not in regions:
+        if isinstance(g, L.Atom) and g.name not in known:
             out.error(f"unknown region '{g.name}' in {where}", g.span, code="E310",
-                      hint=did_you_mean(g.name, regions, otherwise=(
-                          "regions: " + ", ".join(regions) if regions else
+                      hint=suggest_name(out, g.name, regions, otherwise=(
+                          "regions: " + listing(regions) if regions else
                           "declare it first: region NAME = x in [lo, hi]")))
 
     L.walk(f, visit)
@@ -238,6 +242,9 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
     source = file.source
     states = list(model.state_names)
     inputs = set(model.input_names)
+    state_kinds = {s: "state" for s in states}
+    state_index = {s: i for i, s in enumerate(states)}
+    state_decls = {s.name: s for s in model.states}
 
     region_decls = [d for d in file.items if isinstance(d, RegionDecl)]
     regions: list[Region] = []
@@ -256,10 +263,9 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
             continue
         seen[r.name] = r
         before = len(out.errors)
-        state_kinds = {s: "state" for s in states}
         for c in r.constraints:
             if isinstance(c, BoxConstraint):
-                if c.state not in states:
+                if c.state not in state_kinds:
                     _unknown_state(c.state, c.state_span, states, inputs, model, out)
                 elif not c.lo < c.hi:
                     out.error(f"empty interval [{E.format_number(c.lo)}, {E.format_number(c.hi)}] for "
@@ -271,11 +277,11 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
                                      extra_hint=lambda n: _state_hint(n, inputs, model))
         if len(out.errors) > before:
             continue
-        hs = _halfspaces(r, states, out)
+        hs = _halfspaces(r, states, out, state_index)
         if len(out.errors) > before:
             continue
         regions.append(Region(r.name, r.constraints, hs, r.span))
-        _warn_outside(regions[-1], model, out)
+        _warn_outside(regions[-1], model, out, state_decls)
 
     region_names = [r.name for r in region_decls]
     horizon = _single([d for d in file.items if isinstance(d, HorizonDecl)], "horizon", out)
@@ -348,7 +354,7 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
 
 def _state_hint(name: str, inputs: set[str], model: Model) -> str | None:
     if name in inputs:
-        return f"'{name}' is an input; regions are sets of states ({', '.join(model.state_names)})"
+        return f"'{name}' is an input; regions are sets of states ({listing(model.state_names)})"
     if name in model.constant_values:
         return f"'{name}' is a constant of the model; regions use numbers and states only"
     return None
@@ -356,16 +362,17 @@ def _state_hint(name: str, inputs: set[str], model: Model) -> str | None:
 
 def _unknown_state(name: str, span: Span | None, states: list[str], inputs: set[str], model: Model,
                    out: Collector) -> None:
-    hint = _state_hint(name, inputs, model) or did_you_mean(
-        name, states, otherwise=f"the states of model {model.name}: {', '.join(states)}")
+    hint = _state_hint(name, inputs, model) or suggest_name(
+        out, name, states, otherwise=f"the states of model {model.name}: {listing(states)}")
     out.error(f"unknown state '{name}' (model {model.name})", span, code="E303", hint=hint)
 
 
-def _warn_outside(region: Region, model: Model, out: Collector) -> None:
+def _warn_outside(region: Region, model: Model, out: Collector, by_name: dict | None = None) -> None:
     """Warn about a box region that misses the state space entirely (a likely unit mistake)."""
+    by_name = by_name if by_name is not None else {s.name: s for s in model.states}
     for c in region.constraints:
         if isinstance(c, BoxConstraint):
-            s = model.states[model.state_names.index(c.state)]
+            s = by_name[c.state]
             if c.hi <= s.lo or c.lo >= s.hi:
                 out.warn(f"region '{region.name}': '{c.state}' in [{E.format_number(c.lo)}, "
                          f"{E.format_number(c.hi)}] lies outside the state space [{E.format_number(s.lo)}, "

@@ -17,8 +17,8 @@ from typing import Any, Union
 
 from lark import Lark, Token, Transformer, Tree, v_args
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, VisitError
-from lark.visitors import Discard
 from lark.lexer import PatternStr
+from lark.visitors import Discard
 
 from . import expr as E
 from . import formula as L
@@ -27,10 +27,14 @@ from .diagnostics import Diagnostic, Source, Span, SyntaxDiagnostic, suggest
 # ---------------------------------------------------------------------------------------------
 # Limits (docs/language.md, "Limits")
 
-# The most levels an expression or a formula may nest: every operator, function call, '-' or '!'
-# is one level, X[k] is k levels (it means k nested X). Everything after the parser (the builder,
-# simplification, derivatives, interval evaluation, compiled closures, the automaton) recurses over
-# the tree, so the cap keeps it far below Python's recursion limit, derivatives included.
+# The most levels an expression or a formula may nest (E106): a number, name or atom is level 1,
+# every operator, function call, '-' or '!' one more than its deepest operand, X[k] k more (it is k
+# nested X). The parser and the builder do not recurse, but much after them does (simplification,
+# derivatives, compiled closures, printing, the automaton's progression). Measured on full exhaustive
+# runs (nnsynth-check M S --exhaustive --mc 100 --refine 1) at exactly this depth, the deepest Python
+# stack is about 410 frames (the automaton's progression of F[0,1] F[0,1] ... a, four frames a
+# level) and 310 for the margin's derivative of x1 / (x2^2 + 1) / ... (three times deeper than the
+# expression, simplified recursively); most shapes stay near 215. Python's default limit is 1000.
 MAX_NESTING = 100
 # The largest whole number of steps, cells or points, or guide count a file may write (E107).
 MAX_COUNT = 10**6
@@ -290,6 +294,9 @@ class _DepthTree(Tree):
 
     def __init__(self, data: str, children: list, meta: Any = None) -> None:
         super().__init__(data, children, meta)
+        if data[0] == "_":  # Lark's repetition rules, inlined into their parent, which counts;
+            self.depth = 0     # their children list grows one item per call: looking would be O(n^2)
+            return
         depth = 0
         for c in children:
             if isinstance(c, Tree):
@@ -345,7 +352,7 @@ def _too_deep(exc: _TooDeep, source: Source) -> SyntaxDiagnostic:
         span = Span(source, line, column, end_line, end_column)
     what = "expression" if data.startswith("expr__") else "formula"
     if data == "next_" and _next_steps(node.children) > 1:
-        hint = ("X[k] f is k nested X: write F[k,k] f, which means the same and does not nest")
+        hint = "X[k] f is k nested X: write F[k,k] f, which means the same and does not nest"
     elif data == "next_":
         hint = "X X ... X f (k times) nests k levels: write F[k,k] f, which means the same and does not nest"
     elif data in ("expr__add", "expr__sub", "expr__mul", "expr__div"):
@@ -794,7 +801,7 @@ def _syntax_error(exc: UnexpectedInput, source: Source, parser: Lark, kind: str)
 
 def _character_hint(char: str, text: str, pos: int) -> str | None:
     unicode_ops = {"≤": "<=", "≥": ">=", "∧": "&", "∨": "|", "¬": "!", "→": "->", "↔": "<->", "−": "-",
-                   "·": "*", "×": "*"}
+                   "·": "*", "×": "*", "²": "^2", "³": "^3"}
     if char in unicode_ops:
         return f"write '{unicode_ops[char]}' instead of '{char}'"
     if char == '"':

@@ -34,7 +34,7 @@ from .certificate import (
     overall, sha256, unpack_controller,
 )
 from .diagnostics import InputFileError, Source, Span
-from .gp import from_hyperparameters
+from .gp import fit as gp_fit, from_hyperparameters
 from .margin import margin
 from .model import load_model
 from .montecarlo import CONFIDENCE, MonteCarloInconsistent, clopper_pearson, simulate
@@ -476,9 +476,18 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
             v.add("model error", False, f"the model_error section is malformed: {exc!r}")
             return v
         derived_gp = gp.summary()
-        ok = _compare(v, "model_error", stored_gp, derived_gp, EXACT_TOLERANCE,
+        ok = _compare(v, "model_error", stored_gp, derived_gp, 1e-9,
                       f"GP posterior rebuilt from {files['error']['path']} and the stored hyperparameters",
                       skip=("fit_seconds", "file"))
+        # the hyperparameters are the fit's: verify's own seeded fit finds no better likelihood
+        refit = gp_fit(resolved["error"], model.state_names, model.input_names, seed=gp.seed)
+        worse = [i for i, (a, b) in enumerate(zip(gp.dims, refit.dims))
+                 if a.log_likelihood < b.log_likelihood - 1e-6 * max(1.0, abs(b.log_likelihood))]
+        ok = v.add("model error fit", not worse, "the stored hyperparameters maximise the log marginal likelihood "
+                   "as well as verify's own fit" if not worse else
+                   f"verify's own fit of g_{model.state_names[worse[0]]} has a higher log marginal likelihood "
+                   f"({refit.dims[worse[0]].log_likelihood:.6g}) than the stored hyperparameters "
+                   f"({gp.dims[worse[0]].log_likelihood:.6g}): they are not the fit's") and ok
         if not ok or model.error is None:
             if model.error is None:
                 v.add("model error", False, "the certificate has a GP error but the model has no error gp")

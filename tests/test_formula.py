@@ -9,7 +9,7 @@ from nnsynth_spec import formula as L
 from nnsynth_spec.diagnostics import SyntaxDiagnostic
 from nnsynth_spec.syntax import parse_formula
 
-from .strategies import formulas
+from .strategies import formulas, formulas_of_depth
 
 a, b, c = L.Atom("a"), L.Atom("b"), L.Atom("c")
 
@@ -73,3 +73,18 @@ def test_bad_bounds_are_syntax_errors(text, message):
 def test_propositional():
     assert L.is_propositional(parse_formula("!a & (b | c)"))
     assert not L.is_propositional(parse_formula("a & X b"))
+
+
+@pytest.mark.parametrize("text, needed", [
+    ("G[0,10] safe & F goal", 10), ("F goal & G[0,10] safe", 10), ("F G[0,10] safe", 10), ("F a", 0),
+    ("X G[0,9] s | g U g", 10), ("G[0,3] F b", 3), ("a U (X[2] b)", 2),
+])
+def test_required_horizon_counts_every_bounded_window(text, needed):
+    assert L.required_horizon(parse_formula(text)) == needed
+
+
+@given(formulas_of_depth(3, atoms=("a", "b"), max_bound=4))
+def test_required_horizon_is_the_depth_of_a_bounded_formula(f):
+    depth = L.bounded_depth(f)
+    if depth is not None:
+        assert L.required_horizon(f) == depth

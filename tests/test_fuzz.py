@@ -192,9 +192,9 @@ def check(argv: list[str], files: dict[str, bytes]) -> int:
         signal.signal(signal.SIGALRM, previous)
     text = err.getvalue()
     context = f"nnsynth-check {' '.join(argv)} exited {rc}\n--- stderr ---\n{text[:3000]}\n{_show(files)}"
-    assert rc != 3, context
-    assert "Traceback" not in text and "internal error" not in text, context
-    assert rc in (0, 1, 2), context
+    _require(rc != 3, context)
+    _require("Traceback" not in text and "internal error" not in text, context)
+    _require(rc in (0, 1, 2), context)
     lines = text.split("\n")
     first_error = None
     for k, line in enumerate(lines):
@@ -210,22 +210,28 @@ def check(argv: list[str], files: dict[str, bytes]) -> int:
             continue
         source = _lines(files[m["path"]])
         n = int(m["line"])
-        assert source is not None, f"a position in a file that is not UTF-8\n{context}"
-        assert 1 <= n <= len(source), f"line {n} is past the end ({len(source)} lines)\n{context}"
+        _require(source is not None, f"a position in a file that is not UTF-8\n{context}")
+        _require(1 <= n <= len(source), f"line {n} is past the end ({len(source)} lines)\n{context}")
         want = source[n - 1]
         quote = QUOTE.fullmatch(lines[k + 1]) if k + 1 < len(lines) else None
         if want == "":
-            assert quote is None or quote[2] == "", f"quotes {quote[2]!r} for an empty line {n}\n{context}"
+            _require(quote is None or quote[2] == "", f"quotes {quote and quote[2][:120]!r} for an empty line {n}\n{context}")
             continue
-        assert quote is not None, f"line {n} ({want[:80]!r}) is not quoted after {line[:200]!r}\n{context}"
-        assert int(quote[1]) == n, f"quotes line {quote[1]} for line {n}\n{context}"
-        assert quote[2] == want or (n == 1 and quote[2] == want.lstrip("\ufeff")), (
-            f"quotes {quote[2][:120]!r} as line {n}, which is {want[:120]!r}\n{context}")
+        _require(quote is not None, f"line {n} ({want[:80]!r}) is not quoted after {line[:200]!r}\n{context}")
+        _require(int(quote[1]) == n, f"quotes line {quote[1]} for line {n}\n{context}")
+        _require(quote[2] == want or (n == 1 and quote[2] == want.lstrip("\ufeff")),
+                 f"quotes {quote[2][:120]!r} as line {n}, which is {want[:120]!r}\n{context}")
     if rc == 2:
-        assert first_error is not None, f"exit 2 without an error[E...] code\n{context}"
+        _require(first_error is not None, f"exit 2 without an error[E...] code\n{context}")
         code, located = first_error
-        assert located or code in UNLOCATED_OK, f"exit 2 without a position ({code})\n{context}"
+        _require(located or code in UNLOCATED_OK, f"exit 2 without a position ({code})\n{context}")
     return rc
+
+
+def _require(condition: bool, message: str) -> None:
+    """assert, without pytest's comparison of the operands (quadratic on a 500 KB line)."""
+    if not condition:
+        raise AssertionError(message)
 
 
 def _show(files: dict[str, bytes]) -> str:
@@ -278,57 +284,55 @@ def test_hostile_model(workdir, name):
 # ---------------------------------------------------------------------------------------------
 # Grammar-aware: files built from the grammar's pieces, with odd separators and literals
 
-separators = st.one_of(st.just(" "), st.just("\n"), st.sampled_from([" ", "\n", "\t", "\r\n", "  ", "\f", "\n\n"]),
-                       st.sampled_from(["\v", "\x1c", "\x85", "\u2028", "\u2029", "\r", " # c\x85 \n"]))
-plain_separators = st.sampled_from([" ", " ", "\t", "  "])
+plain_separators = st.sampled_from([" ", " ", " ", "\n", "\t", "\r\n", "  ", "\n\n"])
+# Characters that str.splitlines (but not the grammar) takes for line breaks, and other odd white space.
+ODD_SEPARATORS = ["\f", "\v", "\x1c", "\x1d", "\x1e", "\x85", "\u2028", "\u2029", "\r", " # c\x85 \n", "\ufeff",
+                  "\u00a0", "\f\n"]
 
 
 def literal(normal):
-    return st.one_of(normal, normal, normal, st.sampled_from(NUMBERS + ["٠.٥", "１", "-0", "0"]))
+    """Mostly the normal literal; one time in eight a huge, tiny, overflowing or unicode one."""
+    return st.integers(0, 7).flatmap(
+        lambda k: st.sampled_from(NUMBERS + ["٠.٥", "１", "-0", "0"]) if k == 0 else normal)
 
 
-def _join(draw, parts: list[str], sep=None) -> str:
-    """Tokens joined by drawn separators (the grammar treats line breaks as white space)."""
-    sep = separators if sep is None else sep
-    text = parts[0]
-    for p in parts[1:]:
-        text += draw(sep) + p
-    return text
-
-
-def _mostly_plain(draw) -> st.SearchStrategy[str]:
-    return separators if draw(st.integers(0, 4)) == 0 else plain_separators
+def _join(draw, parts: list[str]) -> str:
+    """Tokens joined by white space (the grammar treats line breaks as white space); one file in six
+    has one odd separator somewhere, so that positions after it are checked."""
+    seps = [draw(plain_separators) for _ in parts[1:]]
+    if seps and draw(st.integers(0, 5)) == 0:
+        seps[draw(st.integers(0, len(seps) - 1))] = draw(st.sampled_from(ODD_SEPARATORS))
+    text = parts[0] + "".join(sep + p for sep, p in zip(seps, parts[1:]))
+    return text + draw(st.sampled_from(["\n"] * 6 + ["", "\r\n", "\n\n", "\x85"]))
 
 
 @st.composite
 def model_texts(draw) -> str:
     states = ["x1", "x2"][:draw(st.integers(1, 2))]
     inputs = ["u1", "u2"][:draw(st.integers(1, 2))]
-    sep = _mostly_plain(draw)
     decls = []
-    for k in range(draw(st.integers(0, 2))):
-        decls.append(["const", f"k{k}", "=", expr_source(draw(expressions(variables=(f"k{j}" for j in range(k))
-                                                                           if k else ("gain",), max_leaves=4)))])
-    if any("gain" in d[3] for d in decls) or draw(st.booleans()):
-        decls.insert(0, ["const", "gain", "=", draw(literal(st.sampled_from(["0.5", "1", "2"])))])
+    if draw(st.booleans()):
+        decls.append(["const", "gain", "=", draw(literal(st.sampled_from(["0.5", "1", "2"])))])
+    if decls and draw(st.booleans()):  # a constant of a constant; if shuffled, it may come too early
+        decls.append(["const", "k", "=", expr_source(draw(expressions(variables=("gain",), max_leaves=4)))])
     for s in states:
         lo = draw(st.integers(-2, 2))
         width = draw(st.integers(1, 4))
-        grid = draw(st.one_of(
-            st.tuples(st.just("cells"), st.integers(1, 4).map(str)),
-            st.tuples(st.just("step"), st.sampled_from([str(width), f"{width / 2:g}", f"{width / 4:g}"])),
+        grid = draw(st.integers(0, 5).flatmap(lambda k: (
+            st.tuples(st.just("cells"), st.integers(1, 4).map(str)) if k < 3 else
+            st.tuples(st.just("step"), st.sampled_from([str(width), f"{width / 2:g}", f"{width / 4:g}"])) if k < 5 else
             st.tuples(st.sampled_from(["step", "cells", "points"]),
-                      st.sampled_from(["0", "-1", "2.5", "1e-9", "1e-320", "1e400", "1000000000000", "100000"]))))
+                      st.sampled_from(["0", "-1", "2.5", "1e-9", "1e-320", "1e400", "1000000000000", "100000"])))))
         decls.append(["state", s, "in", "[", draw(literal(st.just(str(lo)))), ",",
                       draw(literal(st.just(str(lo + width)))), "]", *grid])
     for u in inputs:
-        grid = draw(st.one_of(
-            st.tuples(st.just("points"), st.integers(2, 3).map(str)),
-            st.tuples(st.just("step"), st.sampled_from(["1", "2", "0.5"])),
+        grid = draw(st.integers(0, 5).flatmap(lambda k: (
+            st.tuples(st.just("points"), st.integers(2, 3).map(str)) if k < 3 else
+            st.tuples(st.just("step"), st.sampled_from(["1", "2", "0.5"])) if k < 5 else
             st.tuples(st.sampled_from(["points", "cells", "step"]),
-                      st.sampled_from(["1", "1e9", "1e400", "0", "-0", "3.5"]))))
+                      st.sampled_from(["1", "1e9", "1e400", "0", "-0", "3.5"])))))
         decls.append(["input", u, "in", "[", "-1", ",", "1", "]", *grid])
-    variables = tuple(states + inputs + (["gain"] if decls and decls[0][1] == "gain" else []))
+    variables = tuple(states + inputs + [d[1] for d in decls if d[0] == "const"])
     equations = []
     for s in states:
         rhs = expr_source(draw(expressions(variables=variables, max_leaves=6)))
@@ -344,14 +348,13 @@ def model_texts(draw) -> str:
     if draw(st.integers(0, 3)) == 0:
         decls.append(["guide", "{", "expert", '"expert.csv"', "hidden", "[", "4", ",", "4", "]", "epochs",
                       draw(literal(st.just("2"))), "}"])
-    order = draw(st.permutations(range(len(decls))))
+    order = draw(st.permutations(range(len(decls)))) if draw(st.integers(0, 3)) == 0 else range(len(decls))
     parts = ["model", "m"] + [tok for i in order for tok in decls[i]]
-    return _join(draw, parts, sep) + draw(st.sampled_from(["\n", "", "\r\n", "\n\n", "\x85", "\u2028"]))
+    return _join(draw, parts)
 
 
 @st.composite
 def spec_texts(draw) -> str:
-    sep = _mostly_plain(draw)
     names = ["a", "b", "c"][:draw(st.integers(1, 3))]
     parts = []
     for r in names:
@@ -364,26 +367,26 @@ def spec_texts(draw) -> str:
                       st.sampled_from(["<=", ">=", "<", ">"]), literal(st.sampled_from(["1", "3", "5"])))))
         parts += ["region", r, "="] + constraint
     formula = formula_source(draw(formulas(atoms=tuple(names), max_leaves=6)))
-    if draw(st.integers(0, 4)) == 0:
+    if draw(st.integers(0, 7)) == 0:
         formula = draw(st.sampled_from(["X[1000000000000000000000000000000] ", "F[0,1000000000] ", "!" * 2000,
                                         "X " * 3000, "G[0,2] " * 300, "X[1e30] "])) + "(" + formula + ")"
-    if draw(st.booleans()):
+    if draw(st.integers(0, 3)):
         parts += ["horizon", draw(literal(st.sampled_from(["6", "8", "10"])))]
     if draw(st.booleans()):
         parts += ["init", "!" + names[0]]
     parts += ["require", formula, "probability", ">=", draw(literal(st.sampled_from(["0.5", "0.9", "0"])))]
     if draw(st.booleans()):
         parts.append("everywhere")
-    return _join(draw, parts, sep) + draw(st.sampled_from(["\n", "", "\r\n", "\x85"]))
+    return _join(draw, parts)
 
 
-@settings(FUZZ, max_examples=50)
+@settings(FUZZ, max_examples=100)
 @given(text=model_texts(), spec=st.sampled_from(SEED_SPECS))
 def test_grammar_models(workdir, text, spec):
     run_pair(workdir, text.encode("utf-8"), spec.encode(), "model")
 
 
-@settings(FUZZ, max_examples=60)
+@settings(FUZZ, max_examples=100)
 @given(text=spec_texts())
 def test_grammar_specs(workdir, text):
     run_pair(workdir, SEED_MODEL.encode(), text.encode("utf-8"), "spec")
@@ -413,12 +416,12 @@ def apply_token_edits(text: str, edits) -> str:
             toks[a] = tok
         elif op == "swap" and toks:
             toks[a], toks[b] = toks[b], toks[a]
-        elif op == "repeat" and toks:
+        elif op == "repeat" and toks and len(toks[a]) <= 16:  # up to ~50 KB: long lines, long names
             toks[a] = toks[a] * (1 + j % 3000)
     return "".join(toks)
 
 
-@settings(FUZZ, max_examples=150)
+@settings(FUZZ, max_examples=250)
 @given(which=st.integers(0, len(SEED_MODELS) + len(SEED_SPECS) - 1), edits=token_edits,
        spec=st.sampled_from(SEED_SPECS))
 @example(which=0, edits=[("insert", 5, 1, "\x85"), ("replace", 40, 0, "gian")], spec=SEED_SPECS[0])
@@ -467,7 +470,7 @@ def apply_byte_edits(data: bytes, edits) -> bytes:
     return bytes(buf)
 
 
-@settings(FUZZ, max_examples=150)
+@settings(FUZZ, max_examples=250)
 @given(which=st.integers(0, len(SEED_MODELS) + len(SEED_SPECS) - 1), edits=byte_edits,
        spec=st.sampled_from(SEED_SPECS))
 def test_byte_mutations(workdir, which, edits, spec):

@@ -173,7 +173,8 @@ def test_bad_gp_data_through_the_cli(tmp_path):
     assert code == 2 and "E243" in err.getvalue() and "Traceback" not in err.getvalue()
 
 
-def test_gp_model_against_its_ground_truth(tmp_path):
+def test_gp_model_against_its_ground_truth(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     import shutil
 
     from nnsynth_spec.bound import Abstraction, evaluate
@@ -206,6 +207,28 @@ def test_gp_model_against_its_ground_truth(tmp_path):
     result = verify(path)
     assert result.ok, [c.detail for c in result.failures]
     assert "error" in {c.name.split()[-1] for c in result.checks if c.name.startswith("file")}
+    assert any(c.name == "model error fit" and c.ok for c in result.checks)
+    # hyperparameters are derived, not trusted: an edited one (the certificate's numbers all made to
+    # agree with it) no longer has the fit's likelihood, and an edited likelihood is recomputed
+    import json
+
+    from nnsynth_spec.gp import from_hyperparameters
+
+    original = path.read_text()
+    doc = json.loads(original)
+    dims = doc["model_error"]["dimensions"]
+    ell = dims[0]["lengthscales"]
+    ell[ell.index(min(ell))] *= 3.0  # the one that matters (others are ~1e4: irrelevant inputs)
+    rebuilt = from_hyperparameters(here / "robot2d_error.csv", model.state_names, model.input_names, dims, 0)
+    doc["model_error"]["dimensions"] = rebuilt.summary()["dimensions"]
+    path.write_text(json.dumps(doc))
+    failed = {c.name for c in verify(path).failures}
+    assert "model error fit" in failed
+    doc = json.loads(original)
+    doc["model_error"]["dimensions"][1]["log_marginal_likelihood"] += 1.0
+    path.write_text(json.dumps(doc))
+    assert "model_error" in {c.name for c in verify(path).failures}
+    path.write_text(original)
     data = here / "robot2d_error.csv"
     data.write_text(data.read_text().replace("\n", "\n", 1)[:-30] + "\n")
     assert any("robot2d_error.csv was changed" in c.detail for c in verify(path).failures)

@@ -71,8 +71,7 @@ def test_tables_follow_the_reference_semantics_on_cell_traces(formula, cells):
     """The four cells of a 2 x 2 grid carry the four letters over {a, b}; running a cell trace
     through the product's tables ends in an accepting row exactly when the formula holds."""
     horizon = len(cells) - 1
-    depth = L.bounded_depth(formula)
-    if depth is not None and depth > horizon:
+    if L.required_horizon(formula) > horizon:  # the spec language refuses it (E313)
         return
     model = model_from_text(SQUARE)
     spec = spec_from_text(f"region a = x1 in [1, 2]\nregion b = x2 in [1, 2]\nhorizon {horizon}\n"

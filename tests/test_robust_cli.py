@@ -194,3 +194,9 @@ def test_numpy_warnings_never_reach_the_user(tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 2, err
     assert "Warning" not in err and "Traceback" not in err
+
+
+def test_an_init_no_cell_meets_is_a_located_error(toy):
+    toy[1].write_text("region goal = x1 in [2, 3]\ninit goal & !goal\nrequire F[0,2] goal\nprobability >= 0.5\n")
+    code, _, err, _ = _run([*toy, "--exhaustive", "--mc", "50", "--out", "o"])
+    assert code == 2 and "reach.ltl:2:6: error[E319]" in err and "init goal & !goal" in err

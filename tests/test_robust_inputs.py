@@ -210,30 +210,49 @@ def _deep(shape: str, depth: int) -> str:
         return "sin(" * (depth - 1) + "x1" + ")" * (depth - 1)
     if shape == "sum":
         return "x1" + " + u1" * (depth - 1)
+    if shape == "div":  # its derivative in x2 is about three times deeper than itself
+        return "x1" + " / (cos(x2) + 2)" * (depth - 3)
     if shape == "X!":
         return "X !" * ((depth - 1) // 2) + "X " * ((depth - 1) % 2) + "goal"
     raise KeyError(shape)
 
 
 def test_expression_and_formula_at_max_nesting_go_through_an_exhaustive_run(tmp_path):
-    """The deepest trees the parser lets through survive the whole pipeline under the default
-    recursion limit: checks, compiled closures, interval enclosures, the margin's symbolic
-    derivative and the automaton's progression."""
+    """The deepest trees the parser lets through survive the whole pipeline — checks, compiled
+    closures, interval enclosures, the margin's symbolic derivative (deeper than the expression)
+    and the automaton's progression — with 600 frames of stack to spare above this test's, well
+    under Python's default 1000 (a full run at the cap measured at most about 410)."""
+    import inspect
+    import json
+    import sys
+
     from nnsynth_spec import syntax
 
-    assert syntax.parse_expression(_deep("sin", MAX_NESTING))  # exactly at the cap
-    with pytest.raises(Diagnostic) as info:
-        syntax.parse_expression(_deep("sin", MAX_NESTING + 1))
-    assert info.value.code == "E106"
+    for shape in ("sin", "sum", "div"):
+        assert syntax.parse_expression(_deep(shape, MAX_NESTING))  # exactly at the cap
+        with pytest.raises(Diagnostic) as info:
+            syntax.parse_expression(_deep(shape, MAX_NESTING + 1))
+        assert info.value.code == "E106"
+    for text in (_deep("X!", MAX_NESTING), "!" * (MAX_NESTING - 1) + "goal", f"X[{MAX_NESTING - 1}] goal"):
+        assert syntax.parse_formula(text)
+        with pytest.raises(Diagnostic):
+            syntax.parse_formula("!" + text)
     model = MODEL.replace("x1' = x1 + u1", "x1' = " + _deep("sin", MAX_NESTING)).replace(
-        "x2' = x2 - u1", "x2' = " + _deep("sum", MAX_NESTING)).replace("step 1\n", "step 5\n")
+        "x2' = x2 - u1", "x2' = " + _deep("div", MAX_NESTING)).replace("step 1\n", "step 5\n")
+    model += "cost " + _deep("sum", MAX_NESTING) + "\n"
     spec = f"region goal = x1 in [0, 10] & x2 in [0, 10]\nrequire {_deep('X!', MAX_NESTING)}\nprobability >= 0.5\n"
     m, s = _write(tmp_path / "m.nnm", model), _write(tmp_path / "s.ltl", spec)
-    rc, err, _ = _run([str(m), str(s), "--exhaustive", "--mc", "100", "--refine", "1", "--no-report",
-                       "--out", str(tmp_path / "out")])
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(len(inspect.stack()) + 600)
+    try:
+        rc, err, _ = _run([str(m), str(s), "--exhaustive", "--mc", "100", "--refine", "1", "--no-report",
+                           "--out", str(tmp_path / "out")])
+    finally:
+        sys.setrecursionlimit(limit)
     assert rc in (0, 1), err
     assert "internal error" not in err and "Traceback" not in err
-    assert (tmp_path / "out" / "certificate.json").is_file()
+    margin = json.loads((tmp_path / "out" / "certificate.json").read_text(encoding="utf-8"))["margin"]
+    assert margin.get("lipschitz_unavailable") is None, margin  # the derivative was enclosed
 
 
 # ---------------------------------------------------------------------------------------------
@@ -270,7 +289,9 @@ def test_only_ascii_digits_make_numbers(tmp_path, digits):
     assert "ASCII digits" in err
 
 
-SEPARATORS = ["\n", "\r\n", "\r", "\f", "\v", "\x1c", "\x1d", "\x1e", "\x85", "\u2028", "\u2029", "\t", " "]
+WHITE = ["\n", "\r\n", "\r", "\f", "\t", " ", "\n\f\n"]  # white space to the parser
+CONTROL = ["\v", "\x1c", "\x1d", "\x1e", "\x85", "\u2028", "\u2029", "\x00", "\ufeff", "\u00a0"]  # errors (E100)
+SEPARATORS = st.one_of(st.sampled_from(WHITE), st.sampled_from(WHITE), st.sampled_from(CONTROL))
 
 
 @settings(max_examples=150, deadline=None)
@@ -280,10 +301,12 @@ def test_every_quoted_line_is_the_line_split_at_newline(data):
     N of the text split at "\\n", and its column lies within that line (or just after it)."""
     is_spec = data.draw(st.booleans())
     base = SPEC if is_spec else MODEL
+    if data.draw(st.booleans()):  # a mistake after the parser: an unknown name on a later line
+        base = base.replace("F[0,5] goal", "F[0,5] gaol") if is_spec else base.replace("x2 - u1", "x2 - v")
     pieces = re.split(r"( )", base)
-    for _ in range(data.draw(st.integers(1, 6))):
+    for _ in range(data.draw(st.integers(1, 5))):
         i = data.draw(st.integers(0, len(pieces)))
-        pieces.insert(i, data.draw(st.sampled_from(SEPARATORS)))
+        pieces.insert(i, data.draw(SEPARATORS))
     text = "".join(pieces)
     diagnostics: list[Diagnostic] = []
     try:
@@ -293,7 +316,7 @@ def test_every_quoted_line_is_the_line_split_at_newline(data):
             diagnostics += model_from_text(text, path="m.nnm").warnings
     except Diagnostic as d:
         diagnostics += [d, *d.also]
-    lines = [line.removesuffix("\r") for line in text.split("\n")]
+    lines = [line.removesuffix("\r") for line in text.removeprefix("\ufeff").split("\n")]
     for d in diagnostics:
         if d.span is None:
             continue

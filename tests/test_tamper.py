@@ -93,8 +93,7 @@ def _mutated(value):
 
 
 def _is_provenance(path: str) -> bool:
-    return any(path == p or path.startswith(p + ".") or path.startswith(p + "[") for p in PROVENANCE) or \
-        path.endswith("log_marginal_likelihood")
+    return any(path == p or path.startswith(p + ".") or path.startswith(p + "[") for p in PROVENANCE)
 
 
 def _outcome(path) -> tuple[str, bool | None]:
