@@ -693,8 +693,8 @@ def jobs_of(case: Case, home: Path) -> list[tuple[str, tuple]]:
 # ---------------------------------------------------------------------------------------------
 # Checking a run's standard error
 
-HEADER = re.compile(r"(?P<path>.*?):(?P<line>\d+):(?P<col>\d+): (?P<sev>error|warning)\[(?P<code>[EW]\d+)\]: (?P<msg>.*)",
-                    re.S)
+HEADER = re.compile(r"(?P<path>.*?):(?P<line>\d+):(?P<col>\d+): "
+                    r"(?P<sev>error|warning)\[(?P<code>[EW]\d+)\]: (?P<msg>.*)", re.S)
 UNLOCATED = re.compile(r"(?P<sev>error|warning)\[(?P<code>[EW]\d+)\]: (?P<msg>.*)", re.S)
 QUOTE = re.compile(r" *(\d+) \| (.*)", re.S)
 # Errors that concern no position of a file's text: a file that cannot be read (missing, not UTF-8,
@@ -773,8 +773,8 @@ def check_run(run: Run, files: dict[str, bytes], limit: float) -> None:
             run.problems.append(f"wrong quoted line: {problem} ({m['code']} at {n}:{m['col']}; file has "
                                 f"{', '.join(culprits) or 'no odd line break'})")
             kind = re.sub(r"\d+", "N", problem.split(" (")[0])
-            run.signature = run.signature or (f"wrong quoted line: {kind} (" + (
-                "the file has a line break of str.splitlines other than \\n" if culprits else "no odd line break") + ")")
+            odd = "the file has a line break of str.splitlines other than \\n" if culprits else "no odd line break"
+            run.signature = run.signature or f"wrong quoted line: {kind} ({odd})"
     if run.rc == 2:
         if found_error is None:
             first = next((line for line in lines if line.startswith("error")),
@@ -1085,7 +1085,8 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--limit", type=float, default=10.0, help="wall-clock seconds per run (default 10)")
     p.add_argument("--max-rss", type=float, default=4.0, help="GiB a worker may use before it is killed (default 4)")
-    p.add_argument("--failures", default="/tmp/fuzz-failures", help="where failing cases go (default /tmp/fuzz-failures)")
+    p.add_argument("--failures", default="/tmp/fuzz-failures",
+                   help="where failing cases go (default /tmp/fuzz-failures)")
     p.add_argument("--max-minutes", type=float, default=0,
                    help="stop starting runs after this many minutes and report what was done (default: no limit)")
     p.add_argument("--only", metavar="I,J", help="run only these case numbers and print their runs")

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Sequence, TextIO
 
 from . import __version__
-from .diagnostics import Diagnostic, InputFileError
+from .diagnostics import Diagnostic, InputFileError, split_lines
 from .model import Model, format_model, load_model
 from .abstraction import Labelling, UniformGrid, label_cells
 from .automaton import Automaton, to_automaton
@@ -120,7 +120,9 @@ def _is_spec(path: Path) -> bool:
     if path.suffix == ".nnm":
         return False
     try:  # other names: a model starts with the keyword 'model'
-        for line in path.read_text(encoding="utf-8").splitlines():
+        with path.open(encoding="utf-8", errors="replace") as fh:
+            head = fh.read(1 << 16)  # the first declaration is near the top; never the whole file
+        for line in split_lines(head.lstrip("\ufeff")):
             stripped = line.split("#", 1)[0].strip()
             if stripped:
                 return not stripped.startswith("model")
@@ -158,7 +160,7 @@ def emit(diagnostic: Diagnostic, err: TextIO) -> None:
     from rich.text import Text
 
     console = Console(file=err, highlight=False, soft_wrap=True)
-    for line in text.splitlines():
+    for line in split_lines(text):
         styled = Text(line)
         styled.highlight_regex(r"error\[E\d+\]", "bold red")
         styled.highlight_regex(r"warning\[W\d+\]", "bold yellow")
@@ -351,8 +353,8 @@ def _positive(text: str) -> int:
 
 def _seed(text: str) -> int:
     n = _count(text)
-    if n >= 1 << 63:
-        raise argparse.ArgumentTypeError(f"a seed is below 2^63, not {text}")
+    if n >= 1 << 32:  # as a guide block's seed (docs/language.md, "Limits")
+        raise argparse.ArgumentTypeError(f"a seed is at most 2^32 - 1, not {text}")
     return n
 
 
@@ -445,16 +447,11 @@ def check_output_file(path: Path, option: str) -> None:
 
 def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .console import Reporter
-    from .engine import NonFiniteDynamics
 
     reporter = Reporter.for_stream(err, args.quiet or args.json)
     try:
         return _run(args, out, err, reporter)
-    except NonFiniteDynamics as exc:  # (the engine's ProblemTooLarge is a coded Diagnostic: E605)
-        _junit_error(args, str(exc))
-        print(f"error: {exc}", file=err)
-        return EXIT_BAD_INPUT
-    except Diagnostic as d:
+    except Diagnostic as d:  # the engine's refusals too: E605 (memory), E403 (non-finite dynamics)
         _junit_error(args, d.render())
         raise
     except Exception as exc:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 MAX_FILE_BYTES = 1 << 20  # a model or specification file larger than 1 MiB is refused (E008)
+MAX_REPORTED = 50  # the most problems one pass reports; the rest are counted ("... and N more")
 BOM = "\ufeff"
 
 
@@ -120,6 +121,7 @@ class Diagnostic(Exception):
         hint: str | None = None,
         code: str,
         also: Sequence["Diagnostic"] = (),
+        omitted: int = 0,
     ) -> None:
         super().__init__(message)
         self.message = message
@@ -127,6 +129,7 @@ class Diagnostic(Exception):
         self.hint = hint
         self.code = code
         self.also = tuple(also)
+        self.omitted = omitted  # further problems of the same pass, counted but not reported
 
     @property
     def path(self) -> str | None:
@@ -162,7 +165,12 @@ class Diagnostic(Exception):
         return "\n".join(out)
 
     def render(self) -> str:
-        return "\n".join(d.render_one() for d in (self, *self.also))
+        text = "\n".join(d.render_one() for d in (self, *self.also))
+        if self.omitted and self.severity == "warning":
+            text += f"\n... and {self.omitted} more warnings, not shown"
+        elif self.omitted:
+            text += f"\n... and {self.omitted} more problems, not shown: fix these first"
+        return text
 
     def __str__(self) -> str:
         return self.render()
@@ -228,13 +236,20 @@ class Collector:
         self.errors.append(diagnostic)
 
     def warn(self, message: str, span: Span | None, *, code: str, hint: str | None = None) -> None:
-        self.warnings.append(DiagnosticWarning(message, span, hint=hint, code=code))
+        if len(self.warnings) < MAX_REPORTED:
+            self.warnings.append(DiagnosticWarning(message, span, hint=hint, code=code))
+        else:  # counted on the last one kept, whose rendering says so
+            self.warnings[-1].omitted += 1
 
     def raise_if_any(self) -> None:
+        """Raise the first problem in file order with the next ones attached, MAX_REPORTED in all
+        (each quotes its line: a thousand problems on one long line would print gigabytes)."""
         if self.errors:
             first, *rest = sorted(self.errors, key=_position)
+            kept = rest[:MAX_REPORTED - 1]
             raise first.__class__(
-                first.message, first.span, hint=first.hint, code=first.code, also=rest
+                first.message, first.span, hint=first.hint, code=first.code, also=kept,
+                omitted=len(rest) - len(kept),
             )
 
 

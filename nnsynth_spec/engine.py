@@ -33,7 +33,7 @@ from . import limits
 from .abstraction import Labelling, UniformGrid, init_cells, label_cells
 from .automaton import Automaton, to_automaton
 from .gp import of_model as gp_of_model
-from .diagnostics import ResourceError
+from .diagnostics import ModelError, ResourceError
 from .kernel import PairKernel, Window, mass_accounting, pair_bytes, window_probabilities, window_size
 from .limits import default_memory_budget  # noqa: F401 - re-exported: the budget's one definition
 from .model import Model
@@ -54,8 +54,9 @@ class ProblemTooLarge(ResourceError):
     they are built; this is the engine's own check, on the product it actually has."""
 
 
-class NonFiniteDynamics(Exception):
-    """f(x, u) is NaN or infinite at some cell centre and input: the model is not usable there."""
+class NonFiniteDynamics(ModelError):
+    """f(x, u) is NaN or infinite at some cell centre and input: the model is not usable there (E403,
+    at the equation)."""
 
 
 def _gib(n: float) -> str:
@@ -131,7 +132,9 @@ class Problem:
             action = ", ".join(f"{n} = {float(v):.6g}" for n, v in zip(self.model.input_names, u[row]))
             raise NonFiniteDynamics(
                 f"the dynamics of {names[dim]}' give {float(mean[row, dim])} at the cell centre ({point}) "
-                f"under the input ({action}); every f(x, u) must be a finite number over the grid")
+                f"under the input ({action})", self.model.dynamics[dim].span, code="E403",
+                hint="every f(x, u) must be a finite number at every cell centre and input grid point: "
+                     "guard the expression (clip, max) or shrink the grid")
         return mean
 
     def x_kernel(self) -> tuple[PairKernel, torch.Tensor, torch.Tensor]:

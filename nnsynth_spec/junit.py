@@ -71,6 +71,6 @@ def run_junit(summary: dict) -> str:
 def error_junit(model: str, spec: str, message: str) -> str:
     """A run that could not finish: one error case with the message."""
     suite = ET.Element("testsuite", name=f"nnsynth {Path(model).name} {Path(spec).name}")
-    _case(suite, _classname(model, spec), "run", 0.0, error=message.splitlines()[0] if message else "error",
+    _case(suite, _classname(model, spec), "run", 0.0, error=message.split("\n", 1)[0] if message else "error",
           detail=message)
     return _document(suite)

@@ -66,7 +66,8 @@ class Window:
             radius = np.array(values, dtype=np.float64)
         radius = np.minimum(radius, TRIM_SIGMAS * sigma)
         # a closed interval of length 2r meets at most floor(2r / step) + 2 cells
-        width = np.minimum(np.floor(2 * radius / step).astype(np.int64) + 2, counts)
+        # (in floats first: noise far wider than the box gives a width beyond any integer)
+        width = np.minimum(np.floor(2 * radius / step) + 2, counts).astype(np.int64)
         return cls(lo, step, counts, sigma, radius, width, kind, float(values[0]) if kind == "probability" else None,
                    np.array(model.std, dtype=np.float64))
 

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping, Sized
 
 import numpy as np
 
@@ -34,6 +35,7 @@ KEYWORDS = frozenset({
 RESERVED = KEYWORDS | frozenset(E.FUNCTIONS) | frozenset(E.INTERNAL_FUNCTIONS)
 
 DEFAULT_CUTOFF_PROBABILITY = 1e-9  # DESIGN.md, "Truncation"
+MAX_NOISE_STD = 1e100  # a standard deviation whose square and sums stay finite
 GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
 MAX_SEED = 2**32 - 1  # the largest guide seed (E107); counts are at most syntax.MAX_COUNT
 
@@ -285,10 +287,11 @@ def suggest_name(out: Collector, name: str, candidates: Iterable[str], *, otherw
 
 def listing(names: Iterable[str], limit: int = 12) -> str:
     """'a, b, c' — the first ``limit`` names, and how many there are when there are more."""
-    names = list(names)
-    if len(names) <= limit:
-        return ", ".join(names)
-    return ", ".join(names[:limit]) + f", ... ({len(names)} in all)"
+    total = len(names) if isinstance(names, Sized) else None
+    head = list(itertools.islice(names, limit + 1))
+    if len(head) <= limit:
+        return ", ".join(head)
+    return ", ".join(head[:limit]) + (f", ... ({total} in all)" if total is not None else ", ...")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -344,6 +347,11 @@ def _check_values(decl: ValuesDecl, n_states: int, out: Collector) -> None:
             if not v > 0:
                 out.error(f"noise {decl.kind} must be > 0, not {E.format_number(v)}", s, code="E231",
                           hint="the noise is Gaussian with a positive standard deviation in every dimension")
+            elif v > (MAX_NOISE_STD if decl.kind == "std" else MAX_NOISE_STD ** 2):
+                # its square (the variance) and the kernel's sums must stay finite floats
+                out.error(f"noise {decl.kind} {E.format_number(v)} is beyond the largest nnsynth computes with "
+                          f"({'1e100' if decl.kind == 'std' else '1e200'})", s, code="E237",
+                          hint="noise this wide is not a model of anything: check the units")
         if decl.is_list and len(decl.values) != n_states:
             out.error(f"noise lists one {decl.kind} per state: {n_states} states, {len(decl.values)} values",
                       decl.span, code="E232", hint=f"give {n_states} values, or one number for all states")

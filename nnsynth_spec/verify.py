@@ -129,14 +129,7 @@ def read_certificate(path: Path | str) -> dict[str, Any]:
     """The certificate's JSON, strictly parsed and schema-checked; an InputFileError (E501, E502,
     E504) when it is not one."""
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except OSError:
-        size = 0
-    if size > MAX_CERTIFICATE_BYTES:
-        raise InputFileError(f"{path} is {size} bytes: not a certificate (they are a few kB)", code="E502",
-                             hint="verify reads the certificate.json that nnsynth-check writes")
-    source = Source.read(path)
+    source = Source.read(path, max_bytes=MAX_CERTIFICATE_BYTES)
     try:
         data = json.loads(source.text, object_pairs_hook=_no_duplicates, parse_constant=_no_constant)
     except json.JSONDecodeError as exc:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import re
+import resource
 import signal
 from pathlib import Path
 
@@ -32,10 +33,12 @@ from nnsynth_spec.formula import to_source as formula_source
 from .strategies import expressions, formulas
 
 LIMIT_S = 10  # wall-clock seconds per run (the contract: no run over 10 s)
+MEMORY_HEADROOM = 4 << 30  # address space a run may add: a runaway allocation fails (exit 3) instead of
+# taking the machine's memory (the campaign kills a worker at 4 GiB resident instead)
 FULL_RUN_SIZE = 2_000  # cells x inputs x (horizon + 1) up to which a passing file gets a full run
 
 FUZZ = settings(deadline=None, derandomize=True, database=None, phases=(Phase.explicit, Phase.generate),
-                suppress_health_check=list(HealthCheck), print_blob=False)
+                report_multiple_bugs=False, suppress_health_check=list(HealthCheck), print_blob=False)
 
 SEED_MODEL = """\
 # tiny 2-d model: 16 cells, 6 inputs
@@ -167,6 +170,7 @@ class RunTooLong(BaseException):
 
 
 def _alarm(signum, frame):
+    signal.setitimer(signal.ITIMER_REAL, 0.5)  # again, should this one land in a finalizer and be lost
     raise RunTooLong
 
 
@@ -181,6 +185,9 @@ def _lines(data: bytes) -> list[str] | None:
 def check(argv: list[str], files: dict[str, bytes]) -> int:
     """Run nnsynth-check in-process under the time limit; assert the contract; return the exit code."""
     out, err = io.StringIO(), io.StringIO()
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    cap = _address_space() + MEMORY_HEADROOM
+    resource.setrlimit(resource.RLIMIT_AS, (cap if hard == resource.RLIM_INFINITY else min(cap, hard), hard))
     previous = signal.signal(signal.SIGALRM, _alarm)
     signal.setitimer(signal.ITIMER_REAL, LIMIT_S)
     try:
@@ -190,8 +197,11 @@ def check(argv: list[str], files: dict[str, bytes]) -> int:
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
     text = err.getvalue()
     context = f"nnsynth-check {' '.join(argv)} exited {rc}\n--- stderr ---\n{text[:3000]}\n{_show(files)}"
+    if "MemoryError" in text or "alloc" in text:
+        context += f"\n(the run may add {MEMORY_HEADROOM >> 30} GiB of address space here; it asked for more)"
     _require(rc != 3, context)
     _require("Traceback" not in text and "internal error" not in text, context)
     _require(rc in (0, 1, 2), context)
@@ -215,7 +225,8 @@ def check(argv: list[str], files: dict[str, bytes]) -> int:
         want = source[n - 1]
         quote = QUOTE.fullmatch(lines[k + 1]) if k + 1 < len(lines) else None
         if want == "":
-            _require(quote is None or quote[2] == "", f"quotes {quote and quote[2][:120]!r} for an empty line {n}\n{context}")
+            _require(quote is None or quote[2] == "",
+                     f"quotes {quote and quote[2][:120]!r} for an empty line {n}\n{context}")
             continue
         _require(quote is not None, f"line {n} ({want[:80]!r}) is not quoted after {line[:200]!r}\n{context}")
         _require(int(quote[1]) == n, f"quotes line {quote[1]} for line {n}\n{context}")
@@ -232,6 +243,15 @@ def _require(condition: bool, message: str) -> None:
     """assert, without pytest's comparison of the operands (quadratic on a 500 KB line)."""
     if not condition:
         raise AssertionError(message)
+
+
+def _address_space() -> int:
+    """This process's virtual memory size now, in bytes."""
+    with open("/proc/self/status", encoding="ascii") as fh:
+        for line in fh:
+            if line.startswith("VmSize:"):
+                return int(line.split()[1]) * 1024
+    return 0
 
 
 def _show(files: dict[str, bytes]) -> str:

@@ -200,3 +200,17 @@ def test_an_init_no_cell_meets_is_a_located_error(toy):
     toy[1].write_text("region goal = x1 in [2, 3]\ninit goal & !goal\nrequire F[0,2] goal\nprobability >= 0.5\n")
     code, _, err, _ = _run([*toy, "--exhaustive", "--mc", "50", "--out", "o"])
     assert code == 2 and "reach.ltl:2:6: error[E319]" in err and "init goal & !goal" in err
+
+
+@pytest.mark.parametrize("std, code", [("1e300", 2), ("1e-320", 1)])
+def test_extreme_noise_is_refused_or_computed(tmp_path, monkeypatch, std, code):
+    """std 1e300 ended in an internal error in the kernel (a window wider than any integer); noise
+    that wide is now refused (E237), while a subnormal one is computed like any small noise."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "m.nnm").write_text("model m\nstate x in [0, 1] step 0.25\ninput u in [0, 1] points 2\n"
+                                    f"dynamics {{\n  x' = 0.5 * x + 0.1 * u\n}}\nnoise gaussian std {std}\n")
+    (tmp_path / "a.ltl").write_text("region a = x in [0, 0.5]\nrequire G[0,2] a\nprobability >= 0.9\n")
+    got, _, err, _ = _run(["m.nnm", "a.ltl", "--exhaustive", "--mc", "100", "--out", "o", "--no-report"])
+    assert got == code and "internal error" not in err
+    if code == 2:
+        assert "m.nnm:7:20: error[E237]" in err

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from nnsynth_spec import Diagnostic, load_model, model_from_text, spec_from_text
 from nnsynth_spec.cli import main
 from nnsynth_spec.datafile import read_columns
-from nnsynth_spec.diagnostics import MAX_FILE_BYTES, InputFileError, Source, split_lines
+from nnsynth_spec.diagnostics import MAX_FILE_BYTES, MAX_REPORTED, InputFileError, Source, split_lines
 from nnsynth_spec.syntax import MAX_COUNT, MAX_NESTING
 
 MODEL = """model plant
@@ -203,6 +203,14 @@ def test_a_file_over_the_size_cap_is_refused_unread(tmp_path):
     rc, err, dt = _run(["parse", str(m)])
     assert rc == 2 and err.startswith(f"error[E008]: {m} is larger than 1 MiB"), err
     assert dt < 1.0
+
+
+def test_thousands_of_problems_on_one_long_line_report_the_first_fifty(tmp_path):
+    constraints = " & ".join(f"y{i} in [0, 1]" for i in range(5000))
+    spec = SPEC.replace("x1 in [5, 7] & x2 in [5, 7]", constraints)
+    err = _expect(tmp_path, "E303", 1, 15, spec=spec)
+    assert err.count("error[E303]") == MAX_REPORTED
+    assert err.rstrip().endswith(f"... and {5000 - MAX_REPORTED} more problems, not shown: fix these first")
 
 
 def _deep(shape: str, depth: int) -> str:

@@ -312,3 +312,35 @@ def test_a_removed_expert_entry_is_rejected(tmp_path, monkeypatch):
     path.write_text(json.dumps(data))
     result = verify(path)
     assert not result.ok and any("expert" in c.detail for c in result.failures)
+
+
+@pytest.mark.parametrize("edit, code", [
+    (lambda d: d["interval"].__setitem__("refine", 0), "E504"),
+    (lambda d: d["files"]["model"].__setitem__("path", None), "E504"),
+    (lambda d: d["files"]["spec"].__setitem__("path", 12), "E504"),
+    (lambda d: d["files"].__setitem__("model", "plane.nnm"), "E504"),
+    (lambda d: d.__setitem__("monte_carlo", None), "E504"),
+    (lambda d: d["monte_carlo"].__setitem__("samples", -1), "E504"),
+    (lambda d: d.__setitem__("v_avg", "0.9"), "E504"),
+    (lambda d: d.__setitem__("schema_version", True), "E502"),
+])
+def test_malformed_certificates_are_located_errors(certificates, monkeypatch, edit, code):
+    """The fuzzing campaign's malformed certificates (a path that is a number or null, refine 0, ...)
+    ended in internal errors; each is now an input error that names the key."""
+    path = certificates["exhaustive"]
+    monkeypatch.chdir(path.parent.parent)
+    original = path.read_text()
+    try:
+        data = json.loads(original)
+        edit(data)
+        path.write_text(json.dumps(data, indent=2))
+        err = io.StringIO()
+        assert main(["verify", str(path)], out=io.StringIO(), err=err) == 2
+        assert f"error[{code}]" in err.getvalue() and "Traceback" not in err.getvalue()
+        for command in (["report", str(path), "--markdown"],
+                        ["export", "plane.nnm", "reach.ltl", "--controller", str(path), "-o", "x.drn"]):
+            err = io.StringIO()
+            assert main(command, out=io.StringIO(), err=err) == 2, command
+            assert "error[E5" in err.getvalue()
+    finally:
+        path.write_text(original)
