@@ -16,7 +16,7 @@ duplicated chunks). Generation is deterministic: case i depends only on --seed a
 
 Every file is checked twice in a worker process (nnsynth imported once per worker): ``parse`` (for a
 spec: with its seed model) and a full run ``MODEL SPEC --exhaustive --mc 200 --refine 1 --no-report
---quiet --out TMP``. A run fails when it exits 3 or prints a traceback or "internal error", runs over
+--quiet --out TMP --max-memory 512M`` (a small CI job's budget). A run fails when it exits 3 or prints a traceback or "internal error", runs over
 the time limit (10 s; the worker is killed), grows past the memory limit (killed), exits 2 without an
 ``error[E...]`` code or without a position where the error concerns the file's text, or quotes a line
 that is not line LINE of the file split at "\\n" (a trailing "\\r" dropped). Each failing case goes to
@@ -680,12 +680,17 @@ class Run:
 
 
 MODEL_NAME, SPEC_NAME = "case.nnm", "case.ltl"
+# The full runs get the memory budget of a small CI job: a mutant that asks for a large problem (a grid
+# 1000 times finer than the noise, a million input points) is then refused by the plan (E605) within a
+# second instead of being computed for minutes, which is what such a budget is for.
+FULL_RUN_MEMORY = "512M"
 
 
 def jobs_of(case: Case, home: Path) -> list[tuple[str, tuple]]:
     model, spec, out_dir = str(home / MODEL_NAME), str(home / SPEC_NAME), str(home / "out")
     files = {model: case.model, spec: case.spec, str(home / "expert.csv"): EXPERT_CSV.encode()}
-    full = [model, spec, "--exhaustive", "--mc", "200", "--refine", "1", "--no-report", "--quiet", "--out", out_dir]
+    full = [model, spec, "--exhaustive", "--mc", "200", "--refine", "1", "--no-report", "--quiet", "--out", out_dir,
+            "--max-memory", FULL_RUN_MEMORY]
     parse = ["parse", model] if case.target == "model" else ["parse", spec, "--model", model]
     return [("parse", (files, parse, out_dir)), ("full", (files, full, out_dir))]
 

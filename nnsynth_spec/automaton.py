@@ -26,7 +26,7 @@ import numpy as np
 
 from . import formula as L
 from .diagnostics import ResourceError
-from .limits import MAX_AUTOMATON_LETTERS, MAX_AUTOMATON_STATES, MAX_MINIMIZE_ENTRIES
+from .limits import MAX_AUTOMATON_LETTERS, MAX_AUTOMATON_STATES, MAX_MINIMIZE_ENTRIES, MAX_RESIDUAL_NODES
 
 TRUE = L.Const(True)
 FALSE = L.Const(False)
@@ -481,6 +481,12 @@ class Automaton:
             tables.append(row)
             state_atoms.append(mine)
             s += 1
+            if len(bdd.node) > MAX_RESIDUAL_NODES:  # nested windows: each state's residual grows too
+                raise AutomatonTooLarge(
+                    f"the formula's automaton is too large to build: after {len(nodes):,} states its residual "
+                    f"formulas hold more than {MAX_RESIDUAL_NODES:,} nodes", span, code="E604",
+                    hint="shorten the intervals of nested temporal operators (F[0,a] (p & F[0,b] q) tracks "
+                         "every pending window), or nest fewer of them")
         bits = [np.array([order[a] for a in mine], dtype=np.int64) for mine in state_atoms]
         accepting = np.array([bdd.nullable(n) for n in nodes], dtype=bool)
         cls = _minimize(tables, bits, accepting) if len(nodes) > 1 else np.zeros(1, dtype=np.int64)

@@ -28,7 +28,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .bound import Abstraction, interval_bound
-from .files import atomic_write, atomic_write_text
+from .files import atomic_write
 from .margin import Margin, margin
 from .model import Model
 from .montecarlo import CONFIDENCE as MC_CONFIDENCE, simulate

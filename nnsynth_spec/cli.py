@@ -473,7 +473,8 @@ def _junit_error(args: argparse.Namespace, message: str) -> None:
 
 
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
-    from .certificate import atomic_write_text, certify, write
+    from .certificate import certify, write
+    from .files import atomic_write_text
     from .console import render_run, render_summary
     from .engine import Problem
     from .limits import default_memory_budget, plan_run
@@ -679,6 +680,26 @@ def _check_device(device: str) -> None:
         raise InputFileError(f"device {device!r} is not supported", hint="use cpu or cuda", code="E005")
 
 
+def _preload(args: argparse.Namespace, use_subcommand: bool) -> None:
+    """Load what the command needs (torch, matplotlib) up front, with Ctrl-C held back until it is
+    loaded (:func:`entry.deferred_interrupts`), so that an interrupt never lands inside an import."""
+    from .entry import deferred_interrupts
+
+    with deferred_interrupts():
+        if not use_subcommand or args.command in ("verify", "report", "export"):
+            import torch  # noqa: F401
+            from . import certificate, verify  # noqa: F401
+        if not use_subcommand and not args.no_report or use_subcommand and args.command == "report":
+            import matplotlib
+
+            matplotlib.use("Agg")  # the report's backend: files, no display
+            import matplotlib.pyplot  # noqa: F401
+
+            from . import report  # noqa: F401
+        if not use_subcommand:
+            from . import engine, synthesis  # noqa: F401
+
+
 def _dispatch(args: argparse.Namespace, use_subcommand: bool, out: TextIO, err: TextIO) -> int:
     if not use_subcommand:
         return cmd_run(args, out, err)
@@ -706,6 +727,7 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
         with warnings.catch_warnings():
             if not debug:
                 warnings.simplefilter("ignore")
+            _preload(args, use_subcommand)
             return _dispatch(args, use_subcommand, out, err)
     except Diagnostic as d:
         emit(d, err)

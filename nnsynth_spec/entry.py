@@ -6,8 +6,12 @@ of numpy, torch and the rest too — ends with one line and exit status 130, nev
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
+import threading
+from typing import Iterator
 
 INTERRUPTED = 130
 MESSAGE = ("interrupted: stopped cleanly. Files are written whole or not at all; a certificate.json in "
@@ -16,8 +20,6 @@ MESSAGE = ("interrupted: stopped cleanly. Files are written whole or not at all;
 
 def interrupted() -> int:
     """Say so once; a second Ctrl-C while saying it changes nothing."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         print(MESSAGE, file=sys.stderr, flush=True)
@@ -26,10 +28,24 @@ def interrupted() -> int:
     return INTERRUPTED
 
 
+@contextlib.contextmanager
+def deferred_interrupts() -> Iterator[None]:
+    """Hold Ctrl-C back while modules load: an interrupt inside a C extension's import (numpy, torch)
+    surfaces as an ImportError with a traceback, not as KeyboardInterrupt. It is delivered on leaving."""
+    block = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
+    if block:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        if block:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def main() -> None:
     try:
-        from .cli import main as run
-
+        with deferred_interrupts():
+            from .cli import main as run
         code = run()
     except KeyboardInterrupt:
         code = interrupted()

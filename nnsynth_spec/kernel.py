@@ -243,7 +243,8 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
         first = torch.where(L + (first + 1) * step <= a, first + 1, first)
         first = torch.clamp(first, 0, n).to(torch.int64)
         span = float((b - a).max()) if b.numel() else 0.0
-        w = int(min(n, math.floor(span / step) + 2)) if math.isfinite(span) else n
+        ratio = span / step
+        w = int(min(n, math.floor(ratio) + 2)) if math.isfinite(ratio) else n
         j = first[:, None] + torch.arange(w, device=m_lo.device)[None, :]
         left = L + j.to(m_lo.dtype) * step
         right = L + (j + 1).to(m_lo.dtype) * step

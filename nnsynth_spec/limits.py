@@ -41,8 +41,9 @@ if TYPE_CHECKING:  # pragma: no cover
 MAX_CELLS = 10**9  # E601: cells of the grid (the product over the state dimensions)
 MAX_ACTIONS = 2**31 - 1  # E602: input grid points; certificates store input indices as int32
 MAX_PAIRS = 10**12  # E602: state-input pairs, the exhaustive search's work per time step
-MAX_HORIZON = 100_000  # E603: time steps; the dynamic program loops over them one by one
+MAX_HORIZON = 10_000  # E603: time steps; the dynamic program loops over them one by one (~0.5 ms each)
 MAX_AUTOMATON_STATES = 10_000  # E604: states of the formula's automaton (construction <= ~2 s)
+MAX_RESIDUAL_NODES = 500_000  # E604: BDD nodes of the progression's residual formulas (its work and memory)
 MAX_AUTOMATON_LETTERS = 1 << 16  # E604: transitions of its tables, 2^|regions read| per state
 MAX_PRODUCT_STATES = 1_000_000  # E604: live (time step, automaton state) pairs of the product
 MAX_SAMPLES = 10**7  # E606: Monte Carlo trajectories (--mc, a certificate's, report --trajectories)
@@ -554,7 +555,7 @@ def synthesis_estimate(g: Geometry, pb: ProductBound, budget: int, *, exhaustive
                        local_actions: int | None = None, hidden: Sequence[int] | None = None) -> Estimate:
     """The peak of engine.Problem and a synthesis on it (the guided loop's network, lattice and
     candidate windows too), and what the result keeps."""
-    N, n, m = g.N, g.n, g.m
+    N = g.N
     build, resident, parts = problem_estimate(g, pb, budget)
     chunk = chunk_elements(budget)
     run = run_bytes(pb.live, N, g.counts, g.widths, g.u_dims, g.x_dims, chunk)
@@ -756,6 +757,7 @@ def plan_run(model: "Model", spec: "Spec", budget: int, *, exhaustive: bool, loc
              hidden: Sequence[int] | None = None, refine: int = 1, samples: int = 0,
              refine_option: str = "--refine") -> Plan:
     """``nnsynth-check MODEL SPEC``: the synthesis, then the certificate while the result is kept."""
+    check_sizes(model, spec)  # first: the grid's own caps point at the model's lines
     check_samples(samples)
     check_refine(model, refine, option=refine_option)
     plan = plan_structure(model, spec, budget)

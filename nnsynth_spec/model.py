@@ -36,6 +36,7 @@ RESERVED = KEYWORDS | frozenset(E.FUNCTIONS) | frozenset(E.INTERNAL_FUNCTIONS)
 
 DEFAULT_CUTOFF_PROBABILITY = 1e-9  # DESIGN.md, "Truncation"
 MAX_NOISE_STD = 1e100  # a standard deviation whose square and sums stay finite
+MIN_RELATIVE_WIDTH, MIN_WIDTH = 1e-9, 1e-200  # a range's width, relative to its bounds and absolute
 GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
 MAX_SEED = 2**32 - 1  # the largest guide seed (E107); counts are at most syntax.MAX_COUNT
 
@@ -232,6 +233,13 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
                   "wide: hi - lo exceeds the largest floating-point number (about 1.8e308)", v.range_span,
                   code="E105", hint="write a range whose width is a finite number")
         return
+    # grid lines closer than this cannot be told apart in 64-bit floats (or underflow when divided)
+    if width < MIN_RELATIVE_WIDTH * max(abs(v.lo), abs(v.hi)) or width < MIN_WIDTH:
+        out.error(f"the range [{E.format_number(v.lo)}, {E.format_number(v.hi)}] of {what} '{v.name}' is too "
+                  f"narrow for its bounds: {width:.3g} wide", v.range_span, code="E209",
+                  hint="a range must be wider than 1e-9 of its bounds' magnitude and than 1e-200: change "
+                       "its units (e.g. micrometres instead of metres)")
+        return
     if v.role == "input" and g.kind == "cells":
         out.error(f"inputs are grid points, not cells: '{v.name}' cannot use 'cells'", g.span, code="E207",
                   hint=f"write 'points {E.format_number(g.value + 1)}' (cells + 1) or 'step {f'{width / g.value:.6g}' if g.value > 0 else 'S'}'")
@@ -377,7 +385,11 @@ def _check_values(decl: ValuesDecl, n_states: int, out: Collector) -> None:
 def _check_data_file(model_dir: Path, path: str, span: Span | None, required: list[str], what: str,
                      out: Collector) -> None:
     full = model_dir / path
-    if not full.is_file():
+    try:
+        found = full.is_file()
+    except OSError:  # a name too long for the file system, ...
+        found = False
+    if not found:
         out.error(f"{what} file not found: {path}", span, code="E240",
                   hint=f"paths are relative to the model file's folder ({model_dir or '.'})")
         return

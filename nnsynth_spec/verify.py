@@ -449,7 +449,7 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
             continue
         digest = sha256(p)
         if v.add(f"file {name}", digest == files[name]["sha256"],
-                 f"{files[name]['path']}: sha256 matches" if digest == files[name]["sha256"] else
+                 f"{_shown(p)}: sha256 matches" if digest == files[name]["sha256"] else
                  f"{p} was changed since the certificate was written (sha256 {digest[:12]}..., "
                  f"certificate says {files[name]['sha256'][:12]}...)"):
             resolved[name] = p
@@ -586,6 +586,14 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
     _compare(v, "verdict", {k: data[k] for k in derived_verdict}, derived_verdict, 0.0,
              f"{derived_verdict['verdict']}: {reason}", top_level=True)
     return v
+
+
+def _shown(path: Path) -> str:
+    """A path as a user recognises it: relative to the current directory when below it."""
+    try:
+        return str(path.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def _check_synthesis(v: Verification, synthesis: dict, arrays: dict[str, np.ndarray],

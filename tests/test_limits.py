@@ -13,7 +13,6 @@ import subprocess
 import sys
 import time
 import tracemalloc
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -80,7 +79,9 @@ def refused(*args, code, within=1.0, most_bytes=64 << 20, trace=True):
     assert status == 2, err
     assert f"error[{code}]" in err, err
     assert "internal error" not in err and "Traceback" not in err
-    assert seconds < within, f"refused after {seconds:.2f} s"
+    # ``within`` is what it takes on an idle machine; the defects took minutes, so a loaded CI machine
+    # gets a factor of 4 (tests assert a refusal before any work, not a speed)
+    assert seconds < 4 * within, f"refused after {seconds:.2f} s"
     if not trace:
         return err
     tracemalloc.start()
@@ -120,11 +121,11 @@ def test_horizon_of_a_million_steps_is_refused_at_once(tmp_path):
     m, s = write(tmp_path, model_text(states=(("x", 0, 400, 400),)),
                  spec_text("F goal", horizon=1_000_000))
     err = refused(m, s, "--exhaustive", code="E603", within=0.5)
-    assert "s.ltl:2:9:" in err and "1,000,000" in err and "100,000" in err
+    assert "s.ltl:2:9:" in err and "1,000,000" in err and "10,000" in err
 
 
 def test_a_horizon_within_the_cap_is_still_estimated(tmp_path):
-    m, s = write(tmp_path, model_text(states=(("x", 0, 400, 400),)), spec_text("F goal", horizon=100_000))
+    m, s = write(tmp_path, model_text(states=(("x", 0, 400, 400),)), spec_text("F goal", horizon=10_000))
     err = refused(m, s, "--exhaustive", "--max-memory", "64M", code="E605", within=1.5)
     assert "value arrays" in err and "shorter horizon" in err
 
@@ -170,10 +171,10 @@ def test_a_certificate_asking_too_much_is_refused_by_verify(certificate, tmp_pat
 
 
 def test_a_formula_whose_automaton_is_too_large_is_refused(tmp_path):
-    m, s = write(tmp_path, spec=spec_text("F[0,50000] goal"))
+    m, s = write(tmp_path, spec=spec_text("F[0,5000] (goal & F[0,5000] !goal)"))
     # (its allocations are the automaton's states, bounded by the cap: not traced, which is slow)
     err = refused(m, s, "--exhaustive", code="E604", within=2.0, trace=False)
-    assert "s.ltl:2:9:" in err and "10,000 states" in err
+    assert "s.ltl:2:9:" in err and "too large to build" in err
     # the automaton command refuses it the same way
     refused("automaton", s, "--model", m, code="E604", within=2.0, trace=False)
 
@@ -187,7 +188,7 @@ def test_too_many_regions_in_one_obligation_are_refused_before_their_letters_exi
 
 def test_a_product_with_too_many_live_pairs_is_refused(tmp_path):
     m, s = write(tmp_path, model_text(states=(("x", 0, 4, 4),)),
-                 spec_text("G (goal -> F[0,40] !goal)", horizon=100_000))
+                 spec_text("G (goal -> F[0,400] !goal)", horizon=10_000))
     refused(m, s, "--exhaustive", code="E604", within=1.5)
 
 

@@ -171,17 +171,22 @@ def _cli(*args, **kw):
                             stderr=subprocess.PIPE, text=True, cwd=ROOT, **kw)
 
 
-@pytest.mark.parametrize("delay", [0.05, 0.3, 1.0])
-def test_ctrl_c_at_any_moment_exits_130_with_one_line(delay):
+@pytest.mark.parametrize("delay, after_start", [(0.2, False), (0.5, False), (0.0, True), (1.0, True)])
+def test_ctrl_c_at_any_moment_exits_130_with_one_line(delay, after_start, tmp_path):
+    """During the imports of numpy, torch and matplotlib (the first half second; an interrupt inside a C
+    extension's import used to surface as an ImportError traceback), and once the run has begun. (The
+    Python interpreter's own start-up, its first tens of milliseconds, runs no nnsynth code.)"""
     proc = _cli("models/robot2d/robot2d.nnm", "models/robot2d/reach-avoid.ltl", "--exhaustive",
-                "--out", "/tmp/nnsynth-test-interrupt", "--quiet")
+                "--out", str(tmp_path / "out"))
+    if after_start:
+        proc.stderr.readline()  # the first phase line: every import is done
     time.sleep(delay)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     if proc.returncode == 130:
         assert "Traceback" not in err and "KeyboardInterrupt" not in err
-        assert [line for line in err.splitlines() if line.strip()] == [err.strip().splitlines()[-1]]
-        assert err.strip().startswith("interrupted")
+        said = [line for line in err.splitlines() if line.strip() and not line.startswith("[")]
+        assert len(said) == 1 and said[0].startswith("interrupted"), err
     else:  # the run finished before the signal arrived
         assert proc.returncode in (0, 1)
 
