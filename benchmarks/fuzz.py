@@ -768,7 +768,7 @@ def check_run(run: Run, files: dict[str, bytes], limit: float) -> None:
                 problem = None if want == "" else "no quoted line"
             elif int(q[1]) != n:
                 problem = f"quotes line {q[1]} for line {n}"
-            elif q[2] == want or (n == 1 and q[2] == want.lstrip("\ufeff")):
+            elif q[2] == want or (n == 1 and q[2] == want.removeprefix("\ufeff")):
                 problem = None
             else:
                 problem = "quoted line differs"

@@ -39,6 +39,7 @@ MAX_NOISE_STD = 1e100  # a standard deviation whose square and sums stay finite
 MIN_RELATIVE_WIDTH, MIN_WIDTH = 1e-9, 1e-200  # a range's width, relative to its bounds and absolute
 GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
 MAX_SEED = 2**32 - 1  # the largest guide seed (E107); counts are at most syntax.MAX_COUNT
+MAX_INPUT_POINTS = 10_000  # grid points per input dimension (E107): each is searched per cell
 
 # guide key -> (kind, description); kind: "path", "int", "ints", "float"
 GUIDE_KEYS: Mapping[str, tuple[str, str]] = {
@@ -219,6 +220,13 @@ def grid_step(v: VariableDecl) -> float:
     return (v.hi - v.lo) / max(1, intervals)
 
 
+def _too_many_points(v: VariableDecl, points: int, span: Span | None, out: Collector) -> None:
+    out.error(f"input '{v.name}' has {points:,} grid points, more than the {MAX_INPUT_POINTS:,} per input "
+              "nnsynth searches", span, code="E107",
+              hint=f"every cell searches every input point (or a window of them): use at most {MAX_INPUT_POINTS:,} "
+                   "points per input, e.g. a coarser step")
+
+
 def _check_grid(v: VariableDecl, out: Collector) -> None:
     what = "state" if v.role == "state" else "input"
     if not v.lo < v.hi:
@@ -262,6 +270,9 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
                            f"a step of at least {width / MAX_COUNT:.6g}")
             return
         n = round(ratio)
+        if v.role == "input" and n + 1 > MAX_INPUT_POINTS:
+            _too_many_points(v, n + 1, g.value_span, out)
+            return
         if n < 1 or abs(ratio - n) > GRID_TOLERANCE * max(1.0, ratio):
             n = max(1, n)
             out.error(f"step {E.format_number(g.value)} does not divide [{E.format_number(v.lo)}, "
@@ -270,6 +281,9 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
                       hint=f"step {width / n:.6g} would fit ({n} {unit})")
         return
     minimum = 1 if g.kind == "cells" else 2
+    if v.role == "input" and g.value == int(g.value) and MAX_INPUT_POINTS < g.value <= MAX_COUNT:
+        _too_many_points(v, int(g.value), g.value_span, out)
+        return
     if g.value != int(g.value) or g.value < minimum:
         out.error(f"'{g.kind}' takes a whole number >= {minimum}, not {E.format_number(g.value)}",
                   g.value_span, code="E206",

@@ -230,7 +230,7 @@ def check(argv: list[str], files: dict[str, bytes]) -> int:
             continue
         _require(quote is not None, f"line {n} ({want[:80]!r}) is not quoted after {line[:200]!r}\n{context}")
         _require(int(quote[1]) == n, f"quotes line {quote[1]} for line {n}\n{context}")
-        _require(quote[2] == want or (n == 1 and quote[2] == want.lstrip("\ufeff")),
+        _require(quote[2] == want or (n == 1 and quote[2] == want.removeprefix("\ufeff")),
                  f"quotes {quote[2][:120]!r} as line {n}, which is {want[:120]!r}\n{context}")
     if rc == 2:
         _require(first_error is not None, f"exit 2 without an error[E...] code\n{context}")

@@ -209,7 +209,7 @@ def test_parse_refuses_a_grid_over_the_cell_cap(tmp_path):
 
 
 def test_an_export_with_too_many_transitions_is_refused(tmp_path):
-    m, s = write(tmp_path, model_text(states=(("x", 0, 400, 400),), inputs=(("u", -1, 1, 100_000),)),
+    m, s = write(tmp_path, model_text(states=(("x", 0, 400, 400),), inputs=(("u", -1, 1, 10_000), ("w", -1, 1, 1_000))),
                  spec_text("F[0,16] goal"))
     err = refused("export", m, s, "-o", tmp_path / "x.drn", code="E608", within=1.0)
     assert "transitions" in err and not (tmp_path / "x.drn").exists()
