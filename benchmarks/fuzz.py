@@ -405,6 +405,8 @@ def m_unicode(rng, text, kind):
     """A unicode digit, operator or letter where an ASCII one is expected."""
     toks = tokens(text)
     solid = _solid(toks)
+    if not solid:  # an earlier mutation left no token to replace
+        return text + rng.choice(UNICODE_TOKENS)
     i = rng.choice(solid)
     toks[i] = rng.choice(UNICODE_NUMBERS if NUMBER.fullmatch(toks[i]) else UNICODE_TOKENS)
     return "".join(toks)

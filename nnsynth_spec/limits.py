@@ -773,7 +773,8 @@ def plan_run(model: "Model", spec: "Spec", budget: int, *, exhaustive: bool, loc
     cert = certificate_estimate(model, spec, plan.product, refine=refine, samples=samples, g=g)
     cert.peak += synth.kept  # the synthesis result stays while its certificate is derived
     cert.parts["the synthesis result"] = synth.kept
-    plan.estimates.append(check_budget(cert, budget, None, _certificate_hint(refine, samples)))
+    # the grid (its cells and their windows) is what the interval bound's size follows: point at it
+    plan.estimates.append(check_budget(cert, budget, cells_span(model), _certificate_hint(refine, samples)))
     return plan
 
 
@@ -783,6 +784,7 @@ def _certificate_hint(refine: int, samples: int, refine_option: str = "--refine"
         fixes.append(f"a smaller {refine_option} ({refine} now)")
     if samples > 0:
         fixes.append(f"fewer Monte Carlo trajectories ({mc_option}, {samples:,} now)")
+    fixes.append("a coarser grid or less noise per cell (the interval bound follows the cells and their windows)")
     fixes.append(MEMORY_HINT)
     return "use " + ", or ".join(fixes) if len(fixes) > 1 else fixes[0]
 
