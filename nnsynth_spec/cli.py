@@ -484,10 +484,6 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     progress = reporter.progress
     with reporter.phase("parse"):
         _check_device(args.device)
-        folder = Path(args.out) if args.out else default_out(args.model, args.spec)
-        check_output_folder(folder, "--out")
-        if args.junit:
-            check_output_file(Path(args.junit), "--junit")
         model = load_model(args.model)
         spec = load_spec(args.spec, model)
         refine = auto_refine(model) if args.refine == "auto" else int(args.refine)
@@ -499,6 +495,12 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         expert = Path(args.expert) if args.expert else None
         if expert is not None and not expert.is_file():
             raise InputFileError(f"no such file: {expert}", hint="check the path", code="E001")
+        # where the results go, before any work (but after the inputs, so that a mistake in them
+        # leaves no empty output folder behind)
+        folder = Path(args.out) if args.out else default_out(args.model, args.spec)
+        check_output_folder(folder, "--out")
+        if args.junit:
+            check_output_file(Path(args.junit), "--junit")
     with reporter.phase("abstraction and automaton"):
         problem = Problem(model, spec, args.device)
         _print_warnings(problem.labelling.warnings, err)  # unaligned regions
