@@ -6,7 +6,7 @@ region of a spec, whether the cell is inside, outside or partial:
 
 - inside: the whole cell lies in the region (its closure);
 - outside: the cell meets the region at most on a set of measure zero (a shared face);
-- partial: otherwise. Partial cells are adversarial downstream (DESIGN.md, "Labels").
+- partial: otherwise. Partial cells are adversarial downstream (docs/semantics.md, "Labels").
 
 Boundaries carry no probability under Gaussian noise and uniform initial states, so a cell that only
 touches a region is outside it. Grid edges and region bounds written in decimal are compared with a

@@ -84,7 +84,7 @@ def _assoc(cls: type, unit: L.Const, parts: list[L.Formula]) -> L.Formula:
 
 
 def normalize(f: L.Formula) -> L.Formula:
-    """A user formula with -> and W expanded (LANGUAGE.md's definitions) and constants folded."""
+    """A user formula with -> and W expanded (docs/language.md's definitions) and constants folded."""
     if isinstance(f, (L.Const, L.Atom, More)):
         return f
     if isinstance(f, L.Not):
@@ -118,7 +118,7 @@ def normalize(f: L.Formula) -> L.Formula:
         left, right = normalize(f.left), normalize(f.right)
         return TRUE if right == TRUE else L.Release(left, right, _plain(f.bounds))
     if isinstance(f, L.WeakUntil):
-        # f W[a,b] g = (f U[a,b] g) | G[0,b] f  (LANGUAGE.md); unbounded: (f U g) | G f
+        # f W[a,b] g = (f U[a,b] g) | G[0,b] f  (docs/language.md); unbounded: (f U g) | G f
         g_bounds = None if f.bounds is None else L.Bounds(0, f.bounds.hi)
         return normalize(L.Or(L.Until(f.left, f.right, f.bounds), L.Globally(f.left, g_bounds)))
     raise TypeError(f"not a formula: {f!r}")

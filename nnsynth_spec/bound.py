@@ -1,5 +1,5 @@
 """Policy evaluation for certificates: the centre values of a fixed controller and the sound interval
-bound V_lo (DESIGN.md, "Certificates", 2), with no synthesis code.
+bound V_lo (docs/certificate.md, derivation 2), with no synthesis code.
 
 Both read only the model, the spec, the labels, the product and the kernel. For a fixed controller Ψ
 the centre evaluation is the abstraction's value V: the mean ``f(ct(q), Ψ)``, the exact truncated

@@ -424,7 +424,7 @@ def _strides(shape: Sequence[int]) -> list[int]:
 
 @dataclass
 class SynthesisResult:
-    """What a synthesis run found. Values are probabilities of satisfying the spec (DESIGN.md,
+    """What a synthesis run found. Values are probabilities of satisfying the spec (docs/semantics.md,
     "Semantics"): ``v_init[q]`` from cell q at x_0 (adversarial over q's letters); ``v_avg`` its mean
     over the init cells; ``values[t]`` rows per live state of layer t, then the two sinks."""
 

@@ -2,7 +2,7 @@
 PRISM's explicit format (.tra/.lab). See docs/interop.md.
 
 States: 0 ``accept`` (the automaton accepted for good, or at the end of the trace), 1 ``reject``
-(the automaton rejected, or the mass that truncation dropped: both count as failure, DESIGN.md),
+(the automaton rejected, or the mass that truncation dropped: both count as failure, docs/semantics.md),
 2 ``outside`` (the state left X), then one state per (t, live automaton state, cell) for
 t = 0 .. H-1; the sinks loop. From (t, s, q) each exported action u moves to the cells of q's
 truncation window with the engine's exact probabilities; a successor cell q' with label v leads to

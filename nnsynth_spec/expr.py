@@ -14,7 +14,7 @@ from typing import Callable, Mapping
 
 from .diagnostics import Span
 
-# The functions of the language and their arities (LANGUAGE.md, "Expressions").
+# The functions of the language and their arities (docs/language.md, "Expressions").
 FUNCTIONS: Mapping[str, int] = {
     "sin": 1, "cos": 1, "tan": 1, "exp": 1, "log": 1, "sqrt": 1, "abs": 1, "tanh": 1,
     "min": 2, "max": 2, "clip": 3,

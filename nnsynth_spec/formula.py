@@ -207,7 +207,7 @@ def required_horizon(f: Formula) -> int:
 
 
 # ---------------------------------------------------------------------------------------------
-# Printing: precedence levels, loosest first (LANGUAGE.md)
+# Printing: precedence levels, loosest first (docs/language.md)
 
 _IMPLICATION, _DISJUNCTION, _CONJUNCTION, _UNTIL, _PREFIX = range(1, 6)
 

@@ -1,4 +1,4 @@
-"""The learned model error g(x, u): one Gaussian process per state dimension (DESIGN.md, the paper's
+"""The learned model error g(x, u): one Gaussian process per state dimension (docs/gp.md, the paper's
 problem ``x+ = f(x, u) + g(x, u) + noise``).
 
 ``error gp "data.csv"`` names a CSV file whose columns are the states, the inputs and one residual

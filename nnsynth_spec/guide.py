@@ -16,7 +16,7 @@ action (the softmax mean) lies in U by construction. Training is cross-entropy a
 seeded and deterministic on the CPU.
 
 Why not the paper's plain 10 x 10 regression network: the Lift must memorise a controller that
-changes from cell to cell, and DESIGN.md checks it at 99 %. Measured on the robot's exhaustive
+changes from cell to cell, and docs/guide.md asks 99 % of it. Measured on the robot's exhaustive
 controller (27200 cell-time pairs), the plain network reaches 10 % (2 x 10) to 41 % (2 x 256, 27 s);
 the encoded 2 x 128 classifier reaches 99 % in about 5 s (docs/guide.md).
 """
@@ -46,7 +46,7 @@ DEFAULTS = {"hidden": (128, 128), "epochs": 50, "batch_size": 512, "local_action
             "learning_rate": 3e-3, "seed": 0, "lift_epochs": 100}
 LIFT_BATCH = 2048  # lifting fits every (cell, t): large batches, far fewer optimiser steps
 LIFT_LEARNING_RATE = 2e-2  # memorisation, decaying to a tenth: measured fastest to 99 % on the robot
-LIFT_TARGET = 0.99  # DESIGN.md: after Lift the snapped network should equal Ψ_k on 99% of (cell, t)
+LIFT_TARGET = 0.99  # docs/guide.md: after Lift the snapped network should equal Ψ_k on 99% of (cell, t)
 FREQUENCIES = 12  # Fourier encoding: the highest frequency is 6 periods across the grid
 DTYPE = torch.float32  # the network only proposes actions: single precision trains twice as fast
 

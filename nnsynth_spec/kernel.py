@@ -7,7 +7,7 @@ standard deviations σ. Along dimension i the probability of cell j is the exact
 is the product over dimensions. Nothing is ever a dense |X| x |X| matrix: a pair carries, per
 dimension, the start of its window and the probabilities of the window's cells.
 
-Windows (DESIGN.md, "Truncation"): per dimension the cells whose interior meets ``(m_i - r_i, m_i + r_i)``
+Windows (docs/semantics.md, "Truncation"): per dimension the cells whose interior meets ``(m_i - r_i, m_i + r_i)``
 (a cell that only touches the interval at an edge is out),
 ``r_i`` from the model's cutoff, and never wider than ``TRIM_SIGMAS`` standard deviations, beyond
 which a tail holds less than 1e-16. Mass outside the state box goes to the failing sink; mass inside

@@ -1,4 +1,4 @@
-"""The paper's Theorem 1 margin ς = λ · H · 𝒜 · L_τ (DESIGN.md, "Certificates", 1).
+"""The paper's Theorem 1 margin ς = λ · H · 𝒜 · L_τ (docs/certificate.md, derivation 1).
 
 - λ: the Euclidean cell diameter sqrt(Σ step_i²);
 - H: the horizon; 𝒜: the Lebesgue measure of the state box;

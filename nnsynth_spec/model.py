@@ -34,7 +34,7 @@ KEYWORDS = frozenset({
 })
 RESERVED = KEYWORDS | frozenset(E.FUNCTIONS) | frozenset(E.INTERNAL_FUNCTIONS)
 
-DEFAULT_CUTOFF_PROBABILITY = 1e-9  # DESIGN.md, "Truncation"
+DEFAULT_CUTOFF_PROBABILITY = 1e-9  # docs/semantics.md, "Truncation"
 MAX_NOISE_STD = 1e100  # a standard deviation whose square and sums stay finite
 MIN_RELATIVE_WIDTH, MIN_WIDTH = 1e-9, 1e-200  # a range's width, relative to its bounds and absolute
 GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
@@ -462,7 +462,7 @@ def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Co
 
 
 def build_model(file: ModelFile) -> Model:
-    """Check a parsed model file against the rules of LANGUAGE.md; raise ModelError if any fails."""
+    """Check a parsed model file against the rules of docs/language.md; raise ModelError if any fails."""
     out = Collector(ModelError)
     source = file.source
     model_dir = source.directory

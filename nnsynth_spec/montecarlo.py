@@ -1,11 +1,11 @@
-"""Monte Carlo of the continuous closed loop (DESIGN.md, "Certificates", 3).
+"""Monte Carlo of the continuous closed loop (docs/certificate.md, derivation 3).
 
 Trajectories start uniformly in init (a uniform init cell, a uniform point in it, kept when the
 point satisfies init), run ``x_{t+1} = f(x_t, u_t) + N(0, diag σ²)`` with the true dynamics and
 untruncated noise, and act by ``u_t = Ψ(t, s_t, cell(x_t))`` where s_t is the automaton state after
 the exact labels of x_0 .. x_t. A trajectory is judged by the reference semantics
 (:func:`semantics.holds`) on the exact labels of x_0 .. x_H — except one that leaves the state box
-while its automaton state is not yet accepting for good, which fails (the outside sink of DESIGN.md).
+while its automaton state is not yet accepting for good, which fails (the outside sink of docs/semantics.md).
 Trajectories whose automaton has already decided keep moving under the first input grid point; the
 verdict no longer depends on it. The automaton's verdict is checked against the reference semantics
 on every trajectory that stays in the box: a disagreement is a bug and raises.

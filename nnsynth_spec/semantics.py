@@ -1,4 +1,4 @@
-"""Reference semantics of formulas on finite traces, written straight from LANGUAGE.md.
+"""Reference semantics of formulas on finite traces, written straight from docs/language.md.
 
 This is the oracle: the automaton, the product and the Monte Carlo checks are all tested against
 :func:`holds`. It favours obviousness over speed (a memoised recursion over positions).

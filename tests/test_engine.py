@@ -40,7 +40,7 @@ noise gaussian std [0.5, 0.7]
 
 def dense_transitions(model) -> np.ndarray:
     """T[q, a, q'] by numerical integration of the Gaussian density over each cell, per dimension,
-    with the window rule of DESIGN.md (cells whose interior meets (m - r, m + r)); mass elsewhere is
+    with the window rule of docs/semantics.md (cells whose interior meets (m - r, m + r)); mass elsewhere is
     lost."""
     grid = UniformGrid.of(model)
     centres = grid.centres()
@@ -92,7 +92,7 @@ def brute_force(model, spec, T, policy=None):
             for q in range(grid.n_cells):
                 vals = T[q] @ W[s]
                 cur[s, q] = vals[policy[t][s][q]] if policy is not None else vals.max()
-        # DESIGN.md: the accepting sink has value 1 — once the formula is decided the trace counts
+        # docs/semantics.md: the accepting sink has value 1 — once the formula is decided the trace counts
         # as satisfied, whatever the state does afterwards — and the rejecting sink 0
         if aut.accept_sink is not None:
             cur[aut.accept_sink] = 1.0

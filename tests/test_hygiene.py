@@ -35,7 +35,7 @@ def test_grammars_are_lark_files_in_grammars():
 
 
 def test_the_checker_shares_no_synthesis_code():
-    # STYLE.md: the certificate's checker shares only the schema and the kernel with the synthesis
+    # the certificate's checker (docs/certificate.md) shares only the schema and the kernel with the synthesis
     banned = re.compile(r"from \.(engine|guide|synthesis)\b|import nnsynth_spec\.(engine|guide|synthesis)")
     for name in ("bound.py", "montecarlo.py", "certificate.py", "verify.py"):
         text = (PACKAGE / name).read_text(encoding="utf-8")
