@@ -27,7 +27,7 @@ import numpy as np
 
 from . import formula as L
 from .diagnostics import DiagnosticWarning, ResourceError, SpecError
-from .limits import MAX_PARTIAL_REGIONS
+from .limits import MAX_PARTIAL_REGIONS, check_refine
 from .model import Model, format_model, grid_count, model_from_text
 from .spec import Region, Spec, format_spec, spec_from_text
 
@@ -273,6 +273,17 @@ def _holds_now(f: L.Formula, mask: int, regions: Sequence[str]) -> bool:
     if isinstance(f, L.Iff):
         return _holds_now(f.left, mask, regions) == _holds_now(f.right, mask, regions)
     raise ValueError(f"init must be propositional: {L.to_source(f)}")
+
+
+def refined(model: Model, spec: Spec, factor: int) -> tuple[Model, Spec]:
+    """The model with every state dimension's cells split ``factor`` ways (the synthesis and
+    certificate grid of ``--refine factor``)."""
+    if factor < 1:
+        raise ValueError("refined: the factor is a whole number >= 1")
+    check_refine(model, factor)  # E607 before the refined grid exists
+    if factor == 1:
+        return model, spec
+    return regridded(model, spec, [grid_count(s) * factor for s in model.states])
 
 
 def regridded(model: Model, spec: Spec, cells: Sequence[int]) -> tuple[Model, Spec]:

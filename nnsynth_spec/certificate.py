@@ -27,7 +27,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .bound import Abstraction, interval_bound
+from .bound import evaluate, interval_bound
+from .product_abstraction import ProductAbstraction, build_abstraction
 from .files import atomic_write
 from .margin import Margin, margin
 from .model import Model
@@ -38,7 +39,7 @@ from .version import __version__
 Progress = Callable[[str, int, int], None]
 
 SCHEMA = "nnsynth-certificate"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 DEFAULT_SAMPLES = 10_000
 
 CERTIFICATE_FILE = "certificate.json"
@@ -151,7 +152,7 @@ def interval_section(v_lo: np.ndarray, plain: np.ndarray, init_mask: np.ndarray,
     measured, which = (low, "V_lo min") if everywhere else (avg, "V_lo avg")
     holds = measured >= p
     reason = f"{which} {measured:.6f} {'>=' if holds else '<'} p = {p:g}" + (
-        f" (each cell split {refine} ways per dimension)" if refine > 1 else "")
+        f" (on the grid refined {refine} ways per dimension)" if refine > 1 else "")
     return {"refine": refine, "v_lo_avg": avg, "v_lo_min": low, "plain_avg": float(plain[init_mask].mean()),
             "compared": which, "relative_to": "the GP posterior model" if gp else "the model",
             "verdict": bool(holds), "reason": reason, "seconds": seconds}
@@ -166,15 +167,23 @@ def overall(margin_s: dict, interval_s: dict) -> tuple[bool, str]:
 
 
 def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: int = DEFAULT_SAMPLES,
-            seed: int = 0, lipschitz_f: float | None = None, progress: Progress | None = None) -> Certificate:
-    """The certificate of a synthesized controller (see the module docstring)."""
+            seed: int = 0, lipschitz_f: float | None = None, progress: Progress | None = None,
+            abstraction: ProductAbstraction | None = None,
+            bound: tuple[np.ndarray, np.ndarray, float] | None = None, refinement: dict | None = None) -> Certificate:
+    """The certificate of a controller synthesised on ``model``'s grid (see the module docstring).
+    ``refine`` is the factor that grid was refined by from the model file's (recorded so that
+    ``verify`` rebuilds the same grid); ``bound`` a (V_lo, plain, seconds) already computed for this
+    controller on this grid; ``refinement`` what the run's refinement tried (recorded as is)."""
     best = getattr(result, "result", result)
     p, everywhere = spec.threshold.p, spec.threshold.everywhere
-    ab = Abstraction.build(model, spec)
+    ab = abstraction if abstraction is not None else build_abstraction(model, spec)
     if tuple(best.layers) != tuple(ab.product.layers):
         raise ValueError("certify: the result's product layers differ from the model's and the spec's")
     mask = np.asarray(best.init_mask, dtype=bool)
-    v_init = np.asarray(best.v_init, dtype=np.float64)
+    objective = getattr(best, "objective", "centre")
+    # V, the abstraction's value of the controller: a robust synthesis maximised V_lo instead
+    v_init = np.asarray(best.v_init if objective == "centre" else evaluate(ab, best.controller, "centre").v_init,
+                        dtype=np.float64)
     v = float(v_init[mask].min() if everywhere else v_init[mask].mean())
 
     t0 = time.perf_counter()
@@ -182,10 +191,14 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
     margin_s = margin_section(mg, v, p, model, everywhere, time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    v_lo, plain = interval_bound(model, spec, best.controller, refine, ab, progress)
+    if bound is None:
+        v_lo, plain = interval_bound(ab, best.controller, progress)
+        bound_seconds = time.perf_counter() - t0
+    else:
+        v_lo, plain, bound_seconds = bound
     if np.any(plain > v_lo + 1e-15):
         raise AssertionError("certify: the plain bound exceeds the ordering algorithm's: a bug in nnsynth")
-    interval_s = interval_section(v_lo, plain, mask, p, everywhere, refine, time.perf_counter() - t0, ab.gp is not None)
+    interval_s = interval_section(v_lo, plain, mask, p, everywhere, refine, bound_seconds, ab.gp is not None)
 
     mc = simulate(model, spec, ab.automaton, ab.product.layers, best.controller, mask, samples=samples,
                   seed=seed, v_lo=v_lo, progress=progress, gp=ab.gp) if samples > 0 else None
@@ -207,6 +220,8 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
         "threshold": {"probability": p, "everywhere": everywhere},
         "synthesis": {
             "mode": summary.get("mode", getattr(best, "mode", None)),
+            "objective": objective,
+            "refinement": refinement if refinement is not None else {"tried": [{"refine": refine, "cells": int(model.n_cells)}], "stopped_by": "--refine"},
             "actions_per_cell": summary.get("actions_per_cell"),
             "settings": summary.get("settings", {}),
             "seconds": summary.get("seconds"),

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Sequence, TextIO
 
 from . import __version__
-from .diagnostics import Diagnostic, InputFileError, split_lines
+from .diagnostics import Diagnostic, InputFileError, ResourceError, split_lines
 from .model import Model, format_model, load_model
 from .abstraction import Labelling, UniformGrid, label_cells
 from .automaton import Automaton, to_automaton
@@ -282,6 +282,9 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
 
 
 SUBCOMMANDS = ("parse", "automaton", "verify", "report", "export")
+OBJECTIVE_CHOICES = ("centre", "robust")  # engine.OBJECTIVES, without importing the engine at start-up
+DEFAULT_OBJECTIVE = "centre"
+AUTO_MAX_CELLS = 10_000  # refinement.DEFAULT_MAX_CELLS, without importing the engine at start-up
 
 
 def _run_parser() -> argparse.ArgumentParser:
@@ -299,6 +302,10 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--exhaustive", action="store_true",
                    help="search every input grid point (the AMYTISS-equivalent baseline) instead of the "
                         "NN-guided synthesis")
+    p.add_argument("--objective", choices=OBJECTIVE_CHOICES, default=DEFAULT_OBJECTIVE,
+                   help="what the synthesis maximises: centre, the abstraction's value V (the paper's "
+                        "method), or robust, the sound bound V_lo the certificate rests on "
+                        f"(default {DEFAULT_OBJECTIVE}; docs/objectives.md)")
     g = p.add_argument_group("guided synthesis (defaults: the model's guide block)")
     g.add_argument("--local-actions", type=_positive, metavar="I", help="grid points per input dimension around "
                    "the network's action")
@@ -315,8 +322,11 @@ def _run_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", metavar="DIR", help="where certificate.json and controller.npz go "
                    "(default: nnsynth-out/<model>-<spec>/)")
     c.add_argument("--refine", type=_refine, default="auto", metavar="K",
-                   help="split each cell K ways per dimension for the interval bound (default auto: the "
-                        "largest K <= 4 that keeps the verification grid within 10000 cells)")
+                   help="synthesise and certify on the grid with each cell split K ways per dimension "
+                        "(default auto: K = 1, 2, 4, ... until the threshold is certified or the grid "
+                        "would pass --max-cells; docs/objectives.md)")
+    c.add_argument("--max-cells", type=_positive, default=AUTO_MAX_CELLS, metavar="N",
+                   help=f"the most cells --refine auto refines to (default {AUTO_MAX_CELLS})")
     c.add_argument("--mc", type=_count, default=10_000, metavar="N", help="Monte Carlo trajectories (default 10000; 0: none)")
     c.add_argument("--mc-seed", type=_seed, default=0, metavar="S", help="seed of the Monte Carlo run")
     c.add_argument("--lipschitz", type=_positive_float, metavar="L",
@@ -387,15 +397,6 @@ def _refine(text: str) -> int | str:
         raise argparse.ArgumentTypeError(f"not a whole number or auto: {text!r}") from None
     if k < 1:
         raise argparse.ArgumentTypeError("the refinement is a whole number >= 1")
-    return k
-
-
-def auto_refine(model: Model, budget: int = 10_000, most: int = 4) -> int:
-    """The largest k <= most with cells * k^n <= budget (at least 1)."""
-    n = len(model.states)
-    k = 1
-    while k < most and model.n_cells * (k + 1) ** n <= budget:
-        k += 1
     return k
 
 
@@ -474,11 +475,11 @@ def _junit_error(args: argparse.Namespace, message: str) -> None:
 
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     from .certificate import certify, write
+    from .refinement import refine_until_certified
     from .files import atomic_write_text
     from .console import render_run, render_summary
-    from .engine import Problem
     from .limits import default_memory_budget, plan_run
-    from .synthesis import synthesize
+    from .refinement import auto_levels
 
     t_start = time.perf_counter()
     progress = reporter.progress
@@ -486,11 +487,11 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         _check_device(args.device)
         model = load_model(args.model)
         spec = load_spec(args.spec, model)
-        refine = auto_refine(model) if args.refine == "auto" else int(args.refine)
+        levels = auto_levels(model, args.max_cells) if args.refine == "auto" else [int(args.refine)]
+        budget = args.max_memory if args.max_memory is not None else default_memory_budget()
         # every size against its cap and the memory budget, before anything large exists (E601-E607)
-        plan_run(model, spec, args.max_memory if args.max_memory is not None else default_memory_budget(),
-                 exhaustive=args.exhaustive, local_actions=args.local_actions, hidden=args.hidden,
-                 refine=refine, samples=args.mc)
+        plan_run(model, spec, budget, exhaustive=args.exhaustive, local_actions=args.local_actions,
+                 hidden=args.hidden, refine=levels[0], samples=args.mc)
         _print_warnings(model.warnings + spec.warnings, err)
         expert = Path(args.expert) if args.expert else None
         if expert is not None and not expert.is_file():
@@ -501,23 +502,32 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         check_output_folder(folder, "--out")
         if args.junit:
             check_output_file(Path(args.junit), "--junit")
-    with reporter.phase("abstraction and automaton"):
-        problem = Problem(model, spec, args.device)
-        _print_warnings(problem.labelling.warnings, err)  # unaligned regions
-    common = {"device": args.device, "max_memory": args.max_memory, "progress": progress, "problem": problem}
-    with reporter.phase("synthesis"):
-        if args.exhaustive:
-            result = synthesize(model, spec, "exhaustive", **common)
-        else:
-            result = synthesize(model, spec, "guided", local_actions=args.local_actions,
-                                iterations=args.iterations, epochs=args.epochs, hidden=args.hidden,
-                                batch_size=args.batch_size, lift_epochs=args.lift_epochs,
-                                learning_rate=args.learning_rate, seed=args.seed, expert=expert,
-                                lipschitz_f=args.lipschitz, **common)
-    del common, problem  # its tables and transition cache: the certificate builds its own (limits.plan_run)
-    with reporter.phase("certificate (margin, interval bound, Monte Carlo)"):
-        cert = certify(model, spec, result, refine=refine, samples=args.mc, seed=args.mc_seed,
-                       lipschitz_f=args.lipschitz, progress=progress)
+    p, everywhere = spec.threshold.p, spec.threshold.everywhere
+    if args.exhaustive:
+        mode, options = "exhaustive", {}
+    else:
+        mode, options = "guided", dict(local_actions=args.local_actions, iterations=args.iterations,
+                                       epochs=args.epochs, hidden=args.hidden, batch_size=args.batch_size,
+                                       lift_epochs=args.lift_epochs, learning_rate=args.learning_rate,
+                                       seed=args.seed, expert=expert, lipschitz_f=args.lipschitz)
+    first = [True]
+
+    def warn_labels(problem) -> None:
+        if first[0]:
+            _print_warnings(problem.labelling.warnings, err)  # unaligned regions, once
+            first[0] = False
+
+    chosen = refine_until_certified(
+        model, spec, levels, mode=mode, objective=args.objective, device=args.device, max_memory=args.max_memory,
+        budget=budget, plan={"exhaustive": args.exhaustive, "local_actions": args.local_actions,
+                             "hidden": args.hidden, "samples": args.mc},
+        progress=progress, phase=reporter.phase, on_problem=warn_labels, **options)
+    result, K, model_k, spec_k = chosen.result, chosen.refine, chosen.model, chosen.spec
+    refinement = chosen.summary
+    with reporter.phase("certificate (margin, Monte Carlo)"):
+        cert = certify(model_k, spec_k, result, refine=K, samples=args.mc, seed=args.mc_seed,
+                       lipschitz_f=args.lipschitz, progress=progress, abstraction=chosen.abstraction,
+                       bound=chosen.bound, refinement=refinement)
     report_path = folder / "report.html"
     with reporter.phase("writing"):
         # what an earlier run left here no longer matches: a report must not outlive its certificate
@@ -532,13 +542,14 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
 
         with reporter.phase("report"):
             inputs = [Path(args.model), Path(args.spec), *extra.values(), *cert.inputs.values()]
-            roots = [Path(os.path.realpath(p)).parent for p in inputs]  # the run's own files
+            roots = [Path(os.path.realpath(f)).parent for f in inputs]  # the run's own files
             atomic_write_text(report_path, to_html(build(cert_path, trajectories=30, seed=args.mc_seed, roots=roots)))
-    p = spec.threshold.p
-    best = getattr(result, "result", result)
-    measured = best.v_min if spec.threshold.everywhere else best.v_avg
     d = cert.data
-    summary = {"model": str(args.model), "spec": str(args.spec), **result.summary(),
+    measured = d["v_min"] if everywhere else d["v_avg"]
+    summary = {"model": str(args.model), "spec": str(args.spec), **result.summary(), "refinement": refinement,
+               "refine": K, "cells": int(model_k.n_cells),
+               # V of the abstraction, also where the robust objective maximised V_lo instead
+               "v_avg": d["v_avg"], "v_min": d["v_min"], "v_max": d["v_max"],
                "threshold": p, "everywhere": spec.threshold.everywhere, "meets_threshold": bool(measured >= p),
                "verdict": d["verdict"], "certified": d["certified"], "reason": d["reason"],
                "certificate": str(cert_path), "controller": str(cert_path.parent / "controller.npz"),
@@ -647,6 +658,10 @@ def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
             raise InputFileError(f"{cert} names no controller file", code="E004",
                                  hint="export with the certificate of a run")
         npz = resolve_file(cert.parent, data["files"]["controller"], "controller", roots)
+        from .abstraction import refined
+
+        # the controller lives on the grid the run synthesised on: the model file's, refined
+        model, spec = refined(model, spec, data["interval"]["refine"])
         H, N = spec.horizon, model.n_cells
         arrays = load_controller(npz, {"controller": ((H, None, N), "iu"), "layers": ((H + 1, None), "iu"),
                                        "v_init": ((N,), "f"), "v_lo": ((N,), "f"), "init_mask": ((N,), "b"),

@@ -110,15 +110,23 @@ def _mark(ok: bool) -> str:
     return "holds" if ok else "fails"
 
 
+# measured by benchmarks/objectives.py (docs/objectives.md); the hint quotes it, it decides nothing
+ROBUST_COST = "2 to 20 times"
+
+
 def render_run(s: dict) -> str:
     """The run's text output (the JSON summary ``s`` of docs/cli.md, as lines)."""
     layers = " ".join(str(n) for n in s["live_states_per_layer"])
     which = "V_min (everywhere)" if s["everywhere"] else "V_avg"
     verdict = "meets" if s["meets_threshold"] else "does NOT meet"
+    objective = s.get("objective", "centre")
+    refine = s.get("refine", 1)
     lines = [
-        f"{s['model']} / {s['spec']}: {s['mode']} synthesis",
+        f"{s['model']} / {s['spec']}: {s['mode']} synthesis, {objective} objective "
+        + ("(maximises V, the abstraction's value)" if objective == "centre" else
+           "(maximises V_lo, the sound bound)"),
         f"  grid        {s['cells']} cells x {s['actions']} inputs ({s['actions_per_cell']} searched per cell), "
-        f"horizon {s['horizon']}",
+        f"horizon {s['horizon']}" + (f"; the model's grid refined {refine}x per dimension" if refine > 1 else ""),
         f"  product     live automaton states per layer: {layers}",
         f"  values      V_avg {s['v_avg']:.6f}   V_min {s['v_min']:.6f}   V_max {s['v_max']:.6f}   "
         f"over {s['init_cells']} init cells",
@@ -129,10 +137,12 @@ def render_run(s: dict) -> str:
     ]
     if s["mode"] == "guided":
         history = ", ".join(f"{r['v_avg']:.4f}" for r in s["rounds"])
+        per_round = "V_lo avg" if objective == "robust" else "V_avg"
         agreement = [r["lift_agreement"] for r in s["rounds"] if r["lift_agreement"] is not None]
         lines[-1] = (f"  time        {s['seconds']:.2f} s end to end on {s['device']} "
                      f"({s['training_seconds']:.2f} s training, {s['synthesis_seconds']:.2f} s synthesis)")
-        lines += [f"  rounds      V_avg per round {history}; best round {s['best_round']}; stopped by {s['stopped_by']}"]
+        lines += [f"  rounds      {per_round} per round {history}; best round {s['best_round']}; "
+                  f"stopped by {s['stopped_by']}"]
         if agreement:
             coverage = [r["lift_coverage"] for r in s["rounds"] if r["lift_coverage"] is not None]
             lines.append(f"  lift        the network's proposals reproduced the previous controller on "
@@ -149,8 +159,17 @@ def render_run(s: dict) -> str:
          + f": {_mark(m['verdict'])}" if m["value"] is not None else "  margin      ς unavailable: fails"),
         f"              {m['reason']}",
         f"  bound       sound interval bound: V_lo avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}"
-        + (f" (cells split {iv['refine']} ways)" if iv["refine"] > 1 else "") + f": {_mark(iv['verdict'])}",
+        + f": {_mark(iv['verdict'])}",
     ]
+    ref = s.get("refinement")
+    if ref and (len(ref["tried"]) > 1 or ref["stopped_by"] != "--refine"):
+        steps = "; ".join(f"K={r['refine']} ({r['cells']} cells): {r['v_lo']:.4f}" for r in ref["tried"])
+        which = "V_lo min" if s["everywhere"] else "V_lo avg"
+        lines.append(f"  refinement  {which} per grid {steps}; stopped: {ref['stopped_by']}")
+    if objective == "centre" and not s["certified"]:
+        lines.append("  hint        not certified: --objective robust maximises V_lo, the bound the certificate "
+                     "rests on, instead of V (docs/objectives.md: on the shipped benchmarks it took "
+                     f"{ROBUST_COST} the centre objective's synthesis time)")
     if mc["samples"]:
         lines.append(f"  simulation  {mc['successes']} of {mc['samples']} closed-loop trajectories satisfy the spec: "
                      f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% Clopper-Pearson), "

@@ -24,12 +24,15 @@ from typing import Sequence, TextIO
 
 import numpy as np
 
-from .bound import Abstraction, _Evaluator, _outer, _successors
+import torch
+
+from .bellman import Problem, _outer, successor_cells
 from .diagnostics import InputFileError, ResourceError
 from .files import atomic_write
 from .kernel import mass_accounting, window_probabilities
 from .limits import MAX_EXPORT_TRANSITIONS, Geometry, ProductBound, export_sizes
 from .model import Model
+from .product_abstraction import ProductAbstraction, build_abstraction
 from .spec import Spec
 
 ACCEPT, REJECT, OUTSIDE = 0, 1, 2
@@ -61,7 +64,7 @@ class Explicit:
         return int(self.dst.size)
 
 
-def _letter_masks(ab: Abstraction) -> np.ndarray:
+def _letter_masks(ab: ProductAbstraction) -> np.ndarray:
     """The one letter (bitmask) of every cell; refuse partial cells."""
     lab = ab.labelling
     if np.any(lab.partial != 0):
@@ -73,7 +76,7 @@ def _letter_masks(ab: Abstraction) -> np.ndarray:
     return np.asarray(lab.inside, dtype=np.int64)
 
 
-def _check_actions(ab: Abstraction, model: Model, actions: str | np.ndarray,
+def _check_actions(ab: ProductAbstraction, model: Model, actions: str | np.ndarray,
                    controller: Sequence[np.ndarray] | None, layers: Sequence[Sequence[int]] | None) -> None:
     """A certificate's controller or windows must fit this model's grid and this spec's product."""
     H, N, A = len(ab.product.layers) - 1, ab.n_cells, model.n_inputs
@@ -96,7 +99,7 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
     candidate actions per (t, cell) (a guided run's windows), or ``controller`` (per layer, live
     states x cells) for the induced Markov chain; ``layers``, the live automaton states the
     controller's rows stand for (a certificate's), must be the product's."""
-    ab = Abstraction.build(model, spec)
+    ab = build_abstraction(model, spec)
     _check_actions(ab, model, actions, controller, layers)
     K = 1 if controller is not None else model.n_inputs if isinstance(actions, str) else int(np.shape(actions)[-1])
     _, _, transitions = export_sizes(Geometry.of(model), ProductBound(
@@ -129,7 +132,8 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
             out[live] = SINKS + offset[t] + row_of[t][s[live]] * N + q[live]
         return out
 
-    ev = _Evaluator(ab, "centre")
+    problem = Problem(model, spec, abstraction=ab)
+    counts = [int(c) for c in ab.window.counts]
     win = ab.window
     axes = [model.input_points(j) for j in range(len(model.inputs))]
     names = [",".join(f"{v.name}={axes[j][k]:g}" for j, (v, k) in
@@ -153,10 +157,10 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
             pair_cells = np.repeat(cells, K)
             pair_acts = acts.reshape(-1)
             src = SINKS + offset[t] + r * N + pair_cells
-            m, _, sd, _ = ev.means(pair_cells, pair_acts)
+            m, sd = problem.moments(torch.as_tensor(pair_cells), torch.as_tensor(pair_acts))
             k = window_probabilities(m, win, range(win.dim), sd)
-            flat, ok = _successors(k.start, [p.shape[1] for p in k.prob], ev.counts)
-            p = (_outer(k.prob) * ok).numpy()
+            flat, ok = successor_cells(k.start, [p.shape[1] for p in k.prob], counts)
+            p = (_outer(k.prob, pair_cells.size, flat.device) * ok).numpy()
             flat = flat.numpy()
             outside, _ = mass_accounting(m, win, k, sd)
             nxt = aut.step_masks(int(s), letters[flat.reshape(-1)]).reshape(flat.shape)

@@ -296,10 +296,13 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                      learning_rate: float | None = None, seed: int | None = None, expert: Path | None = None,
                      lift_epochs: int | None = None, stopping_rule: StoppingRule | None = None,
                      device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
-                     problem: Problem | None = None, lipschitz_f: float | None = None) -> GuidedResult:
-    """The NNSynth loop. Settings default to the model's guide block, then to DEFAULTS. The loop stops
-    early when Theorem 1's margin holds, with ``lipschitz_f`` declared as for the certificate (the
-    margin's rules, :class:`~nnsynth_spec.margin.Margin`: only a sound ς can stop it)."""
+                     problem: Problem | None = None, lipschitz_f: float | None = None,
+                     objective: str = "centre") -> GuidedResult:
+    """The NNSynth loop. Settings default to the model's guide block, then to DEFAULTS. With the
+    centre objective the loop stops early when Theorem 1's margin holds, with ``lipschitz_f`` declared
+    as for the certificate (the margin's rules, :class:`~nnsynth_spec.margin.Margin`: only a sound ς
+    can stop it); with the robust objective each round's values are the sound bound V_lo of its
+    controller, and the loop stops once V_lo meets the threshold."""
     t_start = time.perf_counter()
     g = model.guide_settings
     pick = lambda key, given: given if given is not None else g.get(key, DEFAULTS[key])  # noqa: E731
@@ -316,7 +319,13 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     H = spec.horizon
     net = PolicyNet(model, H, _widest_layer(problem), widths)
     mg = margin(model, H, lipschitz_f, problem.gp)
-    rule = stopping_rule or (lambda r: mg.holds(r.v_avg, spec.threshold.p))
+    p = spec.threshold.p
+    if stopping_rule is not None:
+        rule = stopping_rule
+    elif objective == "robust":
+        rule = lambda r: (r.v_min if spec.threshold.everywhere else r.v_avg) >= p  # noqa: E731
+    else:
+        rule = lambda r: mg.holds(r.v_avg, p)  # noqa: E731
 
     bootstrap = None
     t0 = time.perf_counter()
@@ -352,7 +361,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         cand, proposal = project(net, problem, I)
         coverage = None if previous is None else _coverage(previous, cand)
         result = synthesize(model, spec, "local", candidates=cand, preferred=proposal, device=device,
-                            max_memory=max_memory, problem=problem, progress=progress)
+                            max_memory=max_memory, problem=problem, progress=progress, objective=objective)
         rounds.append(Round(k, result.v_avg, time.perf_counter() - t0, agreement, train_s, coverage))
         progress("round", k + 1, K)
         if best is None or result.v_avg > best.v_avg:

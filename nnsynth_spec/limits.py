@@ -627,10 +627,9 @@ def _evaluation_bytes(g: Geometry, pb: ProductBound) -> int:
     """bound.evaluate of the interval kind: two value arrays per layer, the cells' corners and centres,
     one chunk of window temporaries (about 32 arrays of its pairs x window cells: the bounds, the
     successors, the ordering algorithm's sorts and sums)."""
-    from .bound import CHUNK_ELEMENTS
-
     guess = math.prod(min(w + 3, c) for w, c in zip(g.widths, g.counts))
-    cells = min(g.N, max(1, CHUNK_ELEMENTS // max(1, guess)))
+    # bellman.Recursion._pair_chunk of the interval operator, at the largest chunk it takes
+    cells = min(g.N, max(1, chunk_elements(1 << 62) // 4 // max(1, guess)))
     return (2 * pb.rows * g.N * F8 + 3 * g.N * g.n * F8 + bounds_peak(g.N, g.n) + 2 * g.A * g.m * F8
             + 32 * F8 * cells * guess + 2 * means_bytes(cells, g) + g.N * F8 * 4 * pb.widest)
 

@@ -12,7 +12,8 @@ The manifest (paths relative to it)::
     model = "models/robot2d/robot2d.nnm"
     spec = "models/robot2d/reach-avoid.ltl"
     mode = "guided"        # or "exhaustive"; default guided
-    refine = "auto"        # the verification grid (docs/certificate.md); default auto
+    objective = "centre"   # or "robust" (docs/objectives.md); default centre
+    refine = "auto"        # the synthesis grid: K, or auto (1, 2, 4, ... until certified); default auto
     mc = 10000             # Monte Carlo trajectories; default 10000
 """
 
@@ -24,7 +25,7 @@ from typing import Any
 import pytest
 
 MANIFEST = "nnsynth.toml"
-KEYS = {"model", "spec", "mode", "refine", "mc", "name"}
+KEYS = {"model", "spec", "mode", "objective", "refine", "mc", "name"}
 
 
 class NnsynthFailure(Exception):
@@ -116,18 +117,20 @@ class CheckItem(_Item):
 
     def runtest(self) -> None:
         from .certificate import certify
-        from .cli import auto_refine
         from .model import load_model
+        from .refinement import auto_levels, refine_until_certified
         from .spec import load_spec
-        from .synthesis import synthesize
 
         c = self.check
         model = load_model(self.base / c["model"])
         spec = load_spec(self.base / c["spec"], model)
-        result = synthesize(model, spec, c.get("mode", "guided"))
         refine = c.get("refine", "auto")
-        refine = auto_refine(model) if refine == "auto" else int(refine)
-        cert = certify(model, spec, result, refine=refine, samples=int(c.get("mc", 10_000)))
+        levels = auto_levels(model) if refine == "auto" else [int(refine)]
+        chosen = refine_until_certified(model, spec, levels, mode=c.get("mode", "guided"),
+                                        objective=c.get("objective", "centre"))
+        cert = certify(chosen.model, chosen.spec, chosen.result, refine=chosen.refine,
+                       samples=int(c.get("mc", 10_000)), abstraction=chosen.abstraction, bound=chosen.bound,
+                       refinement=chosen.summary)
         if not cert.certified:
             raise NnsynthFailure(f"{c['model']} / {c['spec']}: not certified: {cert.data['reason']}")
 

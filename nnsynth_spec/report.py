@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .abstraction import UniformGrid, label_cells
+from .abstraction import UniformGrid, label_cells, refined
 from .automaton import Automaton, to_automaton
 from .certificate import sha256, unpack_controller
 from .diagnostics import InputFileError
@@ -141,6 +141,18 @@ def choose_slice(model: Model, dims: Sequence[str] | None = None, at: dict[str, 
         raise InputFileError(f"--at names {', '.join(unknown)}, which is not a state", code="E006",
                              hint="states: " + ", ".join(names))
     return Slice(shown, held)  # type: ignore[arg-type]
+
+
+def _refinement_text(ref) -> str:
+    if not isinstance(ref, dict) or not isinstance(ref.get("tried"), list):
+        return "—"
+    steps = []
+    for r in ref["tried"]:
+        if isinstance(r, dict) and "refine" in r:
+            steps.append(f"K={r['refine']}: {r['v_lo']:.4f}" if isinstance(r.get("v_lo"), float) else f"K={r['refine']}")
+        elif isinstance(r, int):
+            steps.append(f"K={r}")
+    return "; ".join(steps) + f" (stopped: {ref.get('stopped_by', '?')})"
 
 
 def _sliced(values: np.ndarray, grid: UniformGrid, sl: Slice) -> np.ndarray:
@@ -332,6 +344,8 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
 
     # the caps, the labels, the controller's arrays and the drawn trajectories (E601-E606)
     plan_report(model, spec, default_memory_budget(), trajectories=trajectories if figures else 0)
+    # the controller lives on the grid the run synthesised on: the model file's, refined
+    model, spec = refined(model, spec, data["interval"]["refine"])
     H, N = spec.horizon, model.n_cells
     arrays = load_controller(resolved["controller"], {
         "controller": ((H, None, N), "iu"), "layers": ((H + 1, None), "iu"), "v_init": ((N,), "f"),
@@ -376,6 +390,12 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
                              f"{sys_['init_cells']} init cells"),
                     ("noise", "Gaussian, std " + ", ".join(f"{v:g}" for v in model.std))]),
         ("Synthesis", [("mode", _fmt(data["synthesis"].get("mode"))),
+                       ("objective", {"centre": "centre: maximises V, the abstraction's value",
+                                      "robust": "robust: maximises V_lo, the sound bound"}.get(
+                                          data["synthesis"].get("objective"), _fmt(data["synthesis"].get("objective")))),
+                       ("grid", f"the model's grid refined {data['interval']['refine']}x per dimension"
+                                if data["interval"]["refine"] > 1 else "the model's grid"),
+                       ("refinement", _refinement_text(data["synthesis"].get("refinement"))),
                        ("actions per cell", _fmt(data["synthesis"].get("actions_per_cell"))),
                        ("settings", _fmt(data["synthesis"].get("settings") or {})),
                        ("seconds", _fmt(data["synthesis"].get("seconds")))]),

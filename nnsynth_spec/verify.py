@@ -28,7 +28,9 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from .bound import Abstraction, evaluate, interval_bound
+from .abstraction import refined
+from .bound import evaluate, interval_bound
+from .product_abstraction import build_abstraction
 from .certificate import (
     SCHEMA, SCHEMA_VERSION, interval_section, margin_section, monte_carlo_section,
     overall, sha256, unpack_controller,
@@ -49,7 +51,8 @@ MAX_JSON_DEPTH = 32  # the schema nests 4 levels deep
 FILE_NAMES = ("model", "spec", "controller", "expert", "error")
 SUFFIXES = {"model": ".nnm", "spec": ".ltl", "controller": ".npz", "expert": ".csv", "error": ".csv"}  # names of each kind
 ARRAYS = ("controller", "layers", "v_init", "v_lo", "init_mask")
-PROVENANCE = ("tool.version", "created", "synthesis.seconds", "synthesis.settings", "synthesis.rounds", "margin.seconds",
+PROVENANCE = ("tool.version", "created", "synthesis.seconds", "synthesis.settings", "synthesis.rounds",
+              "synthesis.refinement", "margin.seconds",
               "interval.seconds", "monte_carlo.seconds", "model_error.fit_seconds", "model_error.file")
 
 
@@ -232,6 +235,9 @@ _SCHEMA: dict[str, Callable[[Any], str | None]] = {
     "tool": _OBJ, "tool.name": lambda v: None if v == "nnsynth" else "is not \"nnsynth\"", "tool.version": _STR, "created": _iso_time, "files": _OBJ,
     "system": _OBJ, "threshold": _OBJ, "threshold.probability": _num(0, 1), "threshold.everywhere": _BOOL,
     "synthesis": _OBJ, "synthesis.mode": _STR, "synthesis.actions_per_cell": _int(1),
+    "synthesis.objective": lambda v: None if v in ("centre", "robust") else "is not \"centre\" or \"robust\"",
+    "synthesis.refinement": _OBJ, "synthesis.refinement.tried": _list_of(_of(dict)),
+    "synthesis.refinement.stopped_by": _STR,
     "synthesis.settings": _OBJ, "synthesis.seconds": _num(0, null=True), "synthesis.rounds": _list_of(_num(0, 1)),
     "model_error": _of(dict, null=True), "v_avg": _num(0, 1), "v_min": _num(0, 1), "v_max": _num(0, 1),
     "margin": _OBJ, "margin.seconds": _num(0), "interval": _OBJ, "interval.refine": _int(1),
@@ -496,7 +502,10 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
     plan_certificate(model, spec, default_memory_budget(), refine=data["interval"]["refine"],
                      samples=data["monte_carlo"]["samples"], refine_span=_key_span(source, "refine"),
                      samples_span=_key_span(source, "samples"))
-    ab = Abstraction.build(model, spec, gp)
+    # the controller lives on the grid the run synthesised on: the model file's, refined
+    refine = data["interval"]["refine"]
+    model, spec = refined(model, spec, refine)
+    ab = build_abstraction(model, spec, gp)
     N, A, H = ab.n_cells, model.n_inputs, spec.horizon
     S = max([len(layer) for layer in ab.product.layers] + [1])
     expected = {"controller": ((H, S, N), "iu"), "layers": ((H + 1, S), "iu"), "v_init": ((N,), "f"),
@@ -521,7 +530,14 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
     }
     _compare(v, "system", data["system"], system, 0.0,
              f"{N} cells x {A} inputs, horizon {H}, {int(mask.sum())} init cells")
-    _check_synthesis(v, synthesis, arrays, controller, A, data["v_avg"])
+    tried = synthesis["refinement"]["tried"]
+    last = tried[-1] if tried else {}
+    v.add("refinement", last.get("refine") == refine and last.get("cells") == N,
+          f"synthesised on the model's grid refined {refine}x ({N} cells)" if last.get("refine") == refine
+          and last.get("cells") == N else
+          f"the refinement's last grid {last!r} is not the one the controller is on (refine {refine}, {N} cells)")
+    robust = synthesis["objective"] == "robust"
+    _check_synthesis(v, synthesis, arrays, controller, A, data["interval"]["v_lo_avg"] if robust else data["v_avg"])
 
     # V: the independent centre evaluation of the stored controller
     centre = evaluate(ab, controller, "centre", progress)
@@ -550,16 +566,14 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
                   f"{mg.lipschitz_derived:.6g}")
     _compare(v, "margin", stored_m, margin_s, EXACT_TOLERANCE, detail)
 
-    refine = data["interval"]["refine"]
-    v_lo, plain = interval_bound(model, spec, controller, refine, ab, progress)
+    v_lo, plain = interval_bound(ab, controller, progress)
     worst = float(np.abs(v_lo - arrays["v_lo"]).max())
     v.add("interval values", worst <= EXACT_TOLERANCE and bool(np.all(plain <= v_lo + 1e-15)),
           f"V_lo per cell re-derived (largest difference {worst:.2e})" if worst <= EXACT_TOLERANCE else
           f"controller.npz's V_lo differs from the re-derived V_lo by up to {worst:.3g}")
-    if refine == 1 or not ab.labelling.partial.any():  # else a finer grid may resolve partial labels
-        below = bool(np.all(v_lo <= centre.v_init + 1e-12))
-        v.add("V_lo <= V", below, "the bound lies below the centre value in every cell" if below else
-              "V_lo exceeds V in some cell: a bug in nnsynth")
+    below = bool(np.all(v_lo <= centre.v_init + 1e-12))
+    v.add("V_lo <= V", below, "the bound lies below the centre value in every cell" if below else
+          "V_lo exceeds V in some cell: a bug in nnsynth")
     interval_s = interval_section(arrays["v_lo"].astype(np.float64), plain, mask, p, everywhere, refine, 0.0,
                                   gp is not None)
     _compare(v, "interval", data["interval"], interval_s, EXACT_TOLERANCE)
@@ -630,7 +644,8 @@ def _check_synthesis(v: Verification, synthesis: dict, arrays: dict[str, np.ndar
         elif isinstance(iterations, int) and len(rounds) > iterations:
             problems.append(f"{len(rounds)} rounds, more than the {iterations} iterations the settings allow")
         elif not _close(max(rounds), v_avg, VALUE_TOLERANCE):
-            problems.append(f"the best round's V_avg {max(rounds)!r} is not the certificate's V_avg {v_avg!r}")
+            which = "V_lo avg" if synthesis["objective"] == "robust" else "V_avg"
+            problems.append(f"the best round's {which} {max(rounds)!r} is not the certificate's {which} {v_avg!r}")
     else:
         problems.append(f"mode {mode!r} is neither guided nor exhaustive")
     v.add("synthesis", not problems, "; ".join(problems) or

@@ -1,6 +1,6 @@
 """The certificate's evaluations: the centre values against the engine, the interval kernel's bounds
-against exact probabilities, V_lo <= V, and the whole bound against a fine numerical integration of
-the continuous closed loop on a 1-d model."""
+against exact probabilities, V_lo <= V, and the whole bound, on grids refined K times, against a fine
+numerical integration of the continuous closed loop on a 1-d model."""
 
 from __future__ import annotations
 
@@ -12,7 +12,10 @@ from hypothesis import strategies as st
 from scipy import stats
 
 from nnsynth_spec import load_model, load_spec, model_from_text, spec_from_text
-from nnsynth_spec.bound import Abstraction, evaluate, inherit, interval_bound, refined
+from nnsynth_spec.abstraction import refined
+from nnsynth_spec.bellman import _outer, interval_pairs, successor_cells
+from nnsynth_spec.bound import evaluate, interval_bound
+from nnsynth_spec.product_abstraction import build_abstraction
 from nnsynth_spec.engine import Problem, evaluate_policy, synthesize
 from nnsynth_spec.kernel import Window, interval_window_probabilities
 from nnsynth_spec.montecarlo import simulate
@@ -36,7 +39,7 @@ def _case_model(case):
 def test_centre_evaluation_is_the_engines(case):
     model, spec = _case_model(case)
     problem = Problem(model, spec)
-    ab = Abstraction.build(model, spec)
+    ab = build_abstraction(model, spec)
     rng = np.random.default_rng(0)
     for controller in (synthesize(model, spec, problem=problem).controller, _random_controller(problem, rng)):
         _, v_engine = evaluate_policy(problem, controller)
@@ -50,34 +53,34 @@ def test_interval_kernel_holds_every_mean_of_the_cell(template, seed):
     # for points x of a cell, the exact probability of every window cell at f(x, u) lies in [lo, hi],
     # and the mass outside the window and the box stays within the failure bound
     model = model_from_text(template.format(cutoff="cutoff probability 0.01"))
-    ab = Abstraction.build(model, spec_from_text("region a = " + ("x in [3, 4]" if len(model.states) == 1 else
+    ab = build_abstraction(model, spec_from_text("region a = " + ("x in [3, 4]" if len(model.states) == 1 else
                                                                      "x1 in [2, 3]") + "\nrequire F[0,2] a\n"
                                                   "probability >= 0.5\n", model))
     rng = np.random.default_rng(seed)
     q = int(rng.integers(0, ab.n_cells))
     a = int(rng.integers(0, model.n_inputs))
-    from nnsynth_spec.bound import _Evaluator, _outer, _successors
-
-    ev = _Evaluator(ab, "interval")
-    m_lo, m_hi, _, _ = ev.means(np.array([q]), np.array([a]))
-    k = interval_window_probabilities(m_lo, m_hi, ab.window)
-    flat, ok = _successors(k.start, [p.shape[1] for p in k.lo], ev.counts)
-    lo, hi = (_outer(k.lo) * ok)[0].numpy(), (_outer(k.hi) * ok)[0].numpy()
-    held = (_outer([v.to(torch.float64) for v in k.valid]) * ok)[0].numpy() > 0  # the window's cells
-    fail_hi = float((1 - k.inside_lo.prod(1)) + (1 - (1 - k.tail).prod()))
+    problem = Problem(model, ab.spec, abstraction=ab)
+    k = interval_pairs(problem, torch.tensor([q]), torch.tensor([a]))
+    counts = [int(c) for c in ab.window.counts]
+    flat, ok = successor_cells(k.start, [p.shape[1] for p in k.lo], counts)
+    lo, hi = (_outer(k.lo, 1, flat.device) * ok)[0].numpy(), (_outer(k.hi, 1, flat.device) * ok)[0].numpy()
+    held = hi > 0  # the window's cells that some mean of the cell can reach
+    fail_hi = float(k.fail_hi[0])
+    f = model.dynamics_numpy()
     lo_q, hi_q = ab.grid.bounds()
     edges = [ab.grid.edges(i) for i in range(ab.grid.dim)]
     sigma = np.array(model.std)
     for _ in range(20):
         x = lo_q[q] + (hi_q[q] - lo_q[q]) * rng.random(ab.grid.dim)
-        m = ev.f(x[None, :], ev.actions[[a]])[0]
+        m = f(x[None, :], ab.actions[[a]])[0]
         per_dim = [np.diff(stats.norm.cdf(edges[i], m[i], sigma[i])) for i in range(ab.grid.dim)]
         exact = per_dim[0]
         for p in per_dim[1:]:
             exact = np.multiply.outer(exact, p)
         exact = exact.reshape(-1)
-        seen = exact[flat[0].numpy()] * held
+        seen = exact[flat[0].numpy()] * ok[0].numpy()
         assert np.all(seen >= lo - 1e-15) and np.all(seen[held] <= hi[held] + 1e-15)
+        seen = seen * held
         # what leaves the box or the window goes to the failure successor, within its bound
         assert 1 - seen.sum() <= fail_hi + 1e-12
 
@@ -87,24 +90,20 @@ def test_bound_lies_below_the_centre_value_and_above_the_plain_bound(case):
     model, spec = _case_model(case)
     problem = Problem(model, spec)
     controller = synthesize(model, spec, problem=problem).controller
-    ab = Abstraction.build(model, spec)
+    ab = build_abstraction(model, spec)
     v = evaluate(ab, controller, "centre").v_init
-    for k in (1, 2):
-        v_lo, plain = interval_bound(model, spec, controller, k, ab)
-        # on the same grid, V_lo <= V by construction; a finer grid may resolve a partial label that
-        # the synthesis grid had to treat adversarially, and then rise above V (still sound)
-        if k == 1 or not ab.labelling.partial.any():
-            assert np.all(v_lo <= v + 1e-12)
-        assert np.all(plain <= v_lo + 1e-15)
-        assert np.all((v_lo >= 0) & (v_lo <= 1))
+    v_lo, plain = interval_bound(ab, controller)
+    assert np.all(v_lo <= v + 1e-12)  # on the same grid, by construction
+    assert np.all(plain <= v_lo + 1e-15)
+    assert np.all((v_lo >= 0) & (v_lo <= 1))
 
 
 def test_robot_bound_below_v_and_consistent_with_monte_carlo():
     model = load_model(MODELS / "robot2d" / "robot2d.nnm")
     spec = load_spec(MODELS / "robot2d" / "reach-avoid.ltl", model)
     result = synthesize(model, spec)
-    ab = Abstraction.build(model, spec)
-    v_lo, plain = interval_bound(model, spec, result.controller, 1, ab)
+    ab = build_abstraction(model, spec)
+    v_lo, plain = interval_bound(ab, result.controller)
     assert np.all(v_lo <= result.v_init + 1e-12) and np.all(plain <= v_lo + 1e-15)
     mask = ab.init_mask
     assert 0.9 < v_lo[mask].mean() < result.v_avg  # measured 0.9165 against 0.9940
@@ -113,19 +112,17 @@ def test_robot_bound_below_v_and_consistent_with_monte_carlo():
     assert mc.ci_low <= mc.rate <= mc.ci_high and mc.ci_high >= mc.v_lo_sample_mean
 
 
-def test_refined_grid_inherits_the_controller():
+def test_refined_grid_splits_every_cell():
     model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
     spec = spec_from_text("region goal = x1 in [2, 3] & x2 in [1, 3]\nrequire F[0,3] goal\nprobability >= 0.5\n",
                           model)
     fm, fs = refined(model, spec, 2)
     assert fm.cell_counts == (6, 6) and fm.input_counts == model.input_counts
-    coarse, fine = Abstraction.build(model, spec), Abstraction.build(fm, fs)
-    controller = synthesize(model, spec).controller
-    inherited = inherit(coarse, fine, controller, 2)
+    assert refined(model, spec, 1) == (model, spec)
+    coarse, fine = build_abstraction(model, spec), build_abstraction(fm, fs)
     parent = coarse.grid.locate(fine.grid.centres())
-    for t, psi in enumerate(inherited):
-        rows = [coarse.product.layers[t].index(s) for s in fine.product.layers[t]]
-        assert np.array_equal(psi, controller[t][rows][:, parent])
+    # every fine cell lies in one coarse cell and is labelled at least as exactly
+    assert np.all(fine.labelling.inside & coarse.labelling.inside[parent] == coarse.labelling.inside[parent])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -138,10 +135,11 @@ def _exact_reach(model, controller, h=2.5e-3):
     """Pr(x_0 ⊨ F[0,3] a) of the continuous closed loop u = Ψ(t, cell(x)), on midpoints of bins of
     width h: P_t(y) = 1 in a, else ∫_X N(z; f(y, u), σ) P_{t+1}(z) dz (leaving X fails)."""
     grid_lo, grid_hi = model.states[0].lo, model.states[0].hi
+    n = model.cell_counts[0]
     bins = np.arange(grid_lo, grid_hi + h / 2, h)
     mid = (bins[:-1] + bins[1:]) / 2
     in_a = (mid >= 3) & (mid <= 4)
-    cell = np.minimum((mid - grid_lo).astype(int), 3)
+    cell = np.minimum(((mid - grid_lo) / (grid_hi - grid_lo) * n).astype(int), n - 1)
     f = model.dynamics_numpy()
     u_points = model.input_points(0)
     sigma = model.std[0]
@@ -158,20 +156,26 @@ def _exact_reach(model, controller, h=2.5e-3):
 def test_one_d_bound_and_monte_carlo_against_numerical_integration():
     model = model_from_text(LINE.format(cutoff="cutoff probability 1e-6"))
     spec = spec_from_text(ONE_D_SPEC, model)
-    controller = synthesize(model, spec).controller
-    ab = Abstraction.build(model, spec)
-    mid, cell, exact = _exact_reach(model, controller)
-    for k in (1, 4, 8):  # at 8 the bound comes within 0.01 of the exact least value
-        v_lo, _ = interval_bound(model, spec, controller, k, ab)
-        for q in range(4):
-            # every x_0 of the cell: V_lo(q) <= Pr(x_0 ⊨ φ) (1e-4: the quadrature's own error)
-            assert v_lo[q] <= exact[cell == q].min() + 1e-4
-    v_lo4, _ = interval_bound(model, spec, controller, 4, ab)
-    v_lo1, _ = interval_bound(model, spec, controller, 1, ab)
-    assert v_lo4.mean() > v_lo1.mean()  # the finer verification grid tightens the bound here
-    mc = simulate(model, spec, ab.automaton, ab.product.layers, controller, ab.init_mask, samples=20000,
-                  seed=11, v_lo=v_lo4)
-    assert mc.ci_low <= exact.mean() <= mc.ci_high  # uniform x_0 over X: the mean over the bins
+    averages = {}
+    for k in (1, 4, 8):  # the controller synthesised on the grid refined k times, one action per cell
+        fm, fs = refined(model, spec, k)
+        ab = build_abstraction(fm, fs)
+        for objective in ("centre", "robust"):
+            controller = synthesize(fm, fs, objective=objective).controller
+            mid, cell, exact = _exact_reach(fm, controller)
+            v_lo, _ = interval_bound(ab, controller)
+            for q in range(fm.n_cells):
+                # every x_0 of the cell: V_lo(q) <= Pr(x_0 ⊨ φ) (1e-4: the quadrature's own error)
+                assert v_lo[q] <= exact[cell == q].min() + 1e-4
+            averages[k, objective] = v_lo.mean()
+        if k == 4:
+            mc = simulate(fm, fs, ab.automaton, ab.product.layers, controller, ab.init_mask, samples=20000,
+                          seed=11, v_lo=v_lo)
+            assert mc.ci_low <= exact.mean() <= mc.ci_high  # uniform x_0 over X: the mean over the bins
+    # the finer synthesis grid tightens the bound; the robust objective never loses
+    assert averages[4, "centre"] > averages[1, "centre"] and averages[8, "robust"] >= averages[4, "robust"] - 1e-12
+    for k in (1, 4, 8):
+        assert averages[k, "robust"] >= averages[k, "centre"] - 1e-12
 
 
 def test_interval_kernel_tail_is_the_truncation_mass():

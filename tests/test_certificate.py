@@ -10,6 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
+from nnsynth_spec.abstraction import refined
 from nnsynth_spec import Diagnostic, load_model, load_spec
 from nnsynth_spec.certificate import CERTIFICATE_FILE, CONTROLLER_FILE, certify, write
 from nnsynth_spec.cli import main
@@ -30,6 +31,7 @@ def toy_certificate(folder, *, refine: int, samples: int, seed: int):
     sp.write_text(SPEC.format(p=0.2))
     model = load_model(mp)
     spec = load_spec(sp, model)
+    model, spec = refined(model, spec, refine)  # the controller lives on the refined grid
     cert = certify(model, spec, synthesize(model, spec), refine=refine, samples=samples, seed=seed)
     return write(cert, folder / "out", mp, sp), cert, mp, sp
 
@@ -43,7 +45,7 @@ def written(tmp_path, monkeypatch):
 def test_schema_has_the_documented_keys(written):
     path, cert, _, _ = written
     data = json.loads(path.read_text())
-    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 2
+    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 3
     assert {"v_avg", "margin", "interval", "monte_carlo", "verdict", "files", "tool", "system",
             "synthesis", "threshold"} <= set(data)
     assert {"lambda", "horizon", "measure", "lipschitz_f", "l_tau", "value", "verdict"} <= set(data["margin"])

@@ -219,7 +219,7 @@ def test_run_shows_phases_on_a_log_and_nothing_when_quiet(tmp_path):
     model, spec = _tiny(tmp_path)
     code, out, err = run(str(model), str(spec), "--exhaustive", "--mc", "200", "--no-report")
     assert code == 0
-    for phase in ("parse", "abstraction and automaton", "synthesis", "certificate (margin, interval bound, Monte Carlo)",
+    for phase in ("parse", "abstraction and automaton", "synthesis", "interval bound", "certificate (margin, Monte Carlo)",
                   "writing"):
         assert f"] {phase}: done in " in err
     assert "time step 3/3" in err
@@ -250,7 +250,7 @@ def test_interrupted_run_leaves_no_certificate_that_looks_complete(tmp_path, mon
     # Ctrl-C during the synthesis: nothing is touched
     assert run(str(model), str(spec), "--exhaustive", "--mc", "200", "--out", str(folder))[0] == 0
     before = {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}
-    monkeypatch.setattr("nnsynth_spec.synthesis.synthesize", interrupted)
+    monkeypatch.setattr("nnsynth_spec.refinement.synthesize", interrupted)
     code, _, err = run(str(model), str(spec), "--exhaustive", "--out", str(folder))
     assert code == 130 and "synthesis: interrupted" in err
     assert {p.name: p.stat().st_mtime_ns for p in folder.iterdir()} == before

@@ -5,6 +5,7 @@ cell — the exhaustive MDP, a guided run's action windows, and a controller's M
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from nnsynth_spec import Diagnostic, model_from_text, spec_from_text
 from nnsynth_spec.cli import main
 from nnsynth_spec.engine import Problem, evaluate_policy, synthesize
+from nnsynth_spec.abstraction import refined
 from nnsynth_spec.export import build, write
 
 from .conftest import MODELS
@@ -106,7 +108,9 @@ def test_cli_export_of_a_certificate(tmp_path):
     with np.load(tmp_path / "c" / "controller.npz") as z:
         v_init = z["v_init"]
     model = model_from_text(LINE)
-    ex = build(model, spec_from_text(LINE_SPEC, model))
+    # the controller lives on the grid the run refined to (docs/objectives.md)
+    refine = json.loads(cert.read_text())["interval"]["refine"]
+    ex = build(*refined(model, spec_from_text(LINE_SPEC, model), refine))
     cells = np.flatnonzero(ex.cell_state >= 0)
     np.testing.assert_allclose(values[ex.cell_state[cells]], v_init[cells], rtol=0, atol=1e-9)
     # a certificate of other files is refused

@@ -227,13 +227,13 @@ def test_the_engines_own_refusal_is_coded(tmp_path):
 
 
 def test_library_entry_points_keep_the_caps():
-    from nnsynth_spec.bound import interval_bound
+    from nnsynth_spec.abstraction import refined
     from nnsynth_spec.montecarlo import rollout
 
     model = model_from_text(model_text())
     spec = spec_from_text(spec_text(), model)
     with pytest.raises(ResourceError) as info:
-        interval_bound(model, spec, [], refine=1000)
+        refined(model, spec, 1000)
     assert info.value.code == "E607"
     with pytest.raises(ResourceError) as info:
         rollout(model, spec, None, [], [], np.ones(4, bool), samples=10**9, rng=np.random.default_rng(0))
@@ -350,7 +350,7 @@ est = limits.certificate_estimate(m, s, plan.product, refine=1, samples=0).parts
 ab = Abstraction.build(m, s)
 ctrl = [np.zeros((len(ab.product.layers[t]), ab.n_cells), dtype=np.int64) for t in range(s.horizon)]
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-interval_bound(m, s, ctrl, 1, ab)
+interval_bound(ab, ctrl)
 print(est, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base)
 """
 

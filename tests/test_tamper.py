@@ -11,6 +11,7 @@ import os
 import numpy as np
 import pytest
 
+from nnsynth_spec.abstraction import refined
 from nnsynth_spec import Diagnostic, load_model, load_spec
 from nnsynth_spec.certificate import CERTIFICATE_FILE, CONTROLLER_FILE, certify, sha256, write
 from nnsynth_spec.cli import main
@@ -21,12 +22,16 @@ from .test_certificate import SPEC
 from .test_engine import PLANE
 
 
+def _loaded(mp, sp):
+    model = load_model(mp)
+    return model, load_spec(sp, model)
+
+
 def _toy(folder, *, mode: str, p: float = 0.2, samples: int = 300):
     mp, sp = folder / "plane.nnm", folder / "reach.ltl"
     mp.write_text(PLANE.format(cutoff="cutoff probability 0.01"))
     sp.write_text(SPEC.format(p=p))
-    model = load_model(mp)
-    spec = load_spec(sp, model)
+    model, spec = refined(*_loaded(mp, sp), 2)  # the controller lives on the refined grid
     if mode == "guided":
         from nnsynth_spec.synthesis import synthesize as run
 
