@@ -1,0 +1,127 @@
+"""The Bellman core's interval operator: the ordering algorithm against a linear program, and the
+robust objective's optimality (no controller has a higher V_lo in any cell)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import linprog
+
+from nnsynth_spec import model_from_text, spec_from_text
+from nnsynth_spec.bellman import CellImages, Problem, pessimistic
+from nnsynth_spec.bound import interval_bound
+from nnsynth_spec.engine import synthesize
+from nnsynth_spec.product_abstraction import build_abstraction
+
+from .test_engine import LINE, PLANE
+
+
+def _random_case(rng: np.random.Generator, M: int):
+    """Bounds around a true distribution (so the feasible set is not empty), and values with ties."""
+    true = rng.dirichlet(np.full(M + 1, 0.5))
+    p, fail = true[:M], true[M]
+    lo = p * rng.uniform(0, 1, M) * (rng.random(M) < 0.8)
+    hi = np.minimum(1.0, p + rng.uniform(0, 0.3, M) * (rng.random(M) < 0.9))
+    fail_lo, fail_hi = fail * rng.uniform(0, 1), min(1.0, fail + rng.uniform(0, 0.2))
+    w = rng.uniform(0, 1, M)
+    if rng.random() < 0.5:
+        w = np.round(w * 4) / 4  # ties
+    return lo, hi, w, fail_lo, fail_hi
+
+
+def _linear_program(lo, hi, w, fail_lo, fail_hi) -> float:
+    M = lo.size
+    cost = np.concatenate([w, [0.0]])
+    res = linprog(cost, A_eq=np.ones((1, M + 1)), b_eq=[1.0],
+                  bounds=list(zip(lo, hi)) + [(fail_lo, fail_hi)], method="highs-ds",
+                  options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10})
+    assert res.status == 0, res.message
+    return float(res.fun)
+
+
+def test_ordering_algorithm_is_the_linear_programs_optimum():
+    rng = np.random.default_rng(2026)
+    worst = 0.0
+    for case in range(400):
+        M = int(rng.integers(1, 30))
+        lo, hi, w, fail_lo, fail_hi = _random_case(rng, M)
+        got = float(pessimistic(*(torch.as_tensor(x, dtype=torch.float64)[None, :] for x in (lo, hi, w)),
+                                torch.tensor([fail_lo], dtype=torch.float64),
+                                torch.tensor([fail_hi], dtype=torch.float64))[0])
+        worst = max(worst, abs(got - _linear_program(lo, hi, w, fail_lo, fail_hi)))
+    assert worst <= 1e-12, worst
+
+
+def test_ordering_algorithm_on_a_case_by_hand():
+    # successors of values 0.2, 0.9, 0.5 with masses in [0.1, 0.5], [0.2, 0.6], [0.1, 0.3], failure in
+    # [0, 0.1]: the lower bounds take 0.4; of the free 0.6, failure takes 0.1, then 0.2 -> +0.4 (to
+    # 0.5), then 0.5 -> +0.1: 0.5*0.2 + 0.2*0.9 + 0.2*0.5 = 0.38
+    lo, hi, w = (torch.tensor([x], dtype=torch.float64) for x in ([0.1, 0.2, 0.1], [0.5, 0.6, 0.3], [0.2, 0.9, 0.5]))
+    got = pessimistic(lo, hi, w, torch.tensor([0.0], dtype=torch.float64), torch.tensor([0.1], dtype=torch.float64))
+    assert float(got[0]) == pytest.approx(0.38, abs=1e-15)
+
+
+def _problem(template, spec_text):
+    model = model_from_text(template.format(cutoff="cutoff probability 0.01"))
+    return model, spec_from_text(spec_text, model)
+
+
+SPECS = [
+    (LINE, "region a = x in [3, 4]\nrequire F[0,3] a\nprobability >= 0.5\n"),
+    (LINE, "region safe = x in [1, 4]\nrequire G[0,3] safe\nprobability >= 0.5\n"),
+    (PLANE, "region goal = x1 in [2, 3] & x2 in [1, 3]\nregion obst = x1 in [1, 2] & x2 in [0, 1]\n"
+            "require !obst U[0,3] goal\nprobability >= 0.5\n"),
+]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.sampled_from(range(len(SPECS))), st.integers(0, 2**31 - 1))
+def test_robust_optimum_bounds_every_controller_cell_by_cell(which, seed):
+    model, spec = _problem(*SPECS[which])
+    problem = Problem(model, spec)
+    robust = synthesize(model, spec, problem=problem, objective="robust")
+    ab = problem.abstraction
+    v_robust, _ = interval_bound(ab, robust.controller)
+    np.testing.assert_allclose(v_robust, robust.v_init, rtol=0, atol=1e-12)  # its values are its V_lo
+    rng = np.random.default_rng(seed)
+    random = tuple(rng.integers(0, problem.n_actions, size=(len(ab.product.layers[t]), ab.n_cells))
+                   for t in range(spec.horizon))
+    for controller in (random, synthesize(model, spec, problem=problem).controller):
+        v_lo, _ = interval_bound(ab, controller)
+        assert np.all(v_robust >= v_lo - 1e-12)
+
+
+def test_local_robust_search_keeps_within_its_candidates():
+    model, spec = _problem(*SPECS[2])
+    problem = Problem(model, spec)
+    cand = np.broadcast_to(np.array([0, 2, 4]), (spec.horizon, problem.n_cells, 3)).copy()
+    local = synthesize(model, spec, "local", candidates=cand, problem=problem, objective="robust")
+    full = synthesize(model, spec, problem=problem, objective="robust")
+    assert all(np.isin(c, [0, 2, 4]).all() for c in local.controller)
+    assert np.all(full.v_init >= local.v_init - 1e-12)
+
+
+def test_mean_value_form_is_sound_and_tighter_where_a_state_repeats():
+    # x' = x - 0.3 x^3: x is read twice, so the natural extension over a cell is wider than the image
+    model = model_from_text("model cubic\nstate x in [-2, 2] step 0.5\ninput u in [-1, 1] step 1\n"
+                            "dynamics { x' = x - 0.3 * x^3 + 0.2 * u }\nnoise gaussian std 0.2\n"
+                            "cutoff probability 0.01\n")
+    spec = spec_from_text("region a = x in [-0.5, 0.5]\nrequire F[0,2] a\nprobability >= 0.5\n", model)
+    ab = build_abstraction(model, spec)
+    images = CellImages(ab)
+    cells = np.repeat(np.arange(ab.n_cells), ab.n_actions)
+    actions = np.tile(np.arange(ab.n_actions), ab.n_cells)
+    lo, hi = images.enclose(cells, actions)
+    images.use_mean_value = False
+    n_lo, n_hi = images.enclose(cells, actions)
+    assert np.all(lo >= n_lo) and np.all(hi <= n_hi) and np.sum(hi - lo) < 0.8 * np.sum(n_hi - n_lo)
+    # sound: every point of the cell maps inside
+    f = model.dynamics_numpy()
+    cl, ch = ab.grid.bounds()
+    for k, (q, a) in enumerate(zip(cells, actions)):
+        xs = np.linspace(cl[q, 0], ch[q, 0], 101)[:, None]
+        y = f(xs, np.repeat(ab.actions[[a]], 101, axis=0))[:, 0]
+        assert lo[k, 0] <= y.min() and y.max() <= hi[k, 0]
