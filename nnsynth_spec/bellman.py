@@ -53,6 +53,7 @@ OPERATORS = ("centre", "interval", "plain")
 # Subtracted from every layer of an interval value: float64 sums of a few thousand products carry
 # errors near 1e-14; this keeps the bound below the exact value of its own arithmetic.
 ROUNDING_SLACK = 1e-12
+PARTIAL_ORDER = 16  # the ordering algorithm orders this many least values first (pessimistic)
 
 
 class NonFiniteDynamics(ModelError):
@@ -78,25 +79,29 @@ class Problem:
         self.device = torch.device(device)
         ab = self.abstraction = abstraction if abstraction is not None else build_abstraction(model, spec)
         self.grid, self.labelling, self.automaton, self.product = ab.grid, ab.labelling, ab.automaton, ab.product
-        self.init_mask = ab.init_mask
+        # the sources a controller acts on: the grid's cells, or the leaves of a non-uniform grid over it
+        self.owner = torch.as_tensor(ab.owner, device=self.device)
+        self.weights = ab.source_weights()  # init cells of the grid per source: V_avg's weights
+        self.init_mask = ab.init_mask if ab.leaves is None else self.weights > 0
         # a learned error g(x, u): its posterior mean joins f, its variance the noise (gp.py)
         self.gp = ab.gp
         self.window = ab.window
-        self.n_cells = self.grid.n_cells
+        self.n_cells = ab.n_sources
         self.input_counts = tuple(model.input_counts)
         self.n_actions = model.n_inputs
         dtype = torch.float64
-        self.centres = torch.as_tensor(self.grid.centres(), dtype=dtype, device=self.device)
+        self.centres = torch.as_tensor(ab.source_centres(), dtype=dtype, device=self.device)
         self.actions = torch.as_tensor(ab.actions, dtype=dtype, device=self.device)  # (A, m), C order
         self.f = model.dynamics_torch()
         inputs = set(model.input_names)
         reads_input = [self.gp is not None or bool(E.names(eq.expr) & inputs) for eq in model.dynamics]
         self.u_dims = tuple(i for i, r in enumerate(reads_input) if r)
         self.x_dims = tuple(i for i, r in enumerate(reads_input) if not r)
-        self.cell_index = torch.as_tensor(self.grid.multi_index(), device=self.device)  # (N, n)
+        self.cell_index = torch.as_tensor(self.grid.multi_index(), device=self.device)  # (N, n) of the grid
         self.action_index = torch.as_tensor(
             np.stack(np.unravel_index(np.arange(self.n_actions), self.input_counts), axis=1), device=self.device)
-        self.dim_tables = None if self.gp is not None else self._dimension_tables(model)
+        # the tables key on a source's grid cell: not for leaves that span several
+        self.dim_tables = None if self.gp is not None or ab.leaves is not None else self._dimension_tables(model)
         self.tables = {key: torch.as_tensor(table, device=self.device) for key, table in ab.tables.items()}
         self.initial_table = torch.as_tensor(ab.initial_table, device=self.device)
         self.cache = TransitionCache(self)
@@ -426,10 +431,18 @@ def _resident_bytes(p: Problem) -> int:
     return limits.nbytes(arrays)
 
 
-def _adversarial(v_next: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-    """min over the letters a cell may have of the next layer's value: (N,) from rows ``table``."""
-    cells = torch.arange(table.shape[0], device=table.device)[:, None]
-    return v_next[table, cells].min(dim=1).values
+def _adversarial(v_next: torch.Tensor, table: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
+    """min over the letters a grid cell may have of the next layer's value of its source: (N,) from
+    rows ``table`` (N, letters) and the values (rows, sources)."""
+    return v_next[table, owner[:, None]].min(dim=1).values
+
+
+def _per_source(p: "Problem", values: torch.Tensor) -> torch.Tensor:
+    """The least of each source's grid cells' values: (sources,) from (N,)."""
+    if p.abstraction.leaves is None:
+        return values
+    out = torch.full((p.n_cells,), math.inf, dtype=values.dtype, device=values.device)
+    return out.scatter_reduce_(0, p.owner, values, reduce="amin")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -446,7 +459,7 @@ class CellImages:
     def __init__(self, ab: ProductAbstraction) -> None:
         self.ab = ab
         m = ab.model
-        self.lo, self.hi = ab.grid.bounds()
+        self.lo, self.hi = ab.source_bounds()
         self.centre = (self.lo + self.hi) / 2
         self.states = [s.name for s in m.states]
         self.gradients: list[list[E.Expr] | None] = []
@@ -622,11 +635,27 @@ def pessimistic(lo: torch.Tensor, hi: torch.Tensor, w: torch.Tensor, fail_lo: to
     as failure."""
     free = (1 - fail_lo - lo.sum(1)).clamp(min=0.0)
     free = free - torch.minimum(free, (fail_hi - fail_lo).clamp(min=0.0))
-    ws, order = torch.sort(w, dim=1, stable=True)
-    extra = (hi - lo).gather(1, order)
-    before = torch.cumsum(extra, dim=1) - extra
-    give = torch.minimum((free[:, None] - before).clamp(min=0.0), extra)
-    return (lo * w).sum(1) + (give * ws).sum(1)
+    base = (lo * w).sum(1)
+    extra = hi - lo
+    out = torch.empty_like(base)
+    rest = torch.arange(w.shape[0], device=w.device)
+    if w.shape[1] > 2 * PARTIAL_ORDER:
+        # the free mass usually lands on a few of the least values: order only those, and sort in
+        # full the rows where it does not fit (ties: equal values, so the sum is the same)
+        ws, order = torch.topk(w, PARTIAL_ORDER, dim=1, largest=False, sorted=True)
+        ex = extra.gather(1, order)
+        cum = torch.cumsum(ex, dim=1)
+        give = torch.minimum((free[:, None] - (cum - ex)).clamp(min=0.0), ex)
+        fits = cum[:, -1] >= free
+        out[fits] = base[fits] + (give[fits] * ws[fits]).sum(1)
+        rest = torch.nonzero(~fits).reshape(-1)
+    if rest.numel():
+        ws, order = torch.sort(w[rest], dim=1, stable=True)
+        ex = extra[rest].gather(1, order)
+        before = torch.cumsum(ex, dim=1) - ex
+        give = torch.minimum((free[rest, None] - before).clamp(min=0.0), ex)
+        out[rest] = base[rest] + (give * ws).sum(1)
+    return out
 
 
 class IntervalStage:
@@ -729,7 +758,7 @@ class Recursion:
             v_t[S] = 1.0  # the accepting sink; the rejecting sink's row stays 0
             psi = torch.zeros((S, N), dtype=torch.int64, device=p.device)
             if S:
-                w = torch.stack([_adversarial(v_next, p.tables[(t, s)]) for s in layer])
+                w = torch.stack([_adversarial(v_next, p.tables[(t, s)], p.owner) for s in layer])
                 best, arg = step(t, self.stage(w, operator))
                 # sums of probabilities can exceed 1 by rounding: a probability is at most 1
                 v_t[:S], psi[:] = (best - slack).clamp_(0.0, 1.0), arg
@@ -737,7 +766,7 @@ class Recursion:
             actions.append(psi.cpu().numpy())
             v_next = v_t
             self.progress("time step", H - t, H)
-        v_init = _adversarial(v_next, p.initial_table).cpu().numpy()
+        v_init = _per_source(p, _adversarial(v_next, p.initial_table, p.owner)).cpu().numpy()
         return tuple(reversed(values)), tuple(reversed(actions)), v_init
 
     def kernels(self, cells: torch.Tensor, actions: torch.Tensor, operator: str):

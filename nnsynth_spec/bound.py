@@ -53,7 +53,7 @@ def evaluate(ab: ProductAbstraction, controller: Sequence[np.ndarray], kind: str
     indices: ``kind="centre"`` the abstraction's value V, ``kind="interval"`` the sound bound V_lo."""
     if kind not in KINDS:
         raise ValueError(f"evaluate: kind must be 'centre' or 'interval', not {kind!r}")
-    H, N = ab.spec.horizon, ab.n_cells
+    H, N = ab.spec.horizon, ab.n_sources  # the cells, or the leaves of a non-uniform grid
     if len(controller) != H:
         raise ValueError(f"evaluate: the controller has {len(controller)} layers, the horizon is {H}")
     for t, psi in enumerate(controller):

@@ -324,7 +324,8 @@ def _run_parser() -> argparse.ArgumentParser:
     c.add_argument("--refine", type=_refine, default="auto", metavar="K",
                    help="synthesise and certify on the grid with each cell split K ways per dimension "
                         "(default auto: K = 1, 2, 4, ... until the threshold is certified or the grid "
-                        "would pass --max-cells; docs/objectives.md)")
+                        "would pass --max-cells; adaptive: split only the cells where the bound falls "
+                        "short; docs/objectives.md)")
     c.add_argument("--max-cells", type=_positive, default=AUTO_MAX_CELLS, metavar="N",
                    help=f"the most cells --refine auto refines to (default {AUTO_MAX_CELLS})")
     c.add_argument("--mc", type=_count, default=10_000, metavar="N", help="Monte Carlo trajectories (default 10000; 0: none)")
@@ -389,12 +390,12 @@ def _count(text: str) -> int:
 
 
 def _refine(text: str) -> int | str:
-    if text == "auto":
+    if text in ("auto", "adaptive"):
         return text
     try:
         k = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number or auto: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not a whole number, auto or adaptive: {text!r}") from None
     if k < 1:
         raise argparse.ArgumentTypeError("the refinement is a whole number >= 1")
     return k
@@ -474,8 +475,9 @@ def _junit_error(args: argparse.Namespace, message: str) -> None:
 
 
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
+    from .abstraction import refined
     from .certificate import certify, write
-    from .refinement import refine_until_certified
+    from .refinement import adaptive_refine, refine_until_certified
     from .files import atomic_write_text
     from .console import render_run, render_summary
     from .limits import default_memory_budget, plan_run
@@ -487,7 +489,8 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         _check_device(args.device)
         model = load_model(args.model)
         spec = load_spec(args.spec, model)
-        levels = auto_levels(model, args.max_cells) if args.refine == "auto" else [int(args.refine)]
+        levels = (auto_levels(model, args.max_cells) if args.refine in ("auto", "adaptive")
+                  else [int(args.refine)])
         budget = args.max_memory if args.max_memory is not None else default_memory_budget()
         # every size against its cap and the memory budget, before anything large exists (E601-E607)
         plan_run(model, spec, budget, exhaustive=args.exhaustive, local_actions=args.local_actions,
@@ -517,11 +520,21 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
             _print_warnings(problem.labelling.warnings, err)  # unaligned regions, once
             first[0] = False
 
-    chosen = refine_until_certified(
-        model, spec, levels, mode=mode, objective=args.objective, device=args.device, max_memory=args.max_memory,
-        budget=budget, plan={"exhaustive": args.exhaustive, "local_actions": args.local_actions,
-                             "hidden": args.hidden, "samples": args.mc},
-        progress=progress, phase=reporter.phase, on_problem=warn_labels, **options)
+    if args.refine == "adaptive":
+        # the finest lattice must fit the budget as a uniform grid would (its labels, tables, bound)
+        fine_model, fine_spec = refined(model, spec, levels[-1])
+        plan_run(fine_model, fine_spec, budget, exhaustive=args.exhaustive, local_actions=args.local_actions,
+                 hidden=args.hidden, samples=args.mc)
+        chosen = adaptive_refine(model, spec, max_cells=args.max_cells, mode=mode, objective=args.objective,
+                                 device=args.device, max_memory=args.max_memory, progress=progress,
+                                 phase=reporter.phase, on_problem=warn_labels, **options)
+    else:
+        chosen = refine_until_certified(
+            model, spec, levels, mode=mode, objective=args.objective, device=args.device,
+            max_memory=args.max_memory, budget=budget,
+            plan={"exhaustive": args.exhaustive, "local_actions": args.local_actions, "hidden": args.hidden,
+                  "samples": args.mc},
+            progress=progress, phase=reporter.phase, on_problem=warn_labels, **options)
     result, K, model_k, spec_k = chosen.result, chosen.refine, chosen.model, chosen.spec
     refinement = chosen.summary
     with reporter.phase("certificate (margin, Monte Carlo)"):

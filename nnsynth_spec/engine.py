@@ -76,10 +76,15 @@ class SynthesisResult:
     device: str = "cpu"
     candidates: np.ndarray | None = None  # a local run's (H, cells, K) searched actions
     objective: str = "centre"
+    weights: np.ndarray | None = None  # init grid cells per source on a non-uniform grid (V_avg's weights)
 
     @property
     def v_avg(self) -> float:
-        return float(self.v_init[self.init_mask].mean()) if self.init_mask.any() else float("nan")
+        if not self.init_mask.any():
+            return float("nan")
+        if self.weights is not None:  # leaves of several sizes: the mean over the grid's init cells
+            return float(np.dot(self.weights, self.v_init) / self.weights.sum())
+        return float(self.v_init[self.init_mask].mean())
 
     @property
     def v_min(self) -> float:
@@ -182,6 +187,7 @@ class _Run(Recursion):
             layers=p.product.layers, max_dropped_mass=self.max_dropped, max_outside_mass=self.max_outside,
             seconds=seconds, timings=dict(self.timings), memory_estimate=self._estimate(distinct, distinct if use_cache else 0),
             device=str(p.device), objective=objective,
+            weights=None if p.abstraction.leaves is None else p.weights,
         )
 
     def _pair_values(self, stage, lo: int, hi: int, acts: torch.Tensor, pair_cells: torch.Tensor,

@@ -245,7 +245,7 @@ def _widest_layer(problem: Problem) -> int:
 def _lattice(problem: Problem, rows: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cell centre, t, live state) for ``rows[t]`` states of each layer t, t-major then state then
     cell; a state past the layer's live ones reads as its last live one."""
-    centres = problem.grid.centres()
+    centres = problem.abstraction.source_centres()  # the cells, or the leaves of a non-uniform grid
     N = centres.shape[0]
     xs, ts, ms = [], [], []
     for t, count in enumerate(rows):

@@ -1,6 +1,7 @@
-"""Synthesis on the grid the certificate needs: the model's grid refined K times per dimension
-(one action per fine cell), for K = 1, 2, 4, ... until the sound bound meets the threshold or the
-next grid would pass the cell budget or the memory budget (docs/objectives.md).
+"""Synthesis on the grid the certificate needs (docs/objectives.md): uniformly, the model's grid
+refined K times per dimension (one action per fine cell), for K = 1, 2, 4, ... until the sound bound
+meets the threshold or the next grid would pass the cell budget or the memory budget; adaptively,
+leaves over the finest such grid, split where the bound falls short of the abstraction's value.
 
 :func:`refine_until_certified` runs the synthesis and the interval bound per level and returns the
 last level's result with the bound already computed, so that the certificate does not derive it
@@ -10,6 +11,7 @@ twice. The Monte Carlo run and the margin belong to the certificate (:mod:`nnsyn
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, ContextManager, Sequence
@@ -22,7 +24,7 @@ from .diagnostics import ResourceError
 from .engine import Problem
 from .limits import MAX_REFINE, plan_run
 from .model import Model
-from .product_abstraction import ProductAbstraction
+from .product_abstraction import Leaves, ProductAbstraction, build_abstraction
 from .spec import Spec
 from .synthesis import synthesize
 
@@ -105,3 +107,108 @@ def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, m
     assert chosen is not None
     chosen.tried, chosen.stopped_by = tried, stopped_by
     return chosen
+
+
+# ---------------------------------------------------------------------------------------------
+# Adaptive refinement: a non-uniform grid of leaves over the finest lattice
+
+
+SPLIT_SHARE = 0.5  # each round splits the leaves that hold this share of the gap, largest first
+
+
+def finest_level(model: Model, max_cells: int = DEFAULT_MAX_CELLS) -> int:
+    """The finest lattice adaptive refinement may reach: the last level of :func:`auto_levels`."""
+    return auto_levels(model, max_cells)[-1]
+
+
+def expand(controller: Sequence[np.ndarray], owner: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A controller of leaves as one of the lattice's cells: each cell acts as its leaf."""
+    return tuple(np.asarray(psi)[:, owner] for psi in controller)
+
+
+def choose_splits(leaves: Leaves, gap: np.ndarray, room: int, n: int) -> np.ndarray:
+    """The leaves to split: largest gap first, until they hold SPLIT_SHARE of the whole gap, within
+    ``room`` more leaves (a split adds 2^n - 1); only leaves larger than one lattice cell."""
+    order = np.argsort(-gap, kind="stable")
+    order = order[(leaves.size[order] > 1) & (gap[order] > 0)]
+    if order.size == 0 or room < 2 ** n - 1:
+        return order[:0]
+    most = room // (2 ** n - 1)
+    total = float(gap[order].sum())
+    reach = int(np.searchsorted(np.cumsum(gap[order]), SPLIT_SHARE * total) + 1)
+    return order[:max(1, min(most, reach))]
+
+
+def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CELLS, mode: str = "guided",
+                    objective: str = "centre", device: str = "cpu", max_memory: int | None = None,
+                    progress: Callable[[str, int, int], None] | None = None,
+                    phase: Callable[[str], ContextManager] | None = None,
+                    on_problem: Callable[[Problem], None] | None = None, **options: Any) -> Refined:
+    """Synthesise on leaves over the finest lattice (:func:`finest_level`), starting from the
+    model's own cells and splitting, round by round, the leaves where the abstraction's value V
+    exceeds the sound bound V_lo most (each lattice cell's gap, summed over the leaf's init cells:
+    its share of V_lo avg's shortfall), until V_lo meets p, no leaf can split, or the leaves would
+    pass ``max_cells``. The certificate's grid is the lattice: the controller acts per leaf, and its
+    bound is the lattice's, which is what the returned :class:`Refined` carries."""
+    from .bound import evaluate  # the centre V of a controller, per leaf
+    from .engine import SynthesisResult
+
+    phase = phase or (lambda name: contextlib.nullcontext())
+    finest = finest_level(model, max_cells)
+    lattice_model, lattice_spec = refined(model, spec, finest)
+    with phase(f"lattice (grid refined {finest}x: {lattice_model.n_cells} cells)"):
+        lattice = build_abstraction(lattice_model, lattice_spec)
+    leaves = Leaves.coarsest(lattice.grid, finest)
+    p, everywhere = spec.threshold.p, spec.threshold.everywhere
+    mask = lattice.init_mask
+    n = lattice.grid.dim
+    tried: list[dict] = []
+    stopped_by = ""
+    while True:
+        t_level = time.perf_counter()
+        where = f" ({leaves.n_leaves} leaves)"
+        ab = dataclasses.replace(lattice, leaves=leaves)
+        with phase("abstraction" + where):
+            problem = Problem(lattice_model, lattice_spec, device, abstraction=ab)
+            if on_problem is not None:
+                on_problem(problem)
+        with phase("synthesis" + where):
+            result = synthesize(lattice_model, lattice_spec, mode, device=device, max_memory=max_memory,
+                                progress=progress, problem=problem, objective=objective, **options)
+        best = getattr(result, "result", result)
+        with phase("interval bound" + where):
+            t0 = time.perf_counter()
+            controller = expand(best.controller, leaves.owner)
+            v_lo, plain = interval_bound(lattice, controller, progress, max_memory)
+            v_lattice = evaluate(lattice, controller, "centre").v_init  # V on the certificate's grid
+            bound_s = time.perf_counter() - t0
+        measured = float(v_lo[mask].min() if everywhere else v_lo[mask].mean())
+        tried.append({"refine": finest, "cells": int(lattice.n_cells), "leaves": leaves.n_leaves, "v_lo": measured,
+                      "seconds": time.perf_counter() - t_level})
+        v_leaf = best.v_init if objective == "centre" else evaluate(ab, best.controller, "centre").v_init
+        del problem
+        if measured >= p:
+            stopped_by = "certified"
+            break
+        # the gap of each lattice cell, V of its leaf less its bound, summed per leaf over init
+        gap = np.bincount(leaves.owner, weights=np.where(mask, np.clip(v_leaf[leaves.owner] - v_lo, 0, None), 0.0),
+                          minlength=leaves.n_leaves)
+        chosen = choose_splits(leaves, gap, max_cells - leaves.n_leaves, n)
+        if chosen.size == 0:
+            stopped_by = ("the finest lattice (every leaf with a gap is one lattice cell)"
+                          if leaves.n_leaves + 2 ** n - 1 <= max_cells else f"the cell budget (--max-cells {max_cells})")
+            break
+        leaves = leaves.split(lattice.grid, chosen)
+    # the result on the certificate's grid: the controller per lattice cell, V there
+    cand = getattr(best, "candidates", None)
+    on_lattice = dataclasses.replace(
+        best, cells=int(lattice.n_cells), v_init=v_lattice, init_mask=mask, controller=controller,
+        candidates=None if cand is None else np.asarray(cand)[:, leaves.owner], weights=None)
+    if result is not best:  # a guided result: the same history, the best round on the lattice
+        result = dataclasses.replace(result, result=on_lattice)
+    else:
+        result = on_lattice
+    assert isinstance(on_lattice, SynthesisResult)
+    chosen_level = Refined(result, finest, lattice_model, lattice_spec, lattice, (v_lo, plain, bound_s), tried,
+                           stopped_by)
+    return chosen_level

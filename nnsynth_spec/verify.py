@@ -616,6 +616,8 @@ def _check_synthesis(v: Verification, synthesis: dict, arrays: dict[str, np.ndar
     action of a guided controller lies in the window the run says it searched; an exhaustive run
     searched every input), and the best round's V_avg. Timings and settings are provenance."""
     mode, per_cell, rounds = synthesis["mode"], synthesis["actions_per_cell"], synthesis["rounds"]
+    tried = synthesis["refinement"]["tried"]
+    adaptive = bool(tried) and "leaves" in tried[-1]
     problems = []
     if mode == "exhaustive":
         if per_cell != n_actions:
@@ -643,6 +645,8 @@ def _check_synthesis(v: Verification, synthesis: dict, arrays: dict[str, np.ndar
             problems.append("a guided run has at least one round")
         elif isinstance(iterations, int) and len(rounds) > iterations:
             problems.append(f"{len(rounds)} rounds, more than the {iterations} iterations the settings allow")
+        elif adaptive:
+            pass  # the rounds' values are of the leaves, which verify does not rebuild: provenance
         elif not _close(max(rounds), v_avg, VALUE_TOLERANCE):
             which = "V_lo avg" if synthesis["objective"] == "robust" else "V_avg"
             problems.append(f"the best round's {which} {max(rounds)!r} is not the certificate's {which} {v_avg!r}")

@@ -46,7 +46,7 @@ def test_ordering_algorithm_is_the_linear_programs_optimum():
     rng = np.random.default_rng(2026)
     worst = 0.0
     for case in range(400):
-        M = int(rng.integers(1, 30))
+        M = int(rng.integers(1, 80))  # past 2 * PARTIAL_ORDER: the partial order and its fallback
         lo, hi, w, fail_lo, fail_hi = _random_case(rng, M)
         got = float(pessimistic(*(torch.as_tensor(x, dtype=torch.float64)[None, :] for x in (lo, hi, w)),
                                 torch.tensor([fail_lo], dtype=torch.float64),
