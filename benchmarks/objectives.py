@@ -10,6 +10,7 @@ the peak resident memory.
     python benchmarks/objectives.py shipped                  # robot2d, room5d (K = 1), both objectives and modes
     python benchmarks/objectives.py shipped traffic5d        # one benchmark by name
     python benchmarks/objectives.py levels double-integrator # K = 1, 2, 4, 8, both objectives, exhaustive
+    python benchmarks/objectives.py adaptive double-integrator  # --refine adaptive, both objectives
     python benchmarks/objectives.py one NAME OBJECTIVE MODE K   # one row, as JSON
 """
 
@@ -88,7 +89,8 @@ def line(r: dict) -> str:
 def shipped(names: list[str], modes=("exhaustive", "guided"), K: int = 1) -> None:
     print(HEAD)
     for name in names:
-        for mode in modes:
+        # traffic5d: 10 000 inputs x 12 500 cells is too many pairs to search exhaustively here
+        for mode in (("guided",) if name == "traffic5d" else modes):
             saved = {}
             for objective in ("centre", "robust"):
                 path = f"/tmp/nnsynth-vlo-{name}-{mode}-{objective}.npy"
@@ -97,6 +99,38 @@ def shipped(names: list[str], modes=("exhaustive", "guided"), K: int = 1) -> Non
                 print(line(r), flush=True)
             gap = float((saved["robust"] - saved["centre"]).min())
             print(f"| {name} | {K} | {mode} | robust - centre V_lo, least over cells | {gap:+.2e} | | | | | | |", flush=True)
+
+
+def adaptive_one(name: str, objective: str) -> dict:
+    from nnsynth_spec.refinement import adaptive_refine
+
+    model, spec = load(name)
+    t0 = time.perf_counter()
+    chosen = adaptive_refine(model, spec, mode="exhaustive", objective=objective)
+    seconds = time.perf_counter() - t0
+    v_lo = chosen.bound[0]
+    ab = chosen.abstraction
+    best = chosen.result
+    mc = simulate(chosen.model, chosen.spec, ab.automaton, ab.product.layers, best.controller, ab.init_mask,
+                  samples=SAMPLES, seed=0, v_lo=v_lo)
+    mask = ab.init_mask
+    return {"name": name, "objective": objective, "leaves": [r["leaves"] for r in chosen.tried],
+            "v_lo_per_round": [r["v_lo"] for r in chosen.tried], "cells": int(ab.n_cells),
+            "v_avg": float(best.v_init[mask].mean()), "v_lo_avg": float(v_lo[mask].mean()),
+            "mc_low": mc.ci_low, "mc_high": mc.ci_high, "stopped_by": chosen.stopped_by, "seconds": seconds,
+            "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def adaptive(name: str) -> None:
+    print("| benchmark | objective | leaves per round | V_lo avg per round | final V_avg | final V_lo avg | "
+          "Monte Carlo 99% | stopped by | seconds | peak MiB |\n|---|---|---|---|---|---|---|---|---|---|")
+    for objective in ("centre", "robust"):
+        cmd = [sys.executable, __file__, "adaptive-one", name, objective]
+        r = json.loads(subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True).stdout.splitlines()[-1])
+        print(f"| {name} | {objective} | {', '.join(map(str, r['leaves']))} | "
+              f"{', '.join(f'{v:.4f}' for v in r['v_lo_per_round'])} | {r['v_avg']:.4f} | {r['v_lo_avg']:.4f} | "
+              f"[{r['mc_low']:.4f}, {r['mc_high']:.4f}] | {r['stopped_by']} | {r['seconds']:.1f} | {r['peak_mib']:.0f} |",
+              flush=True)
 
 
 def levels(name: str, ks=(1, 2, 4, 8)) -> None:
@@ -112,11 +146,16 @@ if __name__ == "__main__":
         name, objective, mode, K = rest[:4]
         print(json.dumps(one(name, objective, mode, int(K), rest[4] if len(rest) > 4 else None)))
         sys.exit(0)
+    if what == "adaptive-one":
+        print(json.dumps(adaptive_one(rest[0], rest[1])))
+        sys.exit(0)
     print(f"# {what} on {platform.node()}: {platform.machine()}, {torch.get_num_threads()} torch threads, "
           f"torch {torch.__version__}\n")
     if what == "shipped":
         shipped(rest or ["robot2d", "room5d"])
     elif what == "levels":
         levels(rest[0] if rest else "double-integrator")
+    elif what == "adaptive":
+        adaptive(rest[0] if rest else "double-integrator")
     else:
         sys.exit(f"objectives.py: shipped, levels or one, not {what!r}")
