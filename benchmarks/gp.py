@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from nnsynth_spec import load_model, load_spec  # noqa: E402
+from nnsynth_spec.abstraction import refined  # noqa: E402
 from nnsynth_spec.certificate import certify  # noqa: E402
 from nnsynth_spec.gp import _FITTED, of_model  # noqa: E402
 from nnsynth_spec.synthesis import synthesize  # noqa: E402
@@ -42,11 +43,12 @@ def main() -> None:
     for label, model in (("ground truth (known f + g)", truth), ("learned (f + GP)", learned)):
         spec = load_spec(GP_DIR / "reach-avoid.ltl", model)
         for mode in ("exhaustive", "guided"):
+            fine_model, fine_spec = refined(model, spec, 2)  # synthesised and certified on the grid refined 2x
             t0 = time.perf_counter()
-            r = synthesize(model, spec, mode)
+            r = synthesize(fine_model, fine_spec, mode)
             synth = time.perf_counter() - t0
             t0 = time.perf_counter()
-            c = certify(model, spec, r, refine=2, samples=10_000).data
+            c = certify(fine_model, fine_spec, r, refine=2, samples=10_000).data
             cert = time.perf_counter() - t0
             mc = c["monte_carlo"]
             print(f"| {label} | {mode} | {c['v_avg']:.5f} | {synth:.2f} | {c['interval']['v_lo_avg']:.4f} | {cert:.2f} | "

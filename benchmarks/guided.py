@@ -23,8 +23,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from shipped import BENCHMARKS, load  # noqa: E402
+
 from nnsynth_spec.engine import Problem, synthesize  # noqa: E402
 from nnsynth_spec.guide import DEFAULTS, PolicyNet, guided_synthesis, imitate, load_expert, project  # noqa: E402
+
 
 def agreement(g) -> str:
     return ", ".join(f"{100 * r.lift_agreement:.1f}%" for r in g.rounds if r.lift_agreement is not None) or "-"

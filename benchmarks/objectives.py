@@ -29,6 +29,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from shipped import ROOT, load  # noqa: E402
+
 from nnsynth_spec.abstraction import refined  # noqa: E402
 from nnsynth_spec.bound import evaluate, interval_bound  # noqa: E402
 from nnsynth_spec.engine import Problem  # noqa: E402

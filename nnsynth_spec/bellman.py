@@ -40,8 +40,16 @@ from . import expr as E
 from . import limits
 from .diagnostics import DomainError, ModelError
 from .interval import Interval, enclose
-from .kernel import (IntervalKernel, PairKernel, Window, interval_window_probabilities, mass_accounting,
-                     pair_bytes, window_probabilities, window_size)
+from .kernel import (
+    IntervalKernel,
+    PairKernel,
+    Window,
+    interval_window_probabilities,
+    mass_accounting,
+    pair_bytes,
+    window_probabilities,
+    window_size,
+)
 from .limits import default_memory_budget
 from .model import Model
 from .product_abstraction import ProductAbstraction, build_abstraction

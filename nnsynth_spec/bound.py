@@ -25,9 +25,7 @@ import numpy as np
 
 from .abstraction import refined  # noqa: F401 - re-exported: the certificate's grid
 from .bellman import ROUNDING_SLACK, Problem, Recursion  # noqa: F401 - ROUNDING_SLACK re-exported
-from .model import Model
-from .product_abstraction import ProductAbstraction, build_abstraction
-from .spec import Spec
+from .product_abstraction import ProductAbstraction
 
 Progress = Callable[[str, int, int], None]
 KINDS = ("centre", "interval")

@@ -28,11 +28,12 @@ from typing import Any, Callable
 import numpy as np
 
 from .bound import evaluate, interval_bound
-from .product_abstraction import ProductAbstraction, build_abstraction
 from .files import atomic_write
 from .margin import Margin, margin
 from .model import Model
-from .montecarlo import CONFIDENCE as MC_CONFIDENCE, simulate
+from .montecarlo import CONFIDENCE as MC_CONFIDENCE
+from .montecarlo import simulate
+from .product_abstraction import ProductAbstraction, build_abstraction
 from .spec import Spec
 from .version import __version__
 

@@ -14,17 +14,17 @@ import os
 import sys
 import tempfile
 import time
-import warnings
 import traceback
+import warnings
 from pathlib import Path
 from typing import Sequence, TextIO
 
 from . import __version__
-from .diagnostics import Diagnostic, InputFileError, ResourceError, split_lines
-from .model import Model, format_model, load_model
 from .abstraction import Labelling, UniformGrid, label_cells
 from .automaton import Automaton, to_automaton
+from .diagnostics import Diagnostic, InputFileError, split_lines
 from .formula import to_source as format_formula
+from .model import Model, format_model, load_model
 from .product import Product
 from .spec import Spec, format_spec, load_spec
 
@@ -477,11 +477,10 @@ def _junit_error(args: argparse.Namespace, message: str) -> None:
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     from .abstraction import refined
     from .certificate import certify, write
-    from .refinement import adaptive_refine, refine_until_certified
-    from .files import atomic_write_text
     from .console import render_run, render_summary
+    from .files import atomic_write_text
     from .limits import default_memory_budget, plan_run
-    from .refinement import auto_levels
+    from .refinement import adaptive_refine, auto_levels, refine_until_certified
 
     t_start = time.perf_counter()
     progress = reporter.progress
@@ -584,9 +583,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
 
 
 def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .verify import verify
-
-    from .verify import default_roots
+    from .verify import default_roots, verify
 
     roots = (*default_roots(Path(args.certificate)), *(Path(r) for r in args.root))
     result = verify(args.certificate, roots=roots)
@@ -644,9 +641,8 @@ def cmd_report(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .certificate import sha256, unpack_controller
     from .export import build, write
-    from .verify import default_roots, load_controller, read_certificate, resolve_file
-
     from .limits import default_memory_budget, plan_export
+    from .verify import default_roots, load_controller, read_certificate, resolve_file
 
     check_output_file(Path(args.output), "--output")
     model = load_model(args.model)
@@ -718,6 +714,7 @@ def _preload(args: argparse.Namespace, use_subcommand: bool) -> None:
     with deferred_interrupts():
         if not use_subcommand or args.command in ("verify", "report", "export"):
             import torch  # noqa: F401
+
             from . import certificate, verify  # noqa: F401
         if not use_subcommand and not args.no_report or use_subcommand and args.command == "report":
             import matplotlib

@@ -25,7 +25,14 @@ class Reporter:
         self._progress = None
         if mode == "rich":
             from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                SpinnerColumn,
+                TextColumn,
+                TimeElapsedColumn,
+            )
 
             self._console = Console(file=stream)
             self._progress = Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),

@@ -21,8 +21,18 @@ import numpy as np
 import torch
 
 from . import limits
-from .bellman import (CentreStage, IntervalCache, IntervalPairs, IntervalStage, NonFiniteDynamics, Problem,  # noqa: F401 - re-exported
-                      Progress, Recursion, evaluate_policy, interval_pairs)
+from .bellman import (  # noqa: F401 - re-exported
+    CentreStage,
+    IntervalCache,
+    IntervalPairs,
+    IntervalStage,
+    NonFiniteDynamics,
+    Problem,
+    Progress,
+    Recursion,
+    evaluate_policy,
+    interval_pairs,
+)
 from .diagnostics import ResourceError
 from .kernel import PairKernel
 from .limits import default_memory_budget  # noqa: F401 - re-exported: the budget's one definition

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Sequence, TextIO
 
 import numpy as np
-
 import torch
 
 from .bellman import Problem, _outer, successor_cells

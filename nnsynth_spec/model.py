@@ -24,8 +24,18 @@ from .diagnostics import Collector, DiagnosticWarning, DomainError, ModelError, 
 from .interval import Interval, enclose
 from .numeric import to_numpy, to_torch
 from .syntax import (
-    MAX_COUNT, ConstDecl, CostDecl, DynamicsBlock, Equation, ErrorDecl, GuideBlock, GuideEntry, ModelFile,
-    ValuesDecl, VariableDecl, parse_model_source,
+    MAX_COUNT,
+    ConstDecl,
+    CostDecl,
+    DynamicsBlock,
+    Equation,
+    ErrorDecl,
+    GuideBlock,
+    GuideEntry,
+    ModelFile,
+    ValuesDecl,
+    VariableDecl,
+    parse_model_source,
 )
 
 KEYWORDS = frozenset({

@@ -26,7 +26,8 @@ from scipy import stats
 
 from .abstraction import UniformGrid
 from .automaton import Automaton
-from .gp import GPError, of_model as gp_of_model
+from .gp import GPError
+from .gp import of_model as gp_of_model
 from .limits import check_samples
 from .model import Model
 from .semantics import holds

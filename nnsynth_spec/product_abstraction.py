@@ -16,7 +16,8 @@ import numpy as np
 
 from .abstraction import Labelling, UniformGrid, init_cells, label_cells
 from .automaton import Automaton, to_automaton
-from .gp import GPError, of_model as gp_of_model
+from .gp import GPError
+from .gp import of_model as gp_of_model
 from .kernel import Window
 from .model import Model
 from .product import Product

@@ -25,8 +25,8 @@ from .certificate import sha256, unpack_controller
 from .diagnostics import InputFileError
 from .formula import to_source as format_formula
 from .model import Model, load_model
-from .product import Product
 from .montecarlo import rollout
+from .product import Product
 from .spec import Spec, load_spec
 from .verify import default_roots, load_controller, read_certificate, resolve_file
 
@@ -406,7 +406,8 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
             ("needed λ", _fmt_value(m["needed_lambda"], ".3g") + (f" (about {m['needed_cells']:.3g} cells)" if m["needed_cells"] else "")),
             ("verdict", ("holds: " if m["verdict"] else "fails: ") + m["reason"])]),
         ("Sound interval bound", [
-            ("verification grid", f"each cell split {iv['refine']} ways per dimension" if iv["refine"] > 1 else "the synthesis grid"),
+            ("grid", f"the synthesis grid: the model's, each cell split {iv['refine']} ways per dimension"
+                     if iv["refine"] > 1 else "the synthesis grid: the model's"),
             ("V_lo avg / min over init", f"{iv['v_lo_avg']:.6f} / {iv['v_lo_min']:.6f}"),
             ("Σ P_lo·V cross-check", f"{iv['plain_avg']:.6f} (never above V_lo)"),
             ("seconds", f"{iv['seconds']:.2f}"),

@@ -21,8 +21,16 @@ from .diagnostics import Collector, DiagnosticWarning, Source, Span, SpecError
 from .model import Model, check_expression, listing, suggest_name
 from .numeric import to_numpy
 from .syntax import (
-    MAX_COUNT, BoxConstraint, Constraint, HorizonDecl, InitDecl, ProbabilityDecl, RegionDecl,
-    RequireDecl, SpecFile, parse_spec_source,
+    MAX_COUNT,
+    BoxConstraint,
+    Constraint,
+    HorizonDecl,
+    InitDecl,
+    ProbabilityDecl,
+    RegionDecl,
+    RequireDecl,
+    SpecFile,
+    parse_spec_source,
 )
 
 KEYWORDS = frozenset({"region", "in", "horizon", "init", "require", "probability", "everywhere"})

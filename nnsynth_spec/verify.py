@@ -30,16 +30,23 @@ import numpy as np
 
 from .abstraction import refined
 from .bound import evaluate, interval_bound
-from .product_abstraction import build_abstraction
 from .certificate import (
-    SCHEMA, SCHEMA_VERSION, interval_section, margin_section, monte_carlo_section,
-    overall, sha256, unpack_controller,
+    SCHEMA,
+    SCHEMA_VERSION,
+    interval_section,
+    margin_section,
+    monte_carlo_section,
+    overall,
+    sha256,
+    unpack_controller,
 )
 from .diagnostics import InputFileError, Source, Span
-from .gp import fit as gp_fit, from_hyperparameters
+from .gp import fit as gp_fit
+from .gp import from_hyperparameters
 from .margin import margin
 from .model import load_model
 from .montecarlo import CONFIDENCE, MonteCarloInconsistent, clopper_pearson, simulate
+from .product_abstraction import build_abstraction
 from .spec import load_spec
 
 Progress = Callable[[str, int, int], None]

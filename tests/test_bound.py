@@ -15,10 +15,10 @@ from nnsynth_spec import load_model, load_spec, model_from_text, spec_from_text
 from nnsynth_spec.abstraction import refined
 from nnsynth_spec.bellman import _outer, interval_pairs, successor_cells
 from nnsynth_spec.bound import evaluate, interval_bound
-from nnsynth_spec.product_abstraction import build_abstraction
 from nnsynth_spec.engine import Problem, evaluate_policy, synthesize
 from nnsynth_spec.kernel import Window, interval_window_probabilities
 from nnsynth_spec.montecarlo import simulate
+from nnsynth_spec.product_abstraction import build_abstraction
 
 from .conftest import MODELS
 from .test_engine import CASES, LINE, PLANE

@@ -10,8 +10,8 @@ import shutil
 import numpy as np
 import pytest
 
-from nnsynth_spec.abstraction import refined
 from nnsynth_spec import Diagnostic, load_model, load_spec
+from nnsynth_spec.abstraction import refined
 from nnsynth_spec.certificate import CERTIFICATE_FILE, CONTROLLER_FILE, certify, write
 from nnsynth_spec.cli import main
 from nnsynth_spec.engine import synthesize

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from nnsynth_spec import Diagnostic, model_from_text, spec_from_text
+from nnsynth_spec.abstraction import refined
 from nnsynth_spec.cli import main
 from nnsynth_spec.engine import Problem, evaluate_policy, synthesize
-from nnsynth_spec.abstraction import refined
 from nnsynth_spec.export import build, write
 
 from .conftest import MODELS

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nnsynth_spec import holds, load_model, load_spec, model_from_text, spec_from_text, to_automaton
 from nnsynth_spec import formula as L
+from nnsynth_spec import holds, load_model, load_spec, model_from_text, spec_from_text, to_automaton
 from nnsynth_spec.abstraction import UniformGrid, label_cells
 from nnsynth_spec.product import Product
 

@@ -17,7 +17,7 @@ from nnsynth_spec.bound import interval_bound
 from nnsynth_spec.cli import main
 from nnsynth_spec.engine import synthesize
 from nnsynth_spec.product_abstraction import Leaves, build_abstraction
-from nnsynth_spec.refinement import adaptive_refine, auto_levels, choose_splits, expand, refine_until_certified
+from nnsynth_spec.refinement import auto_levels, choose_splits, expand, refine_until_certified
 from nnsynth_spec.verify import verify
 
 from .test_engine import LINE, PLANE
