@@ -118,7 +118,7 @@ def _mark(ok: bool) -> str:
 
 
 # measured by benchmarks/objectives.py (docs/objectives.md); the hint quotes it, it decides nothing
-ROBUST_COST = "2 to 20 times"
+ROBUST_COST = "6 to 80 times"
 
 
 def render_run(s: dict) -> str:

@@ -149,7 +149,10 @@ def _refinement_text(ref) -> str:
     steps = []
     for r in ref["tried"]:
         if isinstance(r, dict) and "refine" in r:
-            steps.append(f"K={r['refine']}: {r['v_lo']:.4f}" if isinstance(r.get("v_lo"), float) else f"K={r['refine']}")
+            where = (f"{r['leaves']} leaves" if isinstance(r.get("leaves"), int) else
+                     f"{r['cells']} cells" if isinstance(r.get("cells"), int) else "")
+            value = f": V_lo {r['v_lo']:.4f}" if isinstance(r.get("v_lo"), float) else ""
+            steps.append(f"K={r['refine']}" + (f" ({where})" if where else "") + value)
         elif isinstance(r, int):
             steps.append(f"K={r}")
     return "; ".join(steps) + f" (stopped: {ref.get('stopped_by', '?')})"
