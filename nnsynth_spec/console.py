@@ -191,7 +191,8 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
     t = s.get("phase_seconds", {})
     rows = [
         ("V_avg (abstraction)", f"{s['v_avg']:.6f}", "meets p" if s["meets_threshold"] else "below p",
-         _seconds(t.get("synthesis", s["seconds"]))),
+         # every grid the refinement tried: each phase is named with its grid
+         _seconds(sum(v for k, v in t.items() if k.startswith("synthesis")) if t else s["seconds"])),
         ("ς (Theorem 1)", "unavailable" if m["value"] is None else f"{m['value']:.4g}",
          _mark(m["verdict"]) + (" (vacuous)" if m["vacuous"] else ""),
          _seconds(m["seconds"])),
