@@ -274,17 +274,18 @@ def _trajectory_figures(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, 
     return figs
 
 
-def _history(rounds: Sequence[float], p: float) -> Figure:
+def _history(rounds: Sequence[float], p: float, objective: str = "centre") -> Figure:
     import matplotlib.pyplot as plt
 
+    name = "V_lo avg" if objective == "robust" else "V_avg"  # what the robust loop maximises
     fig, ax = plt.subplots(figsize=(6, 3))
-    ax.plot(range(len(rounds)), rounds, "o-", label="V_avg of the round")
+    ax.plot(range(len(rounds)), rounds, "o-", label=f"{name} of the round")
     ax.axhline(p, color="tab:red", ls="--", lw=1, label=f"threshold p = {p:g}")
     ax.set_xlabel("round k")
-    ax.set_ylabel("V_avg")
+    ax.set_ylabel(name)
     ax.set_xticks(range(len(rounds)))
     ax.legend(fontsize=8)
-    return Figure("V_avg over the rounds", "The NNSynth loop: each round's Project-by-Synth value", _png(fig))
+    return Figure(f"{name} over the rounds", "The NNSynth loop: each round's Project-by-Synth value", _png(fig))
 
 
 def _automaton_figure(automaton: Automaton) -> Figure | None:
@@ -435,7 +436,7 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
     report.figures.append(_heatmaps(model, spec, grid, sl, arrays["v_init"], arrays["v_lo"]))
     rounds = data["synthesis"].get("rounds") or []
     if len(rounds) >= 1:
-        report.figures.append(_history(rounds, p))
+        report.figures.append(_history(rounds, p, data["synthesis"].get("objective", "centre")))
     if trajectories > 0:
         ro = rollout(model, spec, automaton, layers, controller, arrays["init_mask"].astype(bool),
                      samples=trajectories, rng=np.random.default_rng(seed))
