@@ -297,12 +297,15 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                      lift_epochs: int | None = None, stopping_rule: StoppingRule | None = None,
                      device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
                      problem: Problem | None = None, lipschitz_f: float | None = None,
-                     objective: str = "centre") -> GuidedResult:
+                     objective: str = "centre", baseline: Sequence[np.ndarray] | None = None) -> GuidedResult:
     """The NNSynth loop. Settings default to the model's guide block, then to DEFAULTS. With the
     centre objective the loop stops early when Theorem 1's margin holds, with ``lipschitz_f`` declared
     as for the certificate (the margin's rules, :class:`~nnsynth_spec.margin.Margin`: only a sound ς
     can stop it); with the robust objective each round's values are the sound bound V_lo of its
-    controller, and the loop stops once V_lo meets the threshold."""
+    controller, and the loop stops once V_lo meets the threshold. Its windows also hold the actions of
+    a ``baseline`` controller (default: this loop's own centre-objective run), so that its V_lo is at
+    least the baseline's in every cell (the local DP's optimum over sets that contain the baseline's
+    actions; up to H x TIE_TOLERANCE where a proposal is kept on a near tie)."""
     t_start = time.perf_counter()
     g = model.guide_settings
     pick = lambda key, given: given if given is not None else g.get(key, DEFAULTS[key])  # noqa: E731
@@ -314,8 +317,15 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     expert_path = expert if expert is not None else g.get("expert")
     progress = progress or (lambda what, done, total: None)
 
-    torch.manual_seed(sd)
     problem = problem or Problem(model, spec, device)
+    if objective == "robust" and baseline is None:
+        # the paper's loop first: the robust windows then also hold its actions (see above)
+        baseline = guided_synthesis(
+            model, spec, local_actions=local_actions, iterations=iterations, epochs=epochs, hidden=hidden,
+            batch_size=batch_size, learning_rate=learning_rate, seed=seed, expert=expert, lift_epochs=lift_epochs,
+            device=device, max_memory=max_memory, progress=progress, problem=problem,
+            lipschitz_f=lipschitz_f).result.controller
+    torch.manual_seed(sd)
     H = spec.horizon
     net = PolicyNet(model, H, _widest_layer(problem), widths)
     mg = margin(model, H, lipschitz_f, problem.gp)
@@ -359,6 +369,8 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
             train_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         cand, proposal = project(net, problem, I)
+        if baseline is not None:
+            cand = np.concatenate([cand, _rows_as_candidates(baseline, problem)], axis=2)
         coverage = None if previous is None else _coverage(previous, cand)
         result = synthesize(model, spec, "local", candidates=cand, preferred=proposal, device=device,
                             max_memory=max_memory, problem=problem, progress=progress, objective=objective)
@@ -378,6 +390,19 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                 "seed": sd, "hidden": list(widths), "lift_epochs": lift_e,
                 "expert": None if expert_path is None else str(expert_path)}
     return GuidedResult(best, rounds, best_round, mg, stopped_by, bootstrap, time.perf_counter() - t_start, settings)
+
+
+def _rows_as_candidates(controller: Sequence[np.ndarray], problem: Problem) -> np.ndarray:
+    """(H, cells, widest) a controller's actions of every live state as extra candidates per cell
+    (a layer with fewer live states repeats its last row; none: action 0)."""
+    widest = _widest_layer(problem)
+    out = np.zeros((len(controller), problem.n_cells, widest), dtype=np.int64)
+    for t, psi in enumerate(controller):
+        psi = np.asarray(psi)
+        if psi.shape[0]:
+            rows = psi[np.minimum(np.arange(widest), psi.shape[0] - 1)]  # (widest, N)
+            out[t] = rows.T
+    return out
 
 
 def _coverage(controller: Sequence[np.ndarray], candidates: np.ndarray) -> float:

@@ -125,3 +125,21 @@ def test_mean_value_form_is_sound_and_tighter_where_a_state_repeats():
         xs = np.linspace(cl[q, 0], ch[q, 0], 101)[:, None]
         y = f(xs, np.repeat(ab.actions[[a]], 101, axis=0))[:, 0]
         assert lo[k, 0] <= y.min() and y.max() <= hi[k, 0]
+
+
+def test_guided_robust_bounds_the_guided_centre_controller_cell_by_cell():
+    from nnsynth_spec.guide import guided_synthesis
+
+    model, spec = _problem(*SPECS[2])
+    problem = Problem(model, spec)
+    settings = dict(iterations=2, hidden=(16, 16), lift_epochs=20, epochs=5, seed=1, local_actions=2)
+    centre = guided_synthesis(model, spec, problem=problem, **settings)
+    robust = guided_synthesis(model, spec, problem=problem, objective="robust", baseline=centre.result.controller,
+                              **settings)
+    ab = problem.abstraction
+    v_centre, _ = interval_bound(ab, centre.result.controller)
+    v_robust, _ = interval_bound(ab, robust.result.controller)
+    assert np.all(v_robust >= v_centre - spec.horizon * 1e-9)
+    # its windows hold the baseline's actions, and the certificate's windows say so
+    cand = robust.result.candidates
+    assert all(np.all((c[:, :, None] == cand[t][None]).any(axis=2)) for t, c in enumerate(centre.result.controller))
