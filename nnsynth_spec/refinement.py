@@ -22,7 +22,7 @@ from .abstraction import refined
 from .bound import interval_bound
 from .diagnostics import ResourceError
 from .engine import Problem
-from .limits import MAX_REFINE, plan_run
+from .limits import MAX_REFINE, cells_span, plan_run
 from .model import Model
 from .product_abstraction import Leaves, ProductAbstraction, build_abstraction
 from .spec import Spec
@@ -76,10 +76,14 @@ def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, m
     stopped_by = "--refine" if len(levels) == 1 else f"the cell budget ({model.n_cells * levels[-1] ** len(model.states)} cells at K = {levels[-1]})"
     for level, K in enumerate(levels):
         fine_model, fine_spec = refined(model, spec, K)
-        if level > 0 and budget is not None:
-            try:
+        if K > 1 and budget is not None:
+            try:  # the refined grid's synthesis and bound must fit the budget too
                 plan_run(fine_model, fine_spec, budget, **(plan or {}))
             except ResourceError as exc:
+                if level == 0:  # the grid asked for (--refine K) does not fit: before any work, and
+                    # pointing at the model file's grid (the refined model's spans are of its own text)
+                    raise type(exc)(exc.message + f" (on the grid refined {K}x)", cells_span(model), code=exc.code,
+                                    hint=exc.hint) from None
                 stopped_by = f"the memory budget at K = {K} ({exc.message})"
                 break
         where = "" if K == 1 else f" (grid refined {K}x: {fine_model.n_cells} cells)"
