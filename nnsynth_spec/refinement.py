@@ -147,12 +147,14 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
                     objective: str = "centre", device: str = "cpu", max_memory: int | None = None,
                     progress: Callable[[str, int, int], None] | None = None,
                     phase: Callable[[str], ContextManager] | None = None,
-                    on_problem: Callable[[Problem], None] | None = None, **options: Any) -> Refined:
+                    on_problem: Callable[[Problem], None] | None = None, criterion: str = "spread",
+                    **options: Any) -> Refined:
     """Synthesise on leaves over the finest lattice (:func:`finest_level`), starting from the
-    model's own cells and splitting, round by round, the leaves where the abstraction's value V
-    exceeds the sound bound V_lo most (each lattice cell's gap, summed over the leaf's init cells:
-    its share of V_lo avg's shortfall), until V_lo meets p, no leaf can split, or the leaves would
-    pass ``max_cells``. The certificate's grid is the lattice: the controller acts per leaf, and its
+    model's own cells and splitting, round by round, the leaves whose lattice cells' bounds fall
+    furthest below the best of their leaf (``criterion="spread"``, the default: one action serves
+    the leaf's cells unequally; summed over the leaf's init cells, its share of V_lo avg), or where
+    the abstraction's value V exceeds V_lo most (``"gap"``), until V_lo meets p, no leaf can split,
+    or the leaves would pass ``max_cells``. The certificate's grid is the lattice: the controller acts per leaf, and its
     bound is the lattice's, which is what the returned :class:`Refined` carries."""
     from .bound import evaluate  # the centre V of a controller, per leaf
     from .engine import SynthesisResult
@@ -194,9 +196,16 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
         if measured >= p:
             stopped_by = "certified"
             break
-        # the gap of each lattice cell, V of its leaf less its bound, summed per leaf over init
-        gap = np.bincount(leaves.owner, weights=np.where(mask, np.clip(v_leaf[leaves.owner] - v_lo, 0, None), 0.0),
-                          minlength=leaves.n_leaves)
+        if criterion == "spread":
+            # how far each lattice cell's bound falls below the best of its leaf: one action fits
+            # the leaf's cells unequally
+            best_in_leaf = np.full(leaves.n_leaves, -np.inf)
+            np.maximum.at(best_in_leaf, leaves.owner, np.where(mask, v_lo, -np.inf))
+            short = np.where(mask, best_in_leaf[leaves.owner] - v_lo, 0.0)
+        else:
+            # the gap of each lattice cell, V of its leaf less its bound, summed per leaf over init
+            short = np.where(mask, np.clip(v_leaf[leaves.owner] - v_lo, 0, None), 0.0)
+        gap = np.bincount(leaves.owner, weights=short, minlength=leaves.n_leaves)
         chosen = choose_splits(leaves, gap, max_cells - leaves.n_leaves, n)
         if chosen.size == 0:
             stopped_by = ("the finest lattice (every leaf with a gap is one lattice cell)"
