@@ -67,8 +67,9 @@ def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, m
                            on_problem: Callable[[Problem], None] | None = None, **options: Any) -> Refined:
     """Synthesise on ``refined(model, spec, K)`` for each K of ``levels`` in turn, stopping at the
     first whose V_lo (avg, or min for ``everywhere``) meets p. ``mode`` is guided, exhaustive or
-    local; ``options`` go to the synthesis. With ``budget`` (bytes) each level after the first is
-    planned first (``plan``: plan_run's keyword arguments) and a refusal ends the refinement."""
+    local; ``options`` go to the synthesis. With ``budget`` (bytes) each refined level is planned
+    first (``plan``: plan_run's keyword arguments): a refusal of the first level is the run's error
+    (with the model file's position), of a later one the end of the refinement."""
     phase = phase or (lambda name: contextlib.nullcontext())
     p, everywhere = spec.threshold.p, spec.threshold.everywhere
     tried: list[dict] = []
