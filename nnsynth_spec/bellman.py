@@ -789,16 +789,18 @@ class Recursion:
         self.timings["kernel"] += time.perf_counter() - t0
         return k
 
-    def evaluate(self, controller: Sequence[np.ndarray], operator: str = "centre"
+    def evaluate(self, controller: Sequence[np.ndarray], operator: str = "centre", memo: dict | None = None
                  ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-        """Values of a fixed controller Ψ(t, s, q): the same recursion with Ψ's action instead of the max."""
+        """Values of a fixed controller Ψ(t, s, q): the same recursion with Ψ's action instead of the max.
+        ``memo`` keeps kernels of chunks across calls (the interval and plain operators share theirs)."""
         p = self.p
         N = p.n_cells
         H = p.spec.horizon
         if len(controller) != H:
             raise ValueError(f"evaluate: the controller has {len(controller)} layers, the horizon is {H}")
         chunk = self._pair_chunk(operator)
-        memo: dict[tuple[int, int, bytes], object] = {}
+        memo = {} if memo is None else memo
+        kind = "centre" if operator == "centre" else "interval"  # plain reads the interval kernel
 
         def fixed(t: int, stage) -> tuple[torch.Tensor, torch.Tensor]:
             psi = torch.as_tensor(np.asarray(controller[t]), dtype=torch.int64, device=p.device)
@@ -814,7 +816,7 @@ class Recursion:
                     cells = torch.arange(lo, min(N, lo + chunk), device=p.device)
                     acts = psi[r, lo:lo + chunk]
                     # a controller often repeats its actions across t: the kernel of a chunk is kept
-                    key = (lo, cells.numel(), acts.cpu().numpy().tobytes())
+                    key = (kind, lo, cells.numel(), acts.cpu().numpy().tobytes())
                     k = memo.get(key)
                     if k is None:
                         if len(memo) > 64:

@@ -59,10 +59,11 @@ def evaluate(ab: ProductAbstraction, controller: Sequence[np.ndarray], kind: str
         if np.shape(psi) != expected:
             raise ValueError(f"evaluate: layer {t} of the controller has shape {np.shape(psi)}, expected {expected}")
     problem = Problem(ab.model, ab.spec, abstraction=ab)
-    values, v_init = Recursion(problem, max_memory, progress).evaluate(controller, kind)
+    memo: dict = {}  # the plain cross-check reads the same interval kernels: computed once
+    values, v_init = Recursion(problem, max_memory, progress).evaluate(controller, kind, memo)
     if kind == "centre":
         return Evaluation(values, v_init)
-    _, plain = Recursion(problem, max_memory, None).evaluate(controller, "plain")
+    _, plain = Recursion(problem, max_memory, None).evaluate(controller, "plain", memo)
     return Evaluation(values, v_init, plain)
 
 
