@@ -35,6 +35,15 @@ ALIGN_TOLERANCE = 1e-9  # relative to the cell width, as the grid's (hi - lo) / 
 MAX_REGIONS = 62  # region valuations are int64 bitmasks
 
 
+def unravel(flat: np.ndarray, counts) -> np.ndarray:
+    """(..., n) per-dimension indices of flat C-order indices of any shape. (numpy 2.4's
+    ``unravel_index`` returns zeros past its first 8 192 elements for some shapes with a trailing
+    axis of length 1 — tests/test_abstraction.py — so the indices go through it flat.)"""
+    flat = np.asarray(flat)
+    counts = tuple(int(c) for c in counts)
+    return np.stack(np.unravel_index(flat.reshape(-1), counts), axis=-1).reshape(flat.shape + (len(counts),))
+
+
 @dataclass(frozen=True)
 class UniformGrid:
     """The cells of the state box ``[lo, hi]`` with ``counts[i]`` cells along dimension i."""
@@ -73,7 +82,7 @@ class UniformGrid:
     def multi_index(self, cells: np.ndarray | None = None) -> np.ndarray:
         """(N, dim) per-dimension indices of the given flat cell numbers (all cells by default)."""
         cells = np.arange(self.n_cells) if cells is None else np.asarray(cells)
-        return np.stack(np.unravel_index(cells, self.counts), axis=-1)
+        return unravel(cells, self.counts)
 
     def flat_index(self, multi: np.ndarray) -> np.ndarray:
         return np.ravel_multi_index(tuple(np.moveaxis(np.asarray(multi), -1, 0)), self.counts)

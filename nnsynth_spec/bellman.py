@@ -619,6 +619,80 @@ class IntervalCache:
         return IntervalPairs(k.start[sl], [x[sl] for x in k.lo], [x[sl] for x in k.hi], k.fail_lo[sl], k.fail_hi[sl])
 
 
+class IntervalMemo:
+    """Interval kernels of the pairs asked for, each computed on first use and kept: a maximisation
+    that prunes (engine) reads few pairs' kernels, different ones at each step. A pair's row is
+    found through a slot table over every (cell, action); windows are padded to the widest stored
+    (zero probabilities beyond a pair's own). Past ``max_pairs`` it starts afresh."""
+
+    def __init__(self, problem: "Problem", chunk: int, max_pairs: int) -> None:
+        self.problem = problem
+        self.chunk = max(1, chunk)
+        self.max_pairs = max(1, max_pairs)
+        self.slot = torch.full((problem.n_cells * problem.n_actions,), -1, dtype=torch.int64, device=problem.device)
+        self.size = 0
+        self.pairs: IntervalPairs | None = None  # the first ``size`` rows hold kernels
+        self.computed = 0  # pairs whose kernel was computed (a pair dropped by a fresh start counts again)
+
+    def get(self, ids: torch.Tensor) -> IntervalPairs:
+        p = self.problem
+        missing = torch.unique(ids[self.slot[ids] < 0])
+        if missing.numel():
+            if self.size + missing.numel() > self.max_pairs:
+                self.slot.fill_(-1)
+                self.size, self.pairs = 0, None
+            for lo in range(0, missing.numel(), self.chunk):
+                part = missing[lo:lo + self.chunk]
+                self._store(part, interval_pairs(p, part // p.n_actions, part % p.n_actions))
+            self.computed += int(missing.numel())
+        rows = self.slot[ids]
+        k = self.pairs
+        assert k is not None
+        return IntervalPairs(k.start[rows], [x[rows] for x in k.lo], [x[rows] for x in k.hi], k.fail_lo[rows],
+                             k.fail_hi[rows])
+
+    def _store(self, ids: torch.Tensor, k: IntervalPairs) -> None:
+        n = ids.numel()
+        if self.pairs is None:
+            self.pairs = _empty_pairs(k, max(n, 1024))
+        held = self.pairs
+        widths = [max(a.shape[1], b.shape[1]) for a, b in zip(held.lo, k.lo)]
+        cap = held.size
+        if self.size + n > cap:
+            cap = max(2 * cap, self.size + n)
+        if cap != held.size or widths != [x.shape[1] for x in held.lo]:
+            grown = _empty_pairs(held, cap, widths)
+            _write(grown, 0, _slice(held, self.size))
+            held = self.pairs = grown
+        _write(held, self.size, k)
+        self.slot[ids] = torch.arange(self.size, self.size + n, device=ids.device)
+        self.size += n
+
+
+def _empty_pairs(like: IntervalPairs, rows: int, widths: Sequence[int] | None = None) -> IntervalPairs:
+    widths = widths if widths is not None else [x.shape[1] for x in like.lo]
+    z = lambda w: torch.zeros((rows, w), dtype=like.lo[0].dtype, device=like.start.device)  # noqa: E731
+    return IntervalPairs(torch.zeros((rows, like.start.shape[1]), dtype=like.start.dtype, device=like.start.device),
+                         [z(w) for w in widths], [z(w) for w in widths],
+                         torch.zeros(rows, dtype=like.fail_lo.dtype, device=like.start.device),
+                         torch.zeros(rows, dtype=like.fail_hi.dtype, device=like.start.device))
+
+
+def _slice(k: IntervalPairs, n: int) -> IntervalPairs:
+    return IntervalPairs(k.start[:n], [x[:n] for x in k.lo], [x[:n] for x in k.hi], k.fail_lo[:n], k.fail_hi[:n])
+
+
+def _write(into: IntervalPairs, at: int, k: IntervalPairs) -> None:
+    """Rows at .. at + |k| of ``into`` := ``k`` (its windows no wider than ``into``'s)."""
+    n = k.size
+    into.start[at:at + n] = k.start
+    for dst, src in zip(into.lo + into.hi, k.lo + k.hi):
+        dst[at:at + n, :src.shape[1]] = src
+        dst[at:at + n, src.shape[1]:] = 0.0
+    into.fail_lo[at:at + n] = k.fail_lo
+    into.fail_hi[at:at + n] = k.fail_hi
+
+
 def successor_cells(start: torch.Tensor, widths: Sequence[int], counts: Sequence[int]
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """Flat cell numbers (B, Π W) of every window cell and whether it lies in the grid."""

@@ -13,6 +13,7 @@ controller Ψ(t, s, q) takes the lowest action index among ties.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -21,9 +22,11 @@ import numpy as np
 import torch
 
 from . import limits
+from .abstraction import unravel
 from .bellman import (  # noqa: F401 - re-exported
     CentreStage,
     IntervalCache,
+    IntervalMemo,
     IntervalPairs,
     IntervalStage,
     NonFiniteDynamics,
@@ -126,6 +129,9 @@ class _Run(Recursion):
     def __init__(self, problem: Problem, max_memory: int | None, progress: Progress | None) -> None:
         super().__init__(problem, max_memory, progress)
         self.use_cache = False
+        self.prune = True  # the robust maximisation by branch and bound (False: every pair exactly)
+        self.pruned_evaluated = 0  # pairs the pruned maximisation evaluated exactly, of
+        self.pruned_total = 0
 
     def _estimate(self, pairs: int, cached_pairs: int) -> int:
         """What the problem holds and the DP adds (limits.run_bytes: the one formula the plan uses)."""
@@ -169,14 +175,22 @@ class _Run(Recursion):
         # Exhaustive runs cache every pair's kernel when it fits (fastest over many steps). Local runs
         # read the per-dimension tables, themselves a cache across steps and calls: cheaper than
         # caching pairs that change with every round. Without tables, local pairs are cached too.
-        use_cache = self.use_cache = objective == "centre" and fits and (candidates is None or p.dim_tables is None)
+        # the pruned robust maximisation reads the centre kernel of every pair too (its upper bound)
+        reads_centre = objective == "centre" or self.prune
+        use_cache = self.use_cache = reads_centre and fits and (candidates is None or p.dim_tables is None)
         if use_cache:
             t0 = time.perf_counter()
             ids = torch.arange(N * A, device=p.device) if all_ids is None else all_ids
             p.cache.add(p.cache.missing(ids), self._pair_chunk())
             self.timings["kernel"] += time.perf_counter() - t0
         self.interval_cache: IntervalCache | None = None
-        if objective == "robust":
+        self.interval_memo: IntervalMemo | None = None
+        if objective == "robust" and self.prune:
+            # only the pairs the pruning cannot rule out need an interval kernel: each once, on demand
+            room = self.budget - self._estimate(distinct, distinct if use_cache else 0)
+            per_pair = max(1, IntervalCache.bytes_for(p, 1))
+            self.interval_memo = IntervalMemo(p, self._pair_chunk("interval"), max(1, room // (2 * per_pair)))
+        elif objective == "robust":
             # every pair's interval kernel once, read at every step, when it fits beside the rest
             need = IntervalCache.bytes_for(p, distinct)
             if self._estimate(distinct, 0) + need <= self.budget:
@@ -231,6 +245,8 @@ class _Run(Recursion):
 
     def _maximise(self, stage, candidates: torch.Tensor | None, t: int, K: int,
                   preferred: torch.Tensor | None = None, objective: str = "centre") -> tuple[torch.Tensor, torch.Tensor]:
+        if objective == "robust" and self.prune:
+            return self._maximise_pruned(stage, candidates, t, K, preferred)
         p = self.p
         N, A = p.n_cells, p.n_actions
         S = stage.S
@@ -261,6 +277,97 @@ class _Run(Recursion):
             best[:, lo:hi] = m
             arg[:, lo:hi] = block[torch.arange(hi - lo, device=p.device)[None, :], i]
         return best, arg
+
+
+    def _maximise_pruned(self, stage, candidates: torch.Tensor | None, t: int, K: int,
+                         preferred: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The robust maximisation by branch and bound. The centre kernel's expectation C(a) of the
+        same landing values bounds each pair's pessimistic value from above (the centre's
+        distribution is one the adversary may pick: docs/objectives.md, "Pruning"), and costs what a
+        centre step costs. Per (state, cell) the candidates are evaluated exactly in the order of
+        C, in rounds of 1, 2, 4, ..., until no candidate left has C above the best exact value m:
+        none of those can exceed m by more than rounding (1e-14). The values are the unpruned
+        maximum's; where actions tie, the first in C's order (then the lowest index) is taken, and
+        the preferred action (always evaluated) is kept within TIE_TOLERANCE as before."""
+        p = self.p
+        N, A = p.n_cells, p.n_actions
+        S = stage.S
+        dev = p.device
+        best = torch.empty((S, N), dtype=torch.float64, device=dev)
+        arg = torch.empty((S, N), dtype=torch.int64, device=dev)
+        centre = CentreStage(p, stage.W, self.chunk_elems)
+        exact_chunk = max(1, self._pair_chunk("interval"))
+        cells_per_chunk = max(1, self._pair_chunk("centre") // K)
+        first_live = max(t for t in range(p.spec.horizon) if p.product.layers[t])
+        minus_inf = torch.tensor(-math.inf, dtype=torch.float64, device=dev)
+        for lo in range(0, N, cells_per_chunk):
+            hi = min(N, lo + cells_per_chunk)
+            C = hi - lo
+            cells = torch.arange(lo, hi, device=dev)
+            acts = torch.arange(A, device=dev).repeat(C) if candidates is None else candidates[t, lo:hi].reshape(-1)
+            pair_cells = cells.repeat_interleave(K)
+            if candidates is None and self.use_cache:
+                t0 = time.perf_counter()
+                k, inside_u, kept_u = p.cache.get_range(lo * A, C * A)
+                self.timings["kernel"] += time.perf_counter() - t0
+            else:
+                k, inside_u, kept_u = self._centre_kernels(pair_cells * A + acts, self.use_cache)
+            if candidates is not None or t == first_live:
+                self._note_mass(pair_cells, inside_u, kept_u)
+            t0 = time.perf_counter()
+            upper = centre.values(p, pair_cells, k).reshape(S, C, K)
+            self.timings["bound"] = self.timings.get("bound", 0.0) + time.perf_counter() - t0
+            exact = torch.full((S, C, K), -math.inf, dtype=torch.float64, device=dev)
+            done = torch.zeros((C, K), dtype=torch.bool, device=dev)
+            block = acts.reshape(C, K)
+            if preferred is not None:
+                pref = preferred[t, :S, lo:hi]
+                at = (block[None, :, :] == pref[:, :, None]).to(torch.int8).argmax(dim=2)  # (S, C)
+                first = torch.zeros((S, C, K), dtype=torch.bool, device=dev)
+                first.scatter_(2, at[:, :, None], True)
+                want = first.any(dim=0)
+            else:
+                want = torch.zeros((C, K), dtype=torch.bool, device=dev)
+            take = 1
+            while True:
+                # per (state, cell), the `take` largest upper bounds among the candidates still open
+                m = exact.max(dim=2).values  # (S, C)
+                open_ = (~done)[None, :, :] & (upper > m[:, :, None])
+                if not bool(open_.any()):
+                    break
+                ranked = torch.where(open_, upper, minus_inf)
+                pick = torch.zeros_like(open_)
+                if take == 1:  # the first maximum: among equal bounds the lowest candidate index
+                    pick.scatter_(2, ranked.argmax(dim=2, keepdim=True), True)
+                else:
+                    pick.scatter_(2, torch.topk(ranked, min(take, K), dim=2).indices, True)
+                want = want | (pick & open_).any(dim=0)
+                idx = torch.nonzero((want & ~done).reshape(-1)).reshape(-1)  # flat c * K + k
+                for a in range(0, idx.numel(), exact_chunk):
+                    part = idx[a:a + exact_chunk]
+                    pc, pa = lo + part // K, block.reshape(-1)[part]
+                    exact.view(S, -1)[:, part] = stage.values(p, pc, self._interval_kernels(pc, pa))
+                done.view(-1)[idx] = True
+                self.pruned_evaluated += int(idx.numel())
+                want = torch.zeros_like(want)
+                take *= 2
+            self.pruned_total += C * K
+            m, i = exact.max(dim=2)  # the first maximum: the lowest candidate index among ties
+            if preferred is not None:
+                v_pref = exact.gather(2, at[:, :, None])[:, :, 0]
+                keep = v_pref >= m - TIE_TOLERANCE
+                i = torch.where(keep, at, i)
+                m = torch.where(keep, v_pref, m)
+            best[:, lo:hi] = m
+            arg[:, lo:hi] = block[torch.arange(C, device=dev)[None, :], i]
+        return best, arg
+
+    def _interval_kernels(self, cells: torch.Tensor, acts: torch.Tensor) -> IntervalPairs:
+        t0 = time.perf_counter()
+        assert self.interval_memo is not None
+        k = self.interval_memo.get(cells * self.p.n_actions + acts)
+        self.timings["kernel"] += time.perf_counter() - t0
+        return k
 
 
 # ---------------------------------------------------------------------------------------------
@@ -322,7 +429,7 @@ def window_candidates(input_counts: Sequence[int], centre: np.ndarray, size: int
     sizes = np.broadcast_to(np.asarray(size), counts.shape)
     if np.any(sizes < 1) or np.any(sizes > counts):
         raise ValueError(f"window_candidates: sizes must lie in 1 .. {counts.tolist()}, got {sizes.tolist()}")
-    idx = np.stack(np.unravel_index(np.asarray(centre), tuple(counts)), axis=-1)  # (..., m)
+    idx = unravel(np.asarray(centre), counts)  # (..., m)
     start = np.clip(idx - (sizes - 1) // 2, 0, counts - sizes)
     offsets = np.stack(np.unravel_index(np.arange(int(np.prod(sizes))), tuple(sizes)), axis=-1)  # (K, m)
     points = start[..., None, :] + offsets  # (..., K, m)

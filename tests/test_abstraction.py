@@ -122,3 +122,16 @@ def test_labels_are_sound_against_sampled_points(halfspaces, seed):
         inner = grid_pts[np.all((grid_pts > lo[cell]) & (grid_pts < hi[cell]), axis=1)]
         m = s.region("a").contains(inner)
         assert m.any() and not m.all(), (region, cell)
+
+
+def test_unravel_of_any_shape():
+    # numpy 2.4's unravel_index gives zeros past 8 192 elements for (n, 1)-shaped input; unravel not
+    from nnsynth_spec.abstraction import unravel
+    from nnsynth_spec.engine import window_candidates
+
+    flat = np.zeros((17, 1600, 1), dtype=np.int64)
+    flat[-1, -1, -1] = 423
+    assert unravel(flat, (21, 21))[-1, -1, -1].tolist() == [20, 3]
+    assert unravel(flat, (21, 21)).shape == (17, 1600, 1, 2)
+    window = window_candidates((21, 21), flat, [10, 10])[-1, -1, -1]
+    assert 423 in window and window[0] == 11 * 21  # rows 11..20, columns 0..9

@@ -3,6 +3,8 @@ robust objective's optimality (no controller has a higher V_lo in any cell)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -143,3 +145,102 @@ def test_guided_robust_bounds_the_guided_centre_controller_cell_by_cell():
     # its windows hold the baseline's actions, and the certificate's windows say so
     cand = robust.result.candidates
     assert all(np.all((c[:, :, None] == cand[t][None]).any(axis=2)) for t, c in enumerate(centre.result.controller))
+
+
+# --- the pruned robust maximisation (engine._Run._maximise_pruned) -----------------------------
+
+CUBIC = ("model cubic\nstate x in [-2, 2] step 0.5\ninput u in [-1, 1] step 0.5\n"
+         "dynamics { x' = x - 0.3 * x^3 + 0.4 * u }\nnoise gaussian std 0.2\ncutoff probability 0.01\n",
+         "region a = x in [-0.5, 0.5]\nrequire F[0,3] a\nprobability >= 0.5\n")
+
+
+def _pruning_problems():
+    """Problems of every kind the pruning serves: 1-d and 2-d, a cubic map (mean-value enclosures),
+    a GP error (per-pair σ), leaves of a non-uniform grid."""
+    from nnsynth_spec.abstraction import refined
+    from nnsynth_spec.guide import coarsened
+    from nnsynth_spec.product_abstraction import Leaves
+
+    from .conftest import MODELS
+    from nnsynth_spec import load_model, load_spec
+
+    out = [_problem(*case) for case in SPECS]
+    cubic = model_from_text(CUBIC[0])
+    out.append((cubic, spec_from_text(CUBIC[1], cubic)))
+    gp_model = load_model(MODELS / "robot2d-gp" / "robot2d-gp.nnm")
+    gp_spec = load_spec(MODELS / "robot2d-gp" / "reach-avoid.ltl", gp_model)
+    out.append(coarsened(gp_model, gp_spec, 5))
+    problems = [(m, s, Problem(m, s)) for m, s in out]
+    fm, fs = refined(*_problem(*SPECS[2]), 2)
+    lattice = build_abstraction(fm, fs)
+    leaves = Leaves.coarsest(lattice.grid, 2).split(lattice.grid, [0, 3])
+    problems.append((fm, fs, Problem(fm, fs, abstraction=dataclasses.replace(lattice, leaves=leaves))))
+    return problems
+
+
+@pytest.fixture(scope="module")
+def pruning_problems():
+    return _pruning_problems()
+
+
+def test_centre_expectation_bounds_every_pessimistic_value(pruning_problems):
+    # the premise of the pruning: the centre's distribution is one the adversary may pick, so for
+    # any landing values the centre kernel's expectation is at least the pessimistic one
+    from nnsynth_spec.bellman import CentreStage, IntervalStage, interval_pairs
+
+    rng = np.random.default_rng(7)
+    for model, spec, p in pruning_problems:
+        cells = torch.arange(p.n_cells).repeat_interleave(p.n_actions)
+        acts = torch.arange(p.n_actions).repeat(p.n_cells)
+        k_centre = p.u_kernel(cells, acts)[0]
+        k_interval = interval_pairs(p, cells, acts)
+        for trial in range(5):
+            W = rng.uniform(0, 1, (3, p.abstraction.grid.n_cells))
+            if trial % 2:
+                W = np.round(W * 3) / 3  # ties and plateaus
+            W = torch.as_tensor(W)
+            upper = CentreStage(p, W, 1 << 20).values(p, cells, k_centre)
+            exact = IntervalStage(p, W, "interval").values(p, cells, k_interval)
+            assert torch.all(upper >= exact - 1e-13), (model.name, float((exact - upper).max()))
+
+
+def _both_ways(p, candidates=None, preferred=None):
+    from nnsynth_spec.engine import _Run
+
+    out = []
+    for prune in (True, False):
+        run = _Run(p, None, None)
+        run.prune = prune
+        cand = None if candidates is None else torch.as_tensor(np.sort(candidates, axis=-1))
+        pref = None if preferred is None else torch.as_tensor(preferred)
+        out.append((run.solve(cand, "exhaustive" if cand is None else "local", pref, "robust"), run))
+    return out
+
+
+def test_pruned_robust_maximisation_is_the_full_one(pruning_problems):
+    rng = np.random.default_rng(11)
+    shares = []
+    for model, spec, p in pruning_problems:
+        H = spec.horizon
+        centre = rng.integers(0, p.n_actions, size=(H, p.n_cells, 2))
+        local = np.concatenate([centre, rng.integers(0, p.n_actions, size=(H, p.n_cells, 3))], axis=2)
+        widest = max([len(layer) for layer in p.product.layers] + [1])
+        preferred = np.repeat(local[:, None, :, 0], widest, axis=1)  # (H, S, cells): among the candidates
+        for cand, pref in ((None, None), (local, None), (local, preferred)):
+            (pruned, run), (full, _) = _both_ways(p, cand, pref)
+            for a, b in zip(pruned.values, full.values):
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(pruned.v_init, full.v_init, rtol=0, atol=1e-12)
+            # its controller's bound is its value (where actions tie it may take another of them)
+            ab = p.abstraction
+            v_lo, _ = interval_bound(ab, pruned.controller) if ab.leaves is None else (None, None)
+            if v_lo is not None:
+                np.testing.assert_allclose(v_lo, pruned.v_init, rtol=0, atol=1e-12)
+            if pref is not None:  # the proposal is kept where it is within the tie tolerance
+                for t in range(H):
+                    for s in range(len(p.product.layers[t])):
+                        kept = pruned.controller[t][s] == pref[t, s]
+                        assert np.all(kept == (full.controller[t][s] == pref[t, s]))
+            assert run.pruned_evaluated <= run.pruned_total
+            shares.append(run.pruned_evaluated / run.pruned_total)
+    assert min(shares) < 0.7  # the pruning did rule pairs out (so this compared something)
