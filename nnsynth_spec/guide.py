@@ -302,10 +302,11 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     centre objective the loop stops early when Theorem 1's margin holds, with ``lipschitz_f`` declared
     as for the certificate (the margin's rules, :class:`~nnsynth_spec.margin.Margin`: only a sound ς
     can stop it); with the robust objective each round's values are the sound bound V_lo of its
-    controller, and the loop stops once V_lo meets the threshold. Its windows also hold the actions of
-    a ``baseline`` controller (default: this loop's own centre-objective run), so that its V_lo is at
-    least the baseline's in every cell (the local DP's optimum over sets that contain the baseline's
-    actions; up to H x TIE_TOLERANCE where a proposal is kept on a near tie)."""
+    controller, and the loop stops once V_lo meets the threshold. Its candidates are the network's
+    windows and the I x I windows around the actions of a ``baseline`` controller (default: this
+    loop's own centre-objective run), so that its V_lo is at least the baseline's in every cell (the
+    local DP's optimum over sets that contain the baseline's actions; up to H x TIE_TOLERANCE where
+    a proposal is kept on a near tie)."""
     t_start = time.perf_counter()
     g = model.guide_settings
     pick = lambda key, given: given if given is not None else g.get(key, DEFAULTS[key])  # noqa: E731
@@ -370,7 +371,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         t0 = time.perf_counter()
         cand, proposal = project(net, problem, I)
         if baseline is not None:
-            cand = np.concatenate([cand, _rows_as_candidates(baseline, problem)], axis=2)
+            cand = np.concatenate([cand, _windows_around(baseline, problem, I)], axis=2)
         coverage = None if previous is None else _coverage(previous, cand)
         result = synthesize(model, spec, "local", candidates=cand, preferred=proposal, device=device,
                             max_memory=max_memory, problem=problem, progress=progress, objective=objective)
@@ -390,6 +391,15 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                 "seed": sd, "hidden": list(widths), "lift_epochs": lift_e,
                 "expert": None if expert_path is None else str(expert_path)}
     return GuidedResult(best, rounds, best_round, mg, stopped_by, bootstrap, time.perf_counter() - t_start, settings)
+
+
+def _windows_around(controller: Sequence[np.ndarray], problem: Problem, local_actions: int) -> np.ndarray:
+    """(H, cells, widest x I^m) the I x I windows around a controller's actions of every live state:
+    where the robust optimum lies near the centre one (the centre value bounds the robust one from
+    above), the robust loop finds it there."""
+    rows = _rows_as_candidates(controller, problem)
+    size = [min(local_actions, c) for c in problem.input_counts]
+    return window_candidates(problem.input_counts, rows, size).reshape(rows.shape[0], rows.shape[1], -1)
 
 
 def _rows_as_candidates(controller: Sequence[np.ndarray], problem: Problem) -> np.ndarray:
