@@ -157,12 +157,12 @@ CUBIC = ("model cubic\nstate x in [-2, 2] step 0.5\ninput u in [-1, 1] step 0.5\
 def _pruning_problems():
     """Problems of every kind the pruning serves: 1-d and 2-d, a cubic map (mean-value enclosures),
     a GP error (per-pair σ), leaves of a non-uniform grid."""
+    from nnsynth_spec import load_model, load_spec
     from nnsynth_spec.abstraction import refined
     from nnsynth_spec.guide import coarsened
     from nnsynth_spec.product_abstraction import Leaves
 
     from .conftest import MODELS
-    from nnsynth_spec import load_model, load_spec
 
     out = [_problem(*case) for case in SPECS]
     cubic = model_from_text(CUBIC[0])
