@@ -118,7 +118,7 @@ def _mark(ok: bool) -> str:
 
 
 # measured by benchmarks/objectives.py (docs/objectives.md); the hint quotes it, it decides nothing
-ROBUST_COST = "6 to 80 times"
+ROBUST_COST = "4 to 47 times the centre objective's synthesis time on robot2d and room5d"
 
 
 def render_run(s: dict) -> str:
@@ -176,8 +176,7 @@ def render_run(s: dict) -> str:
         lines.append(f"  refinement  {which} per grid {steps}; stopped: {ref['stopped_by']}")
     if objective == "centre" and not s["certified"]:
         lines.append("  hint        not certified: --objective robust maximises V_lo, the bound the certificate "
-                     "rests on, instead of V (docs/objectives.md: on the shipped benchmarks it took "
-                     f"{ROBUST_COST} the centre objective's synthesis time)")
+                     f"rests on, instead of V (docs/objectives.md: it took {ROBUST_COST})")
     if mc["samples"]:
         lines.append(f"  simulation  {mc['successes']} of {mc['samples']} closed-loop trajectories satisfy the spec: "
                      f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% Clopper-Pearson), "
