@@ -629,7 +629,7 @@ class IntervalMemo:
         self.problem = problem
         self.chunk = max(1, chunk)
         self.max_pairs = max(1, max_pairs)
-        self.slot = torch.full((problem.n_cells * problem.n_actions,), -1, dtype=torch.int64, device=problem.device)
+        self.slot = torch.full((problem.n_cells * problem.n_actions,), -1, dtype=torch.int32, device=problem.device)
         self.size = 0
         self.pairs: IntervalPairs | None = None  # the first ``size`` rows hold kernels
         self.computed = 0  # pairs whose kernel was computed (a pair dropped by a fresh start counts again)
@@ -645,7 +645,7 @@ class IntervalMemo:
                 part = missing[lo:lo + self.chunk]
                 self._store(part, interval_pairs(p, part // p.n_actions, part % p.n_actions))
             self.computed += int(missing.numel())
-        rows = self.slot[ids]
+        rows = self.slot[ids].long()
         k = self.pairs
         assert k is not None
         return IntervalPairs(k.start[rows], [x[rows] for x in k.lo], [x[rows] for x in k.hi], k.fail_lo[rows],
@@ -665,8 +665,12 @@ class IntervalMemo:
             _write(grown, 0, _slice(held, self.size))
             held = self.pairs = grown
         _write(held, self.size, k)
-        self.slot[ids] = torch.arange(self.size, self.size + n, device=ids.device)
+        self.slot[ids] = torch.arange(self.size, self.size + n, dtype=torch.int32, device=ids.device)
         self.size += n
+
+    @staticmethod
+    def slot_bytes(problem: "Problem") -> int:
+        return 4 * problem.n_cells * problem.n_actions
 
 
 def _empty_pairs(like: IntervalPairs, rows: int, widths: Sequence[int] | None = None) -> IntervalPairs:

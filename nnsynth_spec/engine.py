@@ -177,7 +177,17 @@ class _Run(Recursion):
         # caching pairs that change with every round. Without tables, local pairs are cached too.
         # the pruned robust maximisation reads the centre kernel of every pair too (its upper bound)
         reads_centre = objective == "centre" or self.prune
-        use_cache = self.use_cache = reads_centre and fits and (candidates is None or p.dim_tables is None)
+        use_cache = reads_centre and fits and (candidates is None or p.dim_tables is None)
+        room = 0
+        if objective == "robust" and self.prune:
+            # the memo's slot table over every pair, and its kernels, beside the rest (else no cache first)
+            room = self.budget - self._estimate(distinct, distinct if use_cache else 0) - IntervalMemo.slot_bytes(p)
+            if room <= 0 and use_cache:
+                use_cache = False
+                room = self.budget - self._estimate(distinct, 0) - IntervalMemo.slot_bytes(p)
+            if room <= 0:
+                self.prune = use_cache = False  # no room for the memo: every pair exactly, as before
+        self.use_cache = use_cache
         if use_cache:
             t0 = time.perf_counter()
             ids = torch.arange(N * A, device=p.device) if all_ids is None else all_ids
@@ -187,7 +197,6 @@ class _Run(Recursion):
         self.interval_memo: IntervalMemo | None = None
         if objective == "robust" and self.prune:
             # only the pairs the pruning cannot rule out need an interval kernel: each once, on demand
-            room = self.budget - self._estimate(distinct, distinct if use_cache else 0)
             per_pair = max(1, IntervalCache.bytes_for(p, 1))
             self.interval_memo = IntervalMemo(p, self._pair_chunk("interval"), max(1, room // (2 * per_pair)))
         elif objective == "robust":
