@@ -641,6 +641,7 @@ class IntervalMemo:
             if self.size + missing.numel() > self.max_pairs:
                 self.slot.fill_(-1)
                 self.size, self.pairs = 0, None
+                missing = torch.unique(ids)  # the batch's other pairs were dropped too
             for lo in range(0, missing.numel(), self.chunk):
                 part = missing[lo:lo + self.chunk]
                 self._store(part, interval_pairs(p, part // p.n_actions, part % p.n_actions))

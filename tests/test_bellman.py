@@ -244,3 +244,21 @@ def test_pruned_robust_maximisation_is_the_full_one(pruning_problems):
             assert run.pruned_evaluated <= run.pruned_total
             shares.append(run.pruned_evaluated / run.pruned_total)
     assert min(shares) < 0.7  # the pruning did rule pairs out (so this compared something)
+
+
+def test_interval_memo_returns_each_pairs_own_kernel_across_fresh_starts():
+    from nnsynth_spec.bellman import IntervalMemo, interval_pairs
+
+    model, spec = _problem(*SPECS[2])
+    p = Problem(model, spec)
+    memo = IntervalMemo(p, chunk=4, max_pairs=6)  # starts afresh when a batch would pass 6 pairs
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        ids = torch.as_tensor(rng.integers(0, p.n_cells * p.n_actions, size=5))
+        got = memo.get(ids)
+        want = interval_pairs(p, ids // p.n_actions, ids % p.n_actions)
+        assert torch.equal(got.start, want.start)
+        for g, w in zip(got.lo + got.hi, want.lo + want.hi):
+            assert torch.equal(g[:, :w.shape[1]], w) and not g[:, w.shape[1]:].any()
+        assert torch.equal(got.fail_lo, want.fail_lo) and torch.equal(got.fail_hi, want.fail_hi)
+    assert memo.computed >= memo.size
