@@ -296,8 +296,9 @@ class _Run(Recursion):
         centre step costs. Per (state, cell) the candidates are evaluated exactly in the order of
         C, in rounds of 1, 2, 4, ..., until no candidate left has C above the best exact value m:
         none of those can exceed m by more than rounding (1e-14). The values are the unpruned
-        maximum's; where actions tie, the first in C's order (then the lowest index) is taken, and
-        the preferred action (always evaluated) is kept within TIE_TOLERANCE as before."""
+        maximum's. Where actions tie, the lowest candidate index among the evaluated ones is taken
+        (C's order decides which are evaluated), and the preferred action (always evaluated) is kept
+        within TIE_TOLERANCE as before."""
         p = self.p
         N, A = p.n_cells, p.n_actions
         S = stage.S
@@ -325,7 +326,7 @@ class _Run(Recursion):
                 self._note_mass(pair_cells, inside_u, kept_u)
             t0 = time.perf_counter()
             upper = centre.values(p, pair_cells, k).reshape(S, C, K)
-            self.timings["bound"] = self.timings.get("bound", 0.0) + time.perf_counter() - t0
+            self.timings["upper_bound"] = self.timings.get("upper_bound", 0.0) + time.perf_counter() - t0
             exact = torch.full((S, C, K), -math.inf, dtype=torch.float64, device=dev)
             done = torch.zeros((C, K), dtype=torch.bool, device=dev)
             block = acts.reshape(C, K)
