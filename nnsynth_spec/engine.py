@@ -328,8 +328,10 @@ class _Run(Recursion):
             upper = centre.values(p, pair_cells, k).reshape(S, C, K)
             self.timings["upper_bound"] = self.timings.get("upper_bound", 0.0) + time.perf_counter() - t0
             exact = torch.full((S, C, K), -math.inf, dtype=torch.float64, device=dev)
-            done = torch.zeros((C, K), dtype=torch.bool, device=dev)
             block = acts.reshape(C, K)
+            # candidates come sorted; a repeat (overlapping windows) is the same pair: evaluate it once
+            done = torch.zeros((C, K), dtype=torch.bool, device=dev)
+            done[:, 1:] = block[:, 1:] == block[:, :-1]
             if preferred is not None:
                 pref = preferred[t, :S, lo:hi]
                 at = (block[None, :, :] == pref[:, :, None]).to(torch.int8).argmax(dim=2)  # (S, C)
