@@ -118,7 +118,8 @@ def _mark(ok: bool) -> str:
 
 
 # measured by benchmarks/objectives.py (docs/objectives.md); the hint quotes it, it decides nothing
-ROBUST_COST = "4 to 47 times the centre objective's synthesis time on robot2d and room5d"
+ROBUST_COST = ("4 to 47 times the centre objective's synthesis time on robot2d and room5d, about 200 times "
+               "on traffic5d")
 
 
 def render_run(s: dict) -> str:
