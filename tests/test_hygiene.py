@@ -40,3 +40,39 @@ def test_the_checker_shares_no_synthesis_code():
     for name in ("bound.py", "montecarlo.py", "certificate.py", "verify.py"):
         text = (PACKAGE / name).read_text(encoding="utf-8")
         assert not banned.search(text), name
+
+
+# the repository stands on its own: what its text cites lives in it
+TEXT_SUFFIXES = {".py", ".md", ".nnm", ".ltl", ".lark", ".toml", ".sh", ".cfg", ".txt", ".yml", ".yaml"}
+OUTSIDE = re.compile(r"\b(DESIGN|LANGUAGE|BENCHMARKS|STYLE)\.md\b|\.\./shared\b|shared/(design|paper|hooks)\b")
+
+
+def _repository_text_files():
+    skip = {".git", ".venv", "node_modules", "__pycache__", ".pytest_cache", ".hypothesis", "build", "dist"}
+    for path in ROOT.rglob("*"):
+        if path.is_file() and not (skip & set(path.relative_to(ROOT).parts)) and (
+                path.suffix in TEXT_SUFFIXES or path.name in ("Makefile", "run")):
+            yield path
+
+
+def test_nothing_cites_a_file_outside_the_repository():
+    offenders = []
+    for path in _repository_text_files():
+        if path == ROOT / "tests" / "test_hygiene.py":
+            continue  # the pattern itself
+        for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            if OUTSIDE.search(line):
+                offenders.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()}")
+    assert offenders == []
+
+
+def test_every_cited_doc_exists():
+    cited = re.compile(r"\bdocs/([\w./-]+?\.md)\b")
+    missing = []
+    for path in _repository_text_files():
+        for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            for name in cited.findall(line):
+                if not (ROOT / "docs" / name).is_file():
+                    missing.append(f"{path.relative_to(ROOT)}:{n}: docs/{name}")
+    assert missing == []
+    assert (ROOT / "docs" / "design.md").is_file() and (ROOT / "docs" / "benchmarks.md").is_file()
