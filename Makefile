@@ -1,6 +1,7 @@
 # nnsynth — set-up, demo and tests. Each target creates .venv when it is missing.
 #   make demo   set up, then run the main job on the shipped robot benchmark and verify its certificate
 #   make test   set up, then run the test suite
+#   make lint   set up, then ruff and the type checker (mypy; strict on the core modules)
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -10,7 +11,7 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test clean
+.PHONY: setup demo test lint clean
 
 setup: $(STAMP)
 
@@ -27,6 +28,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check nnsynth_spec tests benchmarks
+	$(BIN)/mypy
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

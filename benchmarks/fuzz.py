@@ -16,11 +16,12 @@ duplicated chunks). Generation is deterministic: case i depends only on --seed a
 
 Every file is checked twice in a worker process (nnsynth imported once per worker): ``parse`` (for a
 spec: with its seed model) and a full run ``MODEL SPEC --exhaustive --mc 200 --refine 1 --no-report
---quiet --out TMP --max-memory 512M`` (a small CI job's budget). A run fails when it exits 3 or prints a traceback or "internal error", runs over
-the time limit (10 s; the worker is killed), grows past the memory limit (killed), exits 2 without an
-``error[E...]`` code or without a position where the error concerns the file's text, or quotes a line
-that is not line LINE of the file split at "\\n" (a trailing "\\r" dropped). Each failing case goes to
---failures DIR (the files, each run's standard error, and meta.json) so that it can be reproduced.
+--quiet --out TMP --max-memory 512M`` (a small CI job's budget). A run fails when it exits 3 or
+prints a traceback or "internal error", runs over the time limit (10 s; the worker is killed), grows
+past the memory limit (killed), exits 2 without an ``error[E...]`` code or without a position where
+the error concerns the file's text, or quotes a line that is not line LINE of the file split at
+"\\n" (a trailing "\\r" dropped). Each failing case goes to --failures DIR (the files, each run's
+standard error, and meta.json) so that it can be reproduced.
 """
 
 from __future__ import annotations

@@ -36,7 +36,8 @@ def main() -> None:
     gp = of_model(learned)
     print(f"GP fit: {gp.rows} rows, {len(gp.dims)} dimensions, {time.perf_counter() - t0:.2f} s "
           f"(restarts per dimension: 4); length scales " +
-          "; ".join(f"g_{n}: " + ", ".join(f"{v:.3g}" for v in d.lengthscales) for n, d in zip(learned.state_names, gp.dims)))
+          "; ".join(f"g_{n}: " + ", ".join(f"{v:.3g}" for v in d.lengthscales)
+                    for n, d in zip(learned.state_names, gp.dims)))
     print()
     print("| model | mode | V_avg | synthesis s | V_lo avg (refine 2) | certificate s | Monte Carlo 99% |")
     print("|---|---|---|---|---|---|---|")
@@ -51,7 +52,8 @@ def main() -> None:
             c = certify(fine_model, fine_spec, r, refine=2, samples=10_000).data
             cert = time.perf_counter() - t0
             mc = c["monte_carlo"]
-            print(f"| {label} | {mode} | {c['v_avg']:.5f} | {synth:.2f} | {c['interval']['v_lo_avg']:.4f} | {cert:.2f} | "
+            print(f"| {label} | {mode} | {c['v_avg']:.5f} | {synth:.2f} | "
+                  f"{c['interval']['v_lo_avg']:.4f} | {cert:.2f} | "
                   f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] |", flush=True)
     print("\n(The learned model's V and V_lo are relative to the GP posterior model; its Monte Carlo simulates "
           "that model. Synthesis times include the GP's predictions for every pair searched.)")

@@ -24,6 +24,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from shipped import BENCHMARKS, load  # noqa: E402
 
+# shipped puts this checkout's package first on sys.path, before nnsynth_spec loads
+# isort: split
 from nnsynth_spec.engine import Problem, synthesize  # noqa: E402
 from nnsynth_spec.guide import DEFAULTS, PolicyNet, guided_synthesis, imitate, load_expert, project  # noqa: E402
 

@@ -37,6 +37,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from shipped import ROOT, load  # noqa: E402
 
+# shipped puts this checkout's package first on sys.path, before nnsynth_spec loads
+# isort: split
 from nnsynth_spec.abstraction import refined  # noqa: E402
 from nnsynth_spec.bound import evaluate, interval_bound  # noqa: E402
 from nnsynth_spec.engine import Problem  # noqa: E402
@@ -54,7 +56,8 @@ def sampled_robust(model, spec, problem: Problem):
 
     baseline = synthesize(model, spec, "guided", problem=problem).result.controller
     rows = _rows_as_candidates(baseline, problem)  # (H, cells, widest)
-    windows = _windows_around(baseline, problem, int(model.guide_settings.get("local_actions", DEFAULTS["local_actions"])))
+    windows = _windows_around(baseline, problem,
+                              int(model.guide_settings.get("local_actions", DEFAULTS["local_actions"])))
     picked = np.random.default_rng(SAMPLE_SEED).random(problem.n_cells) < SAMPLE_SHARE
     # elsewhere the baseline's actions alone, repeated to the same width (a repeat is evaluated once)
     reps = -(-windows.shape[2] // rows.shape[2])
@@ -136,7 +139,8 @@ def shipped(names: list[str], modes=("exhaustive", "guided"), K: int = 1) -> Non
                 saved[objective] = np.load(path)
                 print(line(r), flush=True)
             gap = float((saved["robust"] - saved["centre"]).min())
-            print(f"| {name} | {K} | {mode} | robust - centre V_lo, least over cells | {gap:+.2e} | | | | | | |", flush=True)
+            print(f"| {name} | {K} | {mode} | robust - centre V_lo, least over cells | {gap:+.2e} | | | | | | |",
+                  flush=True)
 
 
 def adaptive_one(name: str, objective: str) -> dict:
@@ -164,10 +168,12 @@ def adaptive(name: str) -> None:
           "Monte Carlo 99% | stopped by | seconds | peak MiB |\n|---|---|---|---|---|---|---|---|---|---|")
     for objective in ("centre", "robust"):
         cmd = [sys.executable, __file__, "adaptive-one", name, objective]
-        r = json.loads(subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True).stdout.splitlines()[-1])
+        r = json.loads(subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
+                                      check=True).stdout.splitlines()[-1])
         print(f"| {name} | {objective} | {', '.join(map(str, r['leaves']))} | "
               f"{', '.join(f'{v:.4f}' for v in r['v_lo_per_round'])} | {r['v_avg']:.4f} | {r['v_lo_avg']:.4f} | "
-              f"[{r['mc_low']:.4f}, {r['mc_high']:.4f}] | {r['stopped_by']} | {r['seconds']:.1f} | {r['peak_mib']:.0f} |",
+              f"[{r['mc_low']:.4f}, {r['mc_high']:.4f}] | {r['stopped_by']} | "
+              f"{r['seconds']:.1f} | {r['peak_mib']:.0f} |",
               flush=True)
 
 

@@ -35,7 +35,8 @@ def cases():
     yield "line (4 cells x 5 inputs)", m, spec_from_text(LINE_SPEC, m)
     text = (ROOT / "models/robot2d/robot2d.nnm").read_text().replace("step 0.5", "step 1").replace("step 0.1", "step 1")
     m = model_from_text(text.split("guide {")[0])
-    yield "robot coarsened (400 cells x 9 inputs)", m, spec_from_text((ROOT / "models/robot2d/reach-avoid.ltl").read_text(), m)
+    yield "robot coarsened (400 cells x 9 inputs)", m, spec_from_text(
+        (ROOT / "models/robot2d/reach-avoid.ltl").read_text(), m)
 
 
 def main() -> None:
@@ -67,13 +68,15 @@ def main() -> None:
                              else stormpy.build_model_from_explicit(str(paths[0]), str(paths[1])))
                     build_s = time.perf_counter() - t0
                     t0 = time.perf_counter()
-                    res = stormpy.model_checking(built, stormpy.parse_properties(ex.property)[0], only_initial_states=False)
+                    res = stormpy.model_checking(built, stormpy.parse_properties(ex.property)[0],
+                                                 only_initial_states=False)
                     check_s = time.perf_counter() - t0
                     values = np.array(res.get_value_vector())
                     cells = np.flatnonzero(ex.cell_state >= 0)
                     diff = float(np.abs(values[ex.cell_state[cells]] - ref[cells]).max())
                     print(f"| {name} | {what} | {ex.n_states} | {ex.n_choices} | {ex.n_transitions} | {dp_s:.3f} | "
-                          f"{export_s + write_s:.2f} | {fmt} | {build_s:.2f} | {check_s:.3f} | {diff:.1e} |", flush=True)
+                          f"{export_s + write_s:.2f} | {fmt} | {build_s:.2f} | {check_s:.3f} | {diff:.1e} |",
+                          flush=True)
 
 
 if __name__ == "__main__":

@@ -2,9 +2,10 @@
 
 A state is a *residual*: the obligation that the rest of the trace must meet, kept in canonical form
 (a reduced ordered BDD over its temporal sub-obligations) so that equal residuals merge; a final
-Moore minimisation merges residuals that differ in form but accept the same traces. Reading the letter of position t (the set of regions
-containing x_t) progresses the residual to the obligation on positions t+1, t+2, ...; the run accepts
-when, after the last letter, the residual is met by the empty rest ("nullable").
+Moore minimisation merges residuals that differ in form but accept the same traces. Reading the
+letter of position t (the set of regions containing x_t) progresses the residual to the obligation
+on positions t+1, t+2, ...; the run accepts when, after the last letter, the residual is met by the
+empty rest ("nullable").
 
 The residual semantics extends the finite-trace semantics to a possibly empty rest: atoms, ``X``,
 ``F`` and ``U`` need a position and are false on it; ``G`` and ``R`` constrain only existing positions
@@ -19,7 +20,7 @@ from __future__ import annotations
 import functools
 import itertools
 from dataclasses import dataclass
-from typing import AbstractSet, Iterable, Sequence
+from typing import TYPE_CHECKING, AbstractSet, Hashable, Iterable, Sequence
 
 import networkx as nx
 import numpy as np
@@ -27,6 +28,9 @@ import numpy as np
 from . import formula as L
 from .diagnostics import ResourceError
 from .limits import MAX_AUTOMATON_LETTERS, MAX_AUTOMATON_STATES, MAX_MINIMIZE_ENTRIES, MAX_RESIDUAL_NODES
+
+if TYPE_CHECKING:
+    from .spec import Spec
 
 TRUE = L.Const(True)
 FALSE = L.Const(False)
@@ -62,7 +66,7 @@ def _not(f: L.Formula) -> L.Formula:
     return f.arg if isinstance(f, L.Not) else L.Not(f)
 
 
-def _assoc(cls: type, unit: L.Const, parts: list[L.Formula]) -> L.Formula:
+def _assoc(cls: type[L.And] | type[L.Or], unit: L.Const, parts: list[L.Formula]) -> L.Formula:
     zero = L.Const(not unit.value)
     flat: dict[L.Formula, None] = {}
     stack = list(parts)
@@ -309,7 +313,7 @@ class _Residuals:
             return self.TRUE
         if isinstance(f, L.Next):  # strong: the next position must exist
             return self.conj(self.var(MORE), self.of(f.arg))
-        b = f.bounds
+        b: L.Bounds | None = getattr(f, "bounds", None)  # the bounded operators below all have one
         if isinstance(f, (L.Finally, L.Globally)):
             join = self.disj if isinstance(f, L.Finally) else self.conj
             cls = type(f)
@@ -367,7 +371,7 @@ def _minimize(tables: list[np.ndarray], state_bits: list[np.ndarray], accepting:
                 local |= ((letters >> position[int(bit)]) & 1) << i
             full[s] = tables[s][local]
         rows = full.tolist()
-        keys: list = [bool(a) for a in accepting.tolist()]
+        keys: list[Hashable] = [bool(a) for a in accepting.tolist()]
     else:  # own tables: states that read other regions never share a class
         rows = [t.tolist() for t in tables]
         keys = [(bool(a), tuple(b.tolist())) for a, b in zip(accepting.tolist(), state_bits)]
@@ -379,7 +383,7 @@ def _minimize(tables: list[np.ndarray], state_bits: list[np.ndarray], accepting:
     return np.array([order[c] for c in cls], dtype=np.int64)
 
 
-def _refine(rows: list[list[int]], keys: list) -> list[int]:
+def _refine(rows: list[list[int]], keys: list[Hashable]) -> list[int]:
     """The coarsest partition of the states that separates different ``keys`` and in which the states
     of a class reach the same classes on every column of ``rows`` (Moore's refinement).
 
@@ -389,7 +393,7 @@ def _refine(rows: list[list[int]], keys: list) -> list[int]:
     each round. Invariant: at the start of a round, the members of a class that the round does not
     touch share one signature (``sig[c]``); a split moves only touched states to new classes."""
     n = len(rows)
-    ids: dict = {}
+    ids: dict[Hashable, int] = {}
     cls = [ids.setdefault(k, len(ids)) for k in keys]
     n_cls = len(ids)
     size = [0] * (n + 1)
@@ -579,7 +583,9 @@ class Automaton:
 
     def to_dot(self, name: str = "automaton") -> str:
         """Graphviz DOT: double circles accept at the end of the trace; the initial state has an arrow."""
-        esc = lambda text: text.replace("\\", "\\\\").replace('"', '\\"')  # noqa: E731
+        def esc(text: str) -> str:
+            return text.replace("\\", "\\\\").replace('"', '\\"')
+
         lines = [f'digraph "{esc(name)}" {{', "  rankdir=LR;", '  node [shape=circle, fontname="monospace"];',
                  '  start [shape=point];', f"  start -> {self.initial};"]
         for s in self.graph.nodes:
@@ -613,7 +619,9 @@ def _cover(minterms: list[int], width: int) -> list[tuple[int, int]]:
         primes |= cubes - used
         cubes = merged
     todo, chosen = set(minterms), []
-    covers = lambda cube, m: (m & cube[0]) == cube[1]  # noqa: E731
+    def covers(cube: tuple[int, int], m: int) -> bool:
+        return (m & cube[0]) == cube[1]
+
     while todo:
         best = max(sorted(primes), key=lambda c: sum(covers(c, m) for m in todo))
         chosen.append(best)
@@ -621,12 +629,14 @@ def _cover(minterms: list[int], width: int) -> list[tuple[int, int]]:
     return chosen
 
 
-def to_automaton(spec_or_formula, regions: Sequence[str] | None = None) -> Automaton:
+def to_automaton(spec_or_formula: Spec | L.Formula, regions: Sequence[str] | None = None) -> Automaton:
     """The automaton of a :class:`~nnsynth_spec.spec.Spec` (its formula, over its regions) or of a
     bare formula (over the regions it names, or ``regions``)."""
-    formula = getattr(spec_or_formula, "formula", spec_or_formula)
-    if regions is None and hasattr(spec_or_formula, "region_names"):
-        regions = spec_or_formula.region_names
+    if isinstance(spec_or_formula, L.Formula):
+        formula = spec_or_formula
+    else:
+        formula = spec_or_formula.formula
+        regions = spec_or_formula.region_names if regions is None else regions
     return _automaton_of(formula, None if regions is None else tuple(regions))
 
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -222,7 +222,8 @@ class DimensionTable:
     def build(cls, problem: "Problem", model: Model, i: int, sdims: tuple[int, ...], idims: tuple[int, ...],
               shape: list[int]) -> "DimensionTable":
         dev = problem.device
-        keys = np.stack(np.unravel_index(np.arange(math.prod(shape)), shape), axis=1) if shape else np.zeros((1, 0), int)
+        keys = (np.stack(np.unravel_index(np.arange(math.prod(shape)), shape), axis=1) if shape
+                else np.zeros((1, 0), int))
         x = problem.centres[torch.zeros(keys.shape[0], dtype=torch.int64, device=dev)].clone()
         u = problem.actions[torch.zeros(keys.shape[0], dtype=torch.int64, device=dev)].clone()
         win = problem.window
@@ -266,11 +267,12 @@ class TransitionCache:
 
     def missing(self, ids: torch.Tensor) -> torch.Tensor:
         """Sorted unique ids among ``ids`` that the cache lacks."""
-        uniq = torch.unique(ids)
+        uniq: torch.Tensor = torch.unique(ids)
         if self.ids.numel() == 0:
             return uniq
         pos = torch.searchsorted(self.ids, uniq).clamp(max=self.ids.numel() - 1)
-        return uniq[self.ids[pos] != uniq]
+        missing: torch.Tensor = uniq[self.ids[pos] != uniq]
+        return missing
 
     def add(self, ids: torch.Tensor, chunk: int) -> None:
         """Compute and store the kernels of the (sorted, new) ``ids``."""
@@ -298,7 +300,11 @@ class TransitionCache:
 
     def get(self, ids: torch.Tensor) -> tuple[PairKernel, torch.Tensor, torch.Tensor]:
         pos = torch.searchsorted(self.ids, ids)
-        return self.kernel.index(pos), self.inside[pos], self.kept[pos]
+        return self._kernel().index(pos), self.inside[pos], self.kept[pos]
+
+    def _kernel(self) -> PairKernel:
+        assert self.kernel is not None, "read from an empty TransitionCache"
+        return self.kernel
 
     def get_range(self, first: int, count: int) -> tuple[PairKernel, torch.Tensor, torch.Tensor]:
         """The pairs first .. first + count - 1 (all cached): a slice when they are stored together."""
@@ -306,7 +312,8 @@ class TransitionCache:
         end = pos + count
         if end <= self.ids.numel() and int(self.ids[end - 1]) == first + count - 1:
             sl = slice(pos, end)
-            k = PairKernel(self.kernel.dims, self.kernel.start[sl], [q[sl] for q in self.kernel.prob])
+            held = self._kernel()
+            k = PairKernel(held.dims, held.start[sl], [q[sl] for q in held.prob])
             return k, self.inside[sl], self.kept[sl]
         return self.get(torch.arange(first, first + count, device=self.ids.device))
 
@@ -333,6 +340,17 @@ def _outer(probs: Sequence[torch.Tensor], batch: int, device: torch.device) -> t
     for p in probs:
         out = (out[:, :, None] * p[:, None, :]).reshape(out.shape[0], -1)
     return out
+
+
+class Stage(Protocol):
+    """What a step of the recursion needs of one time step's prepared landing values: their number
+    of automaton states S, and the values of pairs under the stage's operator (:class:`CentreStage`
+    with a :class:`PairKernel`, :class:`IntervalStage` with :class:`IntervalPairs`)."""
+
+    S: int
+
+    def values(self, problem: Problem, cells: torch.Tensor, k: Any,
+               rows: torch.Tensor | None = None) -> torch.Tensor: ...
 
 
 class CentreStage:
@@ -400,7 +418,8 @@ class CentreStage:
         self.cell_rows = int(math.prod(upad[:-1]) * (upad[-1] - last + 1))
         self.lead_offsets = _flat_offsets(widths[:-1], self.lead_strides[:-1], self.grid.device)
 
-    def values(self, problem: Problem, cells: torch.Tensor, k: PairKernel, rows: torch.Tensor | None = None) -> torch.Tensor:
+    def values(self, problem: Problem, cells: torch.Tensor, k: PairKernel,
+               rows: torch.Tensor | None = None) -> torch.Tensor:
         """(S, B) expected values of W for the pairs (cells, kernel k); ``rows`` restricts S."""
         table = self.rows if rows is None else self.rows[rows]
         if not problem.u_dims:
@@ -470,7 +489,7 @@ class CellImages:
         self.lo, self.hi = ab.source_bounds()
         self.centre = (self.lo + self.hi) / 2
         self.states = [s.name for s in m.states]
-        self.gradients: list[list[E.Expr] | None] = []
+        self.gradients: list[list[E.Expr | None]] = []
         for eq in m.dynamics:
             read = E.names(eq.expr)
             self.gradients.append([E.simplify(E.derivative(eq.expr, s)) if s in read else None for s in self.states])
@@ -499,7 +518,9 @@ class CellImages:
         return out_lo, out_hi
 
     @staticmethod
-    def _mean_value(expr, grads, box, point, lo, hi, c, constants) -> tuple[np.ndarray, np.ndarray] | None:
+    def _mean_value(expr: E.Expr, grads: list[E.Expr | None], box: dict[str, Interval], point: dict[str, Interval],
+                    lo: np.ndarray, hi: np.ndarray, c: np.ndarray, constants: Mapping[str, float]
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
         try:
             at = enclose(expr, point, constants)
             s_lo, s_hi = np.asarray(at.lo, dtype=np.float64), np.asarray(at.hi, dtype=np.float64)
@@ -517,7 +538,8 @@ class CellImages:
         return s_lo, s_hi
 
 
-def _interval_product(a_lo, a_hi, b_lo, b_hi) -> tuple[np.ndarray, np.ndarray]:
+def _interval_product(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
     with np.errstate(invalid="ignore", over="ignore"):
         p = np.stack(np.broadcast_arrays(a_lo * b_lo, a_lo * b_hi, a_hi * b_lo, a_hi * b_hi))
     p = np.where(np.isnan(p), 0.0, p)
@@ -676,7 +698,10 @@ class IntervalMemo:
 
 def _empty_pairs(like: IntervalPairs, rows: int, widths: Sequence[int] | None = None) -> IntervalPairs:
     widths = widths if widths is not None else [x.shape[1] for x in like.lo]
-    z = lambda w: torch.zeros((rows, w), dtype=like.lo[0].dtype, device=like.start.device)  # noqa: E731
+
+    def z(w: int) -> torch.Tensor:
+        return torch.zeros((rows, w), dtype=like.lo[0].dtype, device=like.start.device)
+
     return IntervalPairs(torch.zeros((rows, like.start.shape[1]), dtype=like.start.dtype, device=like.start.device),
                          [z(w) for w in widths], [z(w) for w in widths],
                          torch.zeros(rows, dtype=like.fail_lo.dtype, device=like.start.device),
@@ -856,10 +881,11 @@ class Recursion:
         v_init = _per_source(p, _adversarial(v_next, p.initial_table, p.owner)).cpu().numpy()
         return tuple(reversed(values)), tuple(reversed(actions)), v_init
 
-    def kernels(self, cells: torch.Tensor, actions: torch.Tensor, operator: str):
+    def kernels(self, cells: torch.Tensor, actions: torch.Tensor, operator: str) -> PairKernel | IntervalPairs:
         """The operator's kernel of pairs: a :class:`PairKernel` (centre, with its in-box and kept
         masses noted) or :class:`IntervalPairs`."""
         t0 = time.perf_counter()
+        k: PairKernel | IntervalPairs
         if operator == "centre":
             k, inside_u, kept_u = self.p.u_kernel(cells, actions)
             self._note_mass(cells, inside_u, kept_u)
@@ -868,7 +894,8 @@ class Recursion:
         self.timings["kernel"] += time.perf_counter() - t0
         return k
 
-    def evaluate(self, controller: Sequence[np.ndarray], operator: str = "centre", memo: dict | None = None
+    def evaluate(self, controller: Sequence[np.ndarray], operator: str = "centre",
+                 memo: dict[tuple[str, int, int, bytes], PairKernel | IntervalPairs] | None = None
                  ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
         """Values of a fixed controller Ψ(t, s, q): the same recursion with Ψ's action instead of the max.
         ``memo`` keeps kernels of chunks across calls (the interval and plain operators share theirs)."""
@@ -881,7 +908,7 @@ class Recursion:
         memo = {} if memo is None else memo
         kind = "centre" if operator == "centre" else "interval"  # plain reads the interval kernel
 
-        def fixed(t: int, stage) -> tuple[torch.Tensor, torch.Tensor]:
+        def fixed(t: int, stage: Stage) -> tuple[torch.Tensor, torch.Tensor]:
             psi = torch.as_tensor(np.asarray(controller[t]), dtype=torch.int64, device=p.device)
             if psi.shape != (stage.S, N):
                 raise ValueError(f"evaluate: the controller of layer {t} has shape {tuple(psi.shape)}, "

@@ -222,7 +222,8 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
         "synthesis": {
             "mode": summary.get("mode", getattr(best, "mode", None)),
             "objective": objective,
-            "refinement": refinement if refinement is not None else {"tried": [{"refine": refine, "cells": int(model.n_cells)}], "stopped_by": "--refine"},
+            "refinement": (refinement if refinement is not None
+                           else {"tried": [{"refine": refine, "cells": int(model.n_cells)}], "stopped_by": "--refine"}),
             "actions_per_cell": summary.get("actions_per_cell"),
             "settings": summary.get("settings", {}),
             "seconds": summary.get("seconds"),
@@ -261,7 +262,8 @@ def write(cert: Certificate, folder: Path | str, model_path: Path | str, spec_pa
     # that an interruption leaves no certificate rather than a wrong one
     out.unlink(missing_ok=True)
     ctrl = folder / CONTROLLER_FILE
-    atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **cert.arrays), binary=True)
+    arrays: dict[str, Any] = dict(cert.arrays)
+    atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **arrays), binary=True)
     files = {"model": Path(model_path), "spec": Path(spec_path), **cert.inputs, **(extra_files or {})}
     data = dict(cert.data)
     data["files"] = {name: {"path": _relative(p, folder), "sha256": sha256(p)} for name, p in files.items()}

@@ -17,7 +17,7 @@ import time
 import traceback
 import warnings
 from pathlib import Path
-from typing import Sequence, TextIO
+from typing import TYPE_CHECKING, Sequence, TextIO
 
 from . import __version__
 from .abstraction import Labelling, UniformGrid, label_cells
@@ -27,6 +27,9 @@ from .formula import to_source as format_formula
 from .model import Model, format_model, load_model
 from .product import Product
 from .spec import Spec, format_spec, load_spec
+
+if TYPE_CHECKING:
+    import numpy as np
 
 EXIT_OK, EXIT_NOT_CERTIFIED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
@@ -215,7 +218,8 @@ def cmd_automaton(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
     # the caps and the automaton's (E601-E604); the labels of every cell must fit in memory (E605)
     check_sizes(model, spec)
-    automaton = to_automaton(spec) if args.dot else plan_automaton(model, spec, default_memory_budget()).automaton
+    planned = None if args.dot else plan_automaton(model, spec, default_memory_budget()).automaton
+    automaton = planned if planned is not None else to_automaton(spec)
     if args.dot:
         out.write(automaton.to_dot(name=f"{path.stem}"))
         return EXIT_OK
@@ -328,7 +332,8 @@ def _run_parser() -> argparse.ArgumentParser:
                         "short; docs/objectives.md)")
     c.add_argument("--max-cells", type=_positive, default=AUTO_MAX_CELLS, metavar="N",
                    help=f"the most cells --refine auto refines to (default {AUTO_MAX_CELLS})")
-    c.add_argument("--mc", type=_count, default=10_000, metavar="N", help="Monte Carlo trajectories (default 10000; 0: none)")
+    c.add_argument("--mc", type=_count, default=10_000, metavar="N",
+                   help="Monte Carlo trajectories (default 10000; 0: none)")
     c.add_argument("--mc-seed", type=_seed, default=0, metavar="S", help="seed of the Monte Carlo run")
     c.add_argument("--lipschitz", type=_positive_float, metavar="L",
                    help="declare L_f > 0 for the margin: a claim, checked against the sound bound nnsynth "
@@ -651,7 +656,8 @@ def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     # the caps, the automaton, the transitions, memory and disk (E601-E605, E608) before anything is built
     budget = args.max_memory if args.max_memory is not None else default_memory_budget()
     plan_export(model, spec, budget, actions_per_cell=None if actions == "all" else 1, output=Path(args.output))
-    controller, candidates, layers = None, "all", None
+    controller, layers = None, None
+    candidates: str | np.ndarray = "all"
     if actions != "all":
         if not args.controller:
             raise InputFileError(f"--actions {actions} needs --controller CERT", code="E004",
@@ -687,8 +693,8 @@ def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     ex = build(model, spec, candidates, controller, layers)
     paths = write(ex, Path(args.output), args.format,
                   comment=f"nnsynth {__version__}: {args.model} x {args.spec}, {actions} actions")
-    out.write(f"{', '.join(str(p) for p in paths)}: {ex.kind.upper()} with {ex.n_states} states, {ex.n_choices} choices, "
-              f"{ex.n_transitions} transitions ({time.perf_counter() - t0:.2f} s)\n")
+    out.write(f"{', '.join(str(p) for p in paths)}: {ex.kind.upper()} with {ex.n_states} states, "
+              f"{ex.n_choices} choices, {ex.n_transitions} transitions ({time.perf_counter() - t0:.2f} s)\n")
     out.write(f"check: {ex.property}   (from each state labelled init: the value of its cell)\n")
     return EXIT_OK
 

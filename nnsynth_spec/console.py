@@ -7,7 +7,10 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, TextIO
+from typing import TYPE_CHECKING, Iterator, TextIO
+
+if TYPE_CHECKING:
+    from rich.progress import TaskID
 
 
 class Reporter:
@@ -20,7 +23,7 @@ class Reporter:
         self.times: dict[str, float] = {}
         self.started = time.perf_counter()
         self._phase: str | None = None
-        self._tasks: dict[str, int] = {}
+        self._tasks: dict[str, TaskID] = {}
         self._last: dict[str, tuple[int, int]] = {}
         self._progress = None
         if mode == "rich":

@@ -104,6 +104,11 @@ class Span:
         return f"{self.source.path}:{self.line}:{self.column}"
 
 
+def at_line(span: "Span | None") -> str:
+    """'line N' of a declaration's span, for messages that point back at an earlier one."""
+    return f"line {span.line}" if span is not None else "another declaration"
+
+
 class Diagnostic(Exception):
     """A problem in a user's input, with its position. Subclasses say which stage found it.
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ from .bellman import (  # noqa: F401 - re-exported
     Problem,
     Progress,
     Recursion,
+    Stage,
     evaluate_policy,
     interval_pairs,
 )
@@ -107,7 +108,7 @@ class SynthesisResult:
     def v_max(self) -> float:
         return float(self.v_init[self.init_mask].max()) if self.init_mask.any() else float("nan")
 
-    def summary(self) -> dict:
+    def summary(self) -> dict[str, Any]:
         """The JSON summary of docs/cli.md."""
         return {
             "mode": self.mode, "objective": self.objective, "cells": self.cells, "actions": self.actions,
@@ -218,12 +219,13 @@ class _Run(Recursion):
             mode=mode, cells=N, actions=A, actions_per_cell=K, horizon=H, v_init=v_init,
             init_mask=p.init_mask, values=values, controller=controller,
             layers=p.product.layers, max_dropped_mass=self.max_dropped, max_outside_mass=self.max_outside,
-            seconds=seconds, timings=dict(self.timings), memory_estimate=self._estimate(distinct, distinct if use_cache else 0),
+            seconds=seconds, timings=dict(self.timings),
+            memory_estimate=self._estimate(distinct, distinct if use_cache else 0),
             device=str(p.device), objective=objective,
             weights=None if p.abstraction.leaves is None else p.weights,
         )
 
-    def _pair_values(self, stage, lo: int, hi: int, acts: torch.Tensor, pair_cells: torch.Tensor,
+    def _pair_values(self, stage: Stage, lo: int, hi: int, acts: torch.Tensor, pair_cells: torch.Tensor,
                      candidates: torch.Tensor | None, t: int, first_live: int, objective: str) -> torch.Tensor:
         """(S, pairs) values of the chunk's pairs under the objective's operator."""
         p = self.p
@@ -242,19 +244,21 @@ class _Run(Recursion):
             return stage.values(p, pair_cells, k)
         cache = self.interval_cache
         if cache is None:
-            k = self.kernels(pair_cells, acts, "interval")
+            ik = self.kernels(pair_cells, acts, "interval")
         elif candidates is None:
-            k = cache.get_range(lo * A, (hi - lo) * A)
+            ik = cache.get_range(lo * A, (hi - lo) * A)
         else:
-            k = cache.get(pair_cells * A + acts)
+            ik = cache.get(pair_cells * A + acts)
         if t == first_live or candidates is not None:
-            u_k, inside_u, kept_u = p.u_kernel(pair_cells, acts)
+            _, inside_u, kept_u = p.u_kernel(pair_cells, acts)
             self._note_mass(pair_cells, inside_u, kept_u)
-        return stage.values(p, pair_cells, k)
+        return stage.values(p, pair_cells, ik)
 
-    def _maximise(self, stage, candidates: torch.Tensor | None, t: int, K: int,
-                  preferred: torch.Tensor | None = None, objective: str = "centre") -> tuple[torch.Tensor, torch.Tensor]:
+    def _maximise(self, stage: Stage, candidates: torch.Tensor | None, t: int, K: int,
+                  preferred: torch.Tensor | None = None,
+                  objective: str = "centre") -> tuple[torch.Tensor, torch.Tensor]:
         if objective == "robust" and self.prune:
+            assert isinstance(stage, IntervalStage), "the robust objective's stages are interval stages"
             return self._maximise_pruned(stage, candidates, t, K, preferred)
         p = self.p
         N, A = p.n_cells, p.n_actions
@@ -288,7 +292,7 @@ class _Run(Recursion):
         return best, arg
 
 
-    def _maximise_pruned(self, stage, candidates: torch.Tensor | None, t: int, K: int,
+    def _maximise_pruned(self, stage: IntervalStage, candidates: torch.Tensor | None, t: int, K: int,
                          preferred: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """The robust maximisation by branch and bound. The centre kernel's expectation C(a) of the
         same landing values bounds each pair's pessimistic value from above (the centre's
@@ -422,7 +426,8 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
             raise ValueError("synthesize: preferred actions need mode='local' and candidates")
         pref = torch.as_tensor(np.asarray(preferred), dtype=torch.int64, device=problem.device)
         widest = max([len(layer) for layer in problem.product.layers[:spec.horizon]] + [1])
-        if pref.ndim != 3 or pref.shape[0] != spec.horizon or pref.shape[1] < widest or pref.shape[2] != problem.n_cells:
+        if (pref.ndim != 3 or pref.shape[0] != spec.horizon or pref.shape[1] < widest
+                or pref.shape[2] != problem.n_cells):
             raise ValueError(f"synthesize: preferred must have shape (H={spec.horizon}, S>={widest}, "
                              f"cells={problem.n_cells})")
         if not bool((cand[:, None, :, :] == pref[:, :, :, None]).any(dim=3).all()):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence, TextIO
+from typing import IO, Sequence
 
 import numpy as np
 import torch
@@ -52,7 +52,6 @@ class Explicit:
     prob: np.ndarray
     labels: dict[str, np.ndarray]  # label -> states
     cell_state: np.ndarray  # (N,) the state of each init cell after x_0 (-1 for a non-init cell)
-    property: str
 
     @property
     def n_choices(self) -> int:
@@ -61,6 +60,9 @@ class Explicit:
     @property
     def n_transitions(self) -> int:
         return int(self.dst.size)
+
+    # the last field, declared after the properties so that its name does not hide the builtin
+    property: str
 
 
 def _letter_masks(ab: ProductAbstraction) -> np.ndarray:
@@ -158,9 +160,9 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
             src = SINKS + offset[t] + r * N + pair_cells
             m, sd = problem.moments(torch.as_tensor(pair_cells), torch.as_tensor(pair_acts))
             k = window_probabilities(m, win, range(win.dim), sd)
-            flat, ok = successor_cells(k.start, [p.shape[1] for p in k.prob], counts)
-            p = (_outer(k.prob, pair_cells.size, flat.device) * ok).numpy()
-            flat = flat.numpy()
+            flat_t, ok = successor_cells(k.start, [p.shape[1] for p in k.prob], counts)
+            p = (_outer(k.prob, pair_cells.size, flat_t.device) * ok).numpy()
+            flat = flat_t.numpy()
             outside, _ = mass_accounting(m, win, k, sd)
             nxt = aut.step_masks(int(s), letters[flat.reshape(-1)]).reshape(flat.shape)
             dst = state_of(t + 1, nxt.reshape(-1), flat.reshape(-1)).reshape(flat.shape)
@@ -171,7 +173,8 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
             rest = np.clip(1.0 - kept - out_mass, 0.0, None)
             keep = p > 0
             parts_choice += [np.repeat(choice, keep.sum(1)), choice[out_mass > 0], choice[rest > 0]]
-            parts_dst += [dst[keep], np.full(int((out_mass > 0).sum()), OUTSIDE), np.full(int((rest > 0).sum()), REJECT)]
+            parts_dst += [dst[keep], np.full(int((out_mass > 0).sum()), OUTSIDE),
+                          np.full(int((rest > 0).sum()), REJECT)]
             parts_prob += [p[keep], out_mass[out_mass > 0], rest[rest > 0]]
             choice_state.append(src)
             choice_action.append(pair_acts)
@@ -201,7 +204,7 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
                     starts, dst, prob, labels, cell_state, prop)
 
 
-def write_drn(ex: Explicit, out: TextIO, comment: str = "") -> None:
+def write_drn(ex: Explicit, out: IO[str], comment: str = "") -> None:
     """Storm's explicit DRN format."""
     state_labels: dict[int, list[str]] = {}
     for name, states in ex.labels.items():
@@ -222,7 +225,7 @@ def write_drn(ex: Explicit, out: TextIO, comment: str = "") -> None:
             c += 1
 
 
-def write_prism(ex: Explicit, tra: TextIO, lab: TextIO) -> None:
+def write_prism(ex: Explicit, tra: IO[str], lab: IO[str]) -> None:
     """PRISM's explicit format: the transitions (.tra) and the labels (.lab), as Storm reads them."""
     tra.write(f"{ex.kind}\n")
     local = np.zeros(ex.n_choices, dtype=np.int64)
@@ -232,7 +235,8 @@ def write_prism(ex: Explicit, tra: TextIO, lab: TextIO) -> None:
         lo, hi = ex.starts[c], ex.starts[c + 1]
         s = int(ex.choice_state[c])
         if ex.kind == "mdp":
-            tra.write("".join(f"{s} {int(local[c])} {int(d)} {float(p)!r}\n" for d, p in zip(ex.dst[lo:hi], ex.prob[lo:hi])))
+            tra.write("".join(f"{s} {int(local[c])} {int(d)} {float(p)!r}\n"
+                              for d, p in zip(ex.dst[lo:hi], ex.prob[lo:hi])))
         else:
             tra.write("".join(f"{s} {int(d)} {float(p)!r}\n" for d, p in zip(ex.dst[lo:hi], ex.prob[lo:hi])))
     names = list(ex.labels)

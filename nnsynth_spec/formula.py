@@ -227,7 +227,7 @@ def _bounds(b: Bounds | None) -> str:
 
 def _print(f: Formula, context: int) -> str:
     if hasattr(f, "source_text"):  # internal nodes of later stages (the automaton's [more])
-        return f.source_text()
+        return str(f.source_text())
     if isinstance(f, Const):
         return "true" if f.value else "false"
     if isinstance(f, Atom):

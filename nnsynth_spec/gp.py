@@ -91,7 +91,8 @@ class GPError:
         mu = np.empty((z.shape[0], len(self.dims)))
         var = np.empty_like(mu)
         for i, d in enumerate(self.dims):
-            k = d.signal_variance * np.exp(-0.5 * (((z[:, None, :] - self.z[None, :, :]) / d.lengthscales) ** 2).sum(-1))
+            k = d.signal_variance * np.exp(-0.5 * (((z[:, None, :] - self.z[None, :, :])
+                                                    / d.lengthscales) ** 2).sum(-1))
             mu[:, i] = k @ d.alpha
             v = np.linalg.solve(np.tril(d.chol), k.T)
             var[:, i] = np.maximum(d.signal_variance - (v ** 2).sum(0), 0.0)
@@ -129,8 +130,8 @@ class GPError:
         term, so nothing is lost to cancellation between them."""
         centre = (lo + hi) / 2
         half = (hi - lo) / 2
-        mu_c, var_c = self.predict(torch.as_tensor(centre, dtype=torch.float64))
-        mu_c, sd_c = mu_c.numpy(), np.sqrt(var_c.numpy())
+        mu_t, var_t = self.predict(torch.as_tensor(centre, dtype=torch.float64))
+        mu_c, sd_c = mu_t.numpy(), np.sqrt(var_t.numpy())
         out = [np.empty_like(mu_c) for _ in range(4)]
         for i, d in enumerate(self.dims):
             r2 = ((half / d.lengthscales) ** 2).sum(1)

@@ -23,26 +23,29 @@ the encoded 2 x 128 classifier reaches 99 % in about 5 s (docs/guide.md).
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
 from .abstraction import regridded
+from .bellman import Problem
 from .datafile import read_columns
-from .engine import Problem, SynthesisResult, synthesize, window_candidates
+from .engine import SynthesisResult, synthesize, window_candidates
 from .margin import Margin, margin
 from .model import Model, grid_count
 from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
 
-DEFAULTS = {"hidden": (128, 128), "epochs": 50, "batch_size": 512, "local_actions": 10, "iterations": 5,
+DEFAULTS: dict[str, Any] = {"hidden": (128, 128), "epochs": 50, "batch_size": 512, "local_actions": 10, "iterations": 5,
             "learning_rate": 3e-3, "seed": 0, "lift_epochs": 100}
 LIFT_BATCH = 2048  # lifting fits every (cell, t): large batches, far fewer optimiser steps
 LIFT_LEARNING_RATE = 2e-2  # memorisation, decaying to a tenth: measured fastest to 99 % on the robot
@@ -76,7 +79,8 @@ class PolicyNet(nn.Module):
         layers.append(nn.Linear(width, sum(self.counts)))
         self.body = nn.Sequential(*layers).to(DTYPE)
 
-    def features(self, x: torch.Tensor, t: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
+    def features(self, x: torch.Tensor | np.ndarray, t: torch.Tensor | np.ndarray,
+                 mode: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
         z = 2 * (torch.as_tensor(x, dtype=DTYPE) - self.x_lo) / (self.x_hi - self.x_lo) - 1
         zt = torch.cat([z, (torch.as_tensor(t).to(DTYPE) / self.horizon)[:, None]], dim=1)
         parts = [zt]
@@ -92,7 +96,7 @@ class PolicyNet(nn.Module):
 
     def logits(self, features: torch.Tensor) -> list[torch.Tensor]:
         """One block of logits per input dimension."""
-        return list(torch.split(self.body(features), self.counts, dim=1))
+        return list(torch.split(self.body(features), list(self.counts), dim=1))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, mode: torch.Tensor | None = None) -> torch.Tensor:
         """The continuous action: per input, the softmax mean of its grid points (inside U)."""
@@ -131,8 +135,8 @@ def train(net: PolicyNet, features: torch.Tensor, target: np.ndarray, *, epochs:
                 for group in opt.param_groups:
                     group["lr"] = learning_rate * max(0.1, 1 - step / total_steps)
             b = order[lo:lo + batch_size]
-            loss = sum(nn.functional.cross_entropy(block, per_dim[b, j])
-                       for j, block in enumerate(net.logits(features[b])))
+            loss = functools.reduce(operator.add, [nn.functional.cross_entropy(block, per_dim[b, j])
+                                                   for j, block in enumerate(net.logits(features[b]))])
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -364,6 +368,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     for k in range(K):
         if k > 0:
             t0 = time.perf_counter()
+            assert previous is not None  # set by the round before
             agreement = lift(net, problem, previous, epochs=lift_e, seed=sd + k, progress=progress)
             if data is not None:
                 imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd + k, progress=progress)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -51,7 +51,7 @@ class Interval:
 
     @property
     def width(self) -> np.ndarray:
-        return self.hi - self.lo
+        return np.asarray(self.hi - self.lo)
 
 
 def _down(x: np.ndarray, ulps: int = 1) -> np.ndarray:
@@ -121,10 +121,10 @@ def _contains_point(lo: np.ndarray, hi: np.ndarray, offset: float, period: float
     """Whether [lo, hi] contains offset + k*period for some integer k; errs towards True."""
     slack = 1e-12 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
     k = np.ceil((lo - slack - offset) / period)
-    return offset + k * period <= hi + slack
+    return np.asarray(offset + k * period <= hi + slack)
 
 
-def _periodic(a: Interval, fn, peak: float, trough: float) -> Interval:
+def _periodic(a: Interval, fn: Callable[[np.ndarray], np.ndarray], peak: float, trough: float) -> Interval:
     two_pi = 2.0 * math.pi
     flo, fhi = fn(a.lo), fn(a.hi)
     lo = np.where(_contains_point(a.lo, a.hi, trough, two_pi), -1.0, _down(np.minimum(flo, fhi), 2))
@@ -135,7 +135,7 @@ def _periodic(a: Interval, fn, peak: float, trough: float) -> Interval:
     return Interval(lo, hi)
 
 
-def _monotone(a: Interval, fn) -> Interval:
+def _monotone(a: Interval, fn: Callable[[np.ndarray], np.ndarray]) -> Interval:
     with np.errstate(over="ignore"):
         return _out(fn(a.lo), fn(a.hi), 2)
 

@@ -16,6 +16,7 @@ the box but outside the window is *dropped*: also failure, and reported (the lar
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -74,6 +75,7 @@ class Window:
     def radius_for(self, i: int, sigma: torch.Tensor) -> torch.Tensor:
         """The truncation radius along dimension i of pairs with standard deviations ``sigma``."""
         if self.cutoff_kind == "probability":
+            assert self.cutoff_probability is not None  # set with the kind, in from_model
             r = sigma * float(-ndtri(self.cutoff_probability / 2))
         else:
             r = torch.full_like(sigma, float(self.declared_radius[i]))
@@ -115,12 +117,13 @@ def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int],
     for i in dims:
         m = mean[:, i]
         lo, step, n, w = float(win.lo[i]), float(win.step[i]), int(win.counts[i]), int(win.width[i])
+        r: float | torch.Tensor
+        sd: float | torch.Tensor
         if sigma is None:
             r, sd = float(win.radius[i]), float(win.sigma[i])
         else:
-            sd = sigma[:, i]
-            r = win.radius_for(i, sd)
-            sd, r = sd[:, None], r  # broadcast over the window's cells below
+            r = win.radius_for(i, sigma[:, i])
+            sd = sigma[:, i, None]  # broadcast over the window's cells below
         # the first cell whose interior meets (m - r, m + r), robust to the rounding of the floor
         first = torch.floor((m - r - lo) / step)
         first = torch.where(lo + first * step > m - r, first - 1, first)
@@ -199,14 +202,14 @@ def _upper_over_sigma(near: torch.Tensor, far: torch.Tensor, s_lo: torch.Tensor,
         ratio = torch.where(near > 0, far / near.clamp(min=1e-300), torch.full_like(far, math.inf))
         star = torch.sqrt(((far ** 2 - near ** 2) / (2 * torch.log(ratio))).clamp(min=0.0))
         star = torch.where(torch.isfinite(star), star, s_lo)
-    best = None
-    for sd in (s_lo, s_hi, torch.minimum(torch.maximum(star, s_lo), s_hi)):
-        v = _phi_diff(near / sd, far / sd)
-        best = v if best is None else torch.maximum(best, v)
+    best = _phi_diff(near / s_lo, far / s_lo)
+    for sd in (s_hi, torch.minimum(torch.maximum(star, s_lo), s_hi)):
+        best = torch.maximum(best, _phi_diff(near / sd, far / sd))
     return best
 
 
-def _cell_upper(left, right, m_star, s_lo, s_hi):
+def _cell_upper(left: torch.Tensor, right: torch.Tensor, m_star: torch.Tensor, s_lo: torch.Tensor,
+                s_hi: torch.Tensor) -> torch.Tensor:
     """The greatest probability of [left, right] for the mean m_star and σ in [s_lo, s_hi]."""
     inside = (m_star >= left) & (m_star <= right)
     near = torch.where(m_star < left, left - m_star, m_star - right).clamp(min=0.0)
@@ -249,11 +252,9 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
         left = L + j.to(m_lo.dtype) * step
         right = L + (j + 1).to(m_lo.dtype) * step
         valid = (j < n) & (right > a[:, None]) & (left < b[:, None])
-        corners = None
-        for m in (lo_m, hi_m):
-            for sd in (sl, sh):
-                v = _phi_diff((left - m[:, None]) / sd[:, None], (right - m[:, None]) / sd[:, None])
-                corners = v if corners is None else torch.minimum(corners, v)
+        corners = functools.reduce(torch.minimum, [
+            _phi_diff((left - m[:, None]) / sd[:, None], (right - m[:, None]) / sd[:, None])
+            for m in (lo_m, hi_m) for sd in (sl, sh)])
         # every (mean, σ) keeps the cell in its truncation window: the narrowest window, at both ends
         held = (lo_m[:, None] > left - r_min[:, None]) & (hi_m[:, None] < right + r_min[:, None])
         peak = torch.minimum(torch.maximum((left + right) / 2, lo_m[:, None]), hi_m[:, None])
@@ -262,11 +263,8 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
         lo_p = torch.where(valid & held, corners * (1 - _WIDEN_REL) - _WIDEN_ABS, zero).clamp_(min=0.0)
         hi_p = torch.where(valid, upper * (1 + _WIDEN_REL) + _WIDEN_ABS, zero).clamp_(max=1.0)
         H = L + n * step
-        box_corners = None
-        for m in (lo_m, hi_m):
-            for sd in (sl, sh):
-                v = _phi_diff((L - m) / sd, (H - m) / sd)
-                box_corners = v if box_corners is None else torch.minimum(box_corners, v)
+        box_corners = functools.reduce(torch.minimum, [_phi_diff((L - m) / sd, (H - m) / sd)
+                                                       for m in (lo_m, hi_m) for sd in (sl, sh)])
         centre = torch.minimum(torch.maximum(torch.full_like(lo_m, (L + H) / 2), lo_m), hi_m)
         box_upper = _cell_upper(torch.full_like(lo_m, L), torch.full_like(lo_m, H), centre, sl, sh)
         in_lo.append((box_corners * (1 - _WIDEN_REL) - _WIDEN_ABS).clamp(min=0.0))

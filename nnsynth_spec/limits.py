@@ -25,7 +25,7 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
-from typing import TYPE_CHECKING, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Sequence, TypeVar
 
 from .diagnostics import ResourceError, Span
 
@@ -152,17 +152,24 @@ def chunk_elements(budget: int) -> int:
 # Sizes of the declarations
 
 
+_Decl = TypeVar("_Decl")
+
+
 def _grid_span(decl) -> Span | None:
     grid = getattr(decl, "grid", None)
     return (getattr(grid, "value_span", None) or getattr(grid, "span", None)) if grid is not None else \
         getattr(decl, "span", None)
 
 
-def _largest(decls: Sequence, counts: Sequence[int]) -> tuple[object | None, int]:
+def _largest(decls: Sequence[_Decl], counts: Sequence[int]) -> tuple[_Decl | None, int]:
     if not decls:
         return None, 1
     i = max(range(len(counts)), key=lambda j: counts[j])
     return decls[i], counts[i]
+
+
+def _name(decl: Any) -> str:
+    return str(getattr(decl, "name", "?"))
 
 
 def _dims_text(names: Sequence[str], counts: Sequence[int]) -> str:
@@ -188,13 +195,13 @@ def check_model(model: "Model") -> None:
         raise ResourceError(
             f"the grid has {N:,} cells ({_dims_text(model.state_names, cells)}), more than the "
             f"{MAX_CELLS:,} nnsynth works with", _grid_span(decl), code="E601",
-            hint=f"use a coarser step: '{decl.name}' alone has {c:,} cells")
+            hint=f"use a coarser step: '{_name(decl)}' alone has {c:,} cells")
     if A > MAX_ACTIONS:
         decl, c = _largest(model.inputs, inputs)
         raise ResourceError(
             f"the input grid has {A:,} points ({_dims_text(model.input_names, inputs)}), more than the "
             f"{MAX_ACTIONS:,} nnsynth works with", _grid_span(decl), code="E602",
-            hint=f"use a coarser input step: '{decl.name}' alone has {c:,} points")
+            hint=f"use a coarser input step: '{_name(decl)}' alone has {c:,} points")
     if N * A > MAX_PAIRS:
         decl, c = _largest(model.inputs, inputs)
         raise ResourceError(
@@ -320,10 +327,9 @@ class Geometry:
         u = tuple(i for i, (_, r) in enumerate(reads) if r)
         x = tuple(i for i, (_, r) in enumerate(reads) if not r)
         widths = tuple(_window_widths(model, counts))
-        keys: list[int] | None = []
-        if model.error is not None:
-            keys = None
-        else:
+        keys: list[int] | None = None
+        if model.error is None:
+            keys = []
             states, inputs = list(model.state_names), list(model.input_names)
             for i in u:
                 read = reads[i][0]
@@ -577,7 +583,7 @@ def synthesis_estimate(g: Geometry, pb: ProductBound, budget: int, *, exhaustive
 
 
 FREQUENCIES = 12  # guide.FREQUENCIES (the network's Fourier features)
-GUIDE_DEFAULTS = {"local_actions": 10, "hidden": (128, 128)}
+GUIDE_DEFAULTS: dict[str, Any] = {"local_actions": 10, "hidden": (128, 128)}
 
 
 def _guided_parts(g: Geometry, pb: ProductBound, local_actions: int | None, hidden: Sequence[int] | None,
@@ -713,6 +719,12 @@ class Plan:
     def peak(self) -> int:
         return max([e.peak for e in self.estimates] + [0])
 
+    @property
+    def bound(self) -> ProductBound:
+        """The product's bound, which :func:`plan_structure` always sets."""
+        assert self.product is not None, "a Plan's product is set by plan_structure"
+        return self.product
+
 
 def _over_budget(e: Estimate, budget: int, span: Span | None, hint: str) -> ResourceError:
     return ResourceError(f"{e.what} needs about {format_bytes(e.peak)} ({e.describe()}) but the memory "
@@ -765,11 +777,11 @@ def plan_run(model: "Model", spec: "Spec", budget: int, *, exhaustive: bool, loc
     if not exhaustive:
         local_actions = local_actions or settings.get("local_actions")
         hidden = hidden or settings.get("hidden")
-    synth = synthesis_estimate(g, plan.product, budget, exhaustive=exhaustive, local_actions=local_actions,
+    synth = synthesis_estimate(g, plan.bound, budget, exhaustive=exhaustive, local_actions=local_actions,
                                hidden=hidden)
     plan.estimates.append(check_budget(synth, budget, cells_span(model), _synthesis_hint(model, spec) + (
         "" if exhaustive else ", or fewer --local-actions")))
-    cert = certificate_estimate(model, spec, plan.product, refine=refine, samples=samples, g=g)
+    cert = certificate_estimate(model, spec, plan.bound, refine=refine, samples=samples, g=g)
     cert.peak += synth.kept  # the synthesis result stays while its certificate is derived
     cert.parts["the synthesis result"] = synth.kept
     # the grid (its cells and their windows) is what the interval bound's size follows: point at it
@@ -794,7 +806,7 @@ def plan_certificate(model: "Model", spec: "Spec", budget: int, *, refine: int, 
     check_samples(samples, samples_span, option="monte_carlo.samples", hint=EDITED_HINT)
     check_refine(model, refine, refine_span, option="interval.refine", hint=EDITED_HINT)
     plan = plan_structure(model, spec, budget)
-    cert = certificate_estimate(model, spec, plan.product, refine=refine, samples=samples)
+    cert = certificate_estimate(model, spec, plan.bound, refine=refine, samples=samples)
     span = refine_span if refine > 1 and cert.parts.get(f"interval bound (refined {refine}x)", 0) >= \
         cert.parts.get("Monte Carlo", 0) else samples_span
     plan.estimates.append(check_budget(cert, budget, span, "verify re-derives the certificate's interval bound "
@@ -810,7 +822,7 @@ def plan_report(model: "Model", spec: "Spec", budget: int, *, trajectories: int)
                   hint="draw a few dozen --trajectories (the default, 30, shows the closed loop's spread)")
     plan = plan_structure(model, spec, budget, floor=False)
     g = Geometry.of(model)
-    entries = spec.horizon * plan.product.widest * g.N
+    entries = spec.horizon * plan.bound.widest * g.N
     parts = {"labels": labelling_peak(g.N, g.n), "controller": 12 * entries + 8 * g.N * F8,
              "trajectories": monte_carlo_bytes(trajectories, spec.horizon, g.n, g.m, len(spec.regions))
              + bounds_peak(g.N, g.n)}
@@ -840,14 +852,14 @@ def plan_export(model: "Model", spec: "Spec", budget: int, *, actions_per_cell: 
     plan = plan_structure(model, spec, budget, floor=False)
     g = Geometry.of(model)
     K = g.A if actions_per_cell is None else actions_per_cell
-    states, choices, transitions = export_sizes(g, plan.product, K)
+    states, choices, transitions = export_sizes(g, plan.bound, K)
     hint = ("export a controller's Markov chain (--controller CERT) or a guided run's windows (--actions "
             "guided), or use fewer cells, input points or a shorter horizon")
     if transitions > MAX_EXPORT_TRANSITIONS:  # (which also keeps choice x state keys within int64)
         raise ResourceError(f"the export would have {states:,} states, {choices:,} choices and up to "
                             f"{transitions:,} transitions, more than the {MAX_EXPORT_TRANSITIONS:,} nnsynth "
                             "writes", cells_span(model), code="E608", hint=hint)
-    plan.estimates.append(check_budget(export_estimate(g, plan.product, K), budget, cells_span(model),
+    plan.estimates.append(check_budget(export_estimate(g, plan.bound, K), budget, cells_span(model),
                                        hint + f", or {MEMORY_HINT}"))
     if output is not None:
         size = export_file_bytes(states, choices, transitions)

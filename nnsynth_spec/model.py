@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterable, Mapping, Sized
 import numpy as np
 
 from . import expr as E
-from .diagnostics import Collector, DiagnosticWarning, DomainError, ModelError, Source, Span, did_you_mean
+from .diagnostics import Collector, DiagnosticWarning, DomainError, ModelError, Source, Span, at_line, did_you_mean
 from .interval import Interval, enclose
 from .numeric import to_numpy, to_torch
 from .syntax import (
@@ -260,7 +260,8 @@ def _check_grid(v: VariableDecl, out: Collector) -> None:
         return
     if v.role == "input" and g.kind == "cells":
         out.error(f"inputs are grid points, not cells: '{v.name}' cannot use 'cells'", g.span, code="E207",
-                  hint=f"write 'points {E.format_number(g.value + 1)}' (cells + 1) or 'step {f'{width / g.value:.6g}' if g.value > 0 else 'S'}'")
+                  hint=f"write 'points {E.format_number(g.value + 1)}' (cells + 1) or "
+                       f"'step {f'{width / g.value:.6g}' if g.value > 0 else 'S'}'")
         return
     if v.role == "state" and g.kind == "points":
         out.error(f"states are divided into cells, not points: '{v.name}' cannot use 'points'", g.span,
@@ -365,9 +366,9 @@ def check_expression(expr: E.Expr, allowed: Mapping[str, str], out: Collector, *
 # The checks
 
 
-def _first_and_duplicates(decls: list, what: str, out: Collector, code: str = "E211"):
+def _first_and_duplicates(decls: list[Any], what: str, out: Collector, code: str = "E211") -> Any:
     for d in decls[1:]:
-        out.error(f"{what} is given twice (first at line {decls[0].span.line})", d.span, code=code,
+        out.error(f"{what} is given twice (first at {at_line(decls[0].span)})", d.span, code=code,
                   hint="keep one")
     return decls[0] if decls else None
 
@@ -439,6 +440,11 @@ def _check_data_file(model_dir: Path, path: str, span: Span | None, required: li
                   hint="the header must name: " + ",".join(required))
 
 
+def _largest(v: str | float | tuple[float, ...]) -> float:
+    """The largest number of a checked int, seed or ints guide value."""
+    return float(max(v)) if isinstance(v, tuple) else float(v)
+
+
 def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Collector) -> None:
     seen: dict[str, GuideEntry] = {}
     for e in block.entries:
@@ -447,7 +453,7 @@ def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Co
                       hint=did_you_mean(e.key, GUIDE_KEYS, otherwise="keys: " + ", ".join(GUIDE_KEYS)))
             continue
         if e.key in seen:
-            out.error(f"guide key '{e.key}' is given twice (first at line {seen[e.key].span.line})",
+            out.error(f"guide key '{e.key}' is given twice (first at {at_line(seen[e.key].span)})",
                       e.key_span, code="E252", hint="keep one")
             continue
         seen[e.key] = e
@@ -463,9 +469,9 @@ def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Co
         cap = MAX_SEED if kind == "seed" else MAX_COUNT
         if not ok:
             out.error(f"guide key '{e.key}' takes {description}", e.value_span, code="E251")
-        elif kind in ("int", "seed", "ints") and max(v if isinstance(v, tuple) else (v,)) > cap:
+        elif kind in ("int", "seed", "ints") and _largest(v) > cap:
             out.error(f"guide key '{e.key}' takes at most {cap}, not "
-                      f"{E.format_number(max(v if isinstance(v, tuple) else (v,)))}", e.value_span, code="E107",
+                      f"{E.format_number(_largest(v))}", e.value_span, code="E107",
                       hint=f"guide counts are at most {MAX_COUNT} (10^6), a seed at most 2^32 - 1")
         elif kind == "path":
             _check_data_file(model_dir, str(v), e.value_span, columns, "expert", out)
@@ -487,7 +493,8 @@ def build_model(file: ModelFile) -> Model:
 
     # names: reserved words, then uniqueness across const/state/input
     declared: dict[str, Any] = {}
-    for d in sorted([*constants, *variables], key=lambda d: (d.span.line, d.span.column)):
+    named: list[ConstDecl | VariableDecl] = [*constants, *variables]
+    for d in sorted(named, key=lambda d: (d.span.line, d.span.column) if d.span is not None else (0, 0)):
         role = "constant" if isinstance(d, ConstDecl) else d.role
         if d.name in RESERVED:
             kind = "function name" if d.name in E.FUNCTIONS else "keyword"
@@ -495,7 +502,7 @@ def build_model(file: ModelFile) -> Model:
                       hint=f"choose another name, e.g. '{d.name}_'")
         elif d.name in declared:
             first = declared[d.name]
-            out.error(f"'{d.name}' is already declared (line {first.span.line})", d.name_span, code="E202",
+            out.error(f"'{d.name}' is already declared ({at_line(first.span)})", d.name_span, code="E202",
                       hint="names are unique across const, state and input")
         else:
             declared[d.name] = d
@@ -559,7 +566,7 @@ def build_model(file: ModelFile) -> Model:
         by_target: dict[str, Equation] = {}
         for eq in dynamics_block.equations:
             if eq.target in by_target:
-                out.error(f"'{eq.target}' has two equations (first at line {by_target[eq.target].span.line})",
+                out.error(f"'{eq.target}' has two equations (first at {at_line(by_target[eq.target].span)})",
                           eq.target_span, code="E215", hint="keep one")
                 continue
             if eq.target not in state_set:

@@ -116,7 +116,7 @@ def to_torch(expr: Expr, arg_names: Sequence[str],
         args = list(tensors)
         out = body(args)
         if args:
-            shape = torch.broadcast_shapes(*(a.shape for a in args))
+            shape = torch.Size(np.broadcast_shapes(*(tuple(a.shape) for a in args)))
             out = out.expand(shape) if out.shape != shape else out
         return out
 

@@ -85,7 +85,7 @@ class Product:
                 for ms in masks]
         width = max(len(r) for r in rows)
         table = np.array([r + [r[0]] * (width - len(r)) for r in rows], dtype=np.int64)
-        return table[group]
+        return np.asarray(table[group])
 
     def initial_table(self, labelling: Labelling) -> np.ndarray:
         """Rows of layer 0 that a trace starting in each cell can be in after reading x_0."""

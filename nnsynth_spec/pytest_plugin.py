@@ -57,7 +57,8 @@ def _load_manifest(path: Path) -> list[dict[str, Any]]:
         if unknown or missing:
             raise pytest.UsageError(f"{path}: check {i + 1}: " + "; ".join(
                 ([f"unknown keys {', '.join(sorted(unknown))}"] if unknown else [])
-                + ([f"missing {', '.join(sorted(missing))}"] if missing else [])) + f" (keys: {', '.join(sorted(KEYS))})")
+                + ([f"missing {', '.join(sorted(missing))}"] if missing else []))
+                + f" (keys: {', '.join(sorted(KEYS))})")
         if c.get("mode", "guided") not in ("guided", "exhaustive"):
             raise pytest.UsageError(f"{path}: check {i + 1}: mode is guided or exhaustive")
     return checks
@@ -80,7 +81,7 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
 
 
 class _Item(pytest.Item):
-    def repr_failure(self, excinfo, style=None):  # type: ignore[override]
+    def repr_failure(self, excinfo, style=None):
         if isinstance(excinfo.value, NnsynthFailure):
             return str(excinfo.value)
         from .diagnostics import Diagnostic

@@ -19,14 +19,15 @@ from typing import Any, Callable, ContextManager, Sequence
 import numpy as np
 
 from .abstraction import refined
+from .bellman import Problem
 from .bound import interval_bound
 from .diagnostics import ResourceError
-from .engine import Problem
+from .guide import GuidedResult
 from .limits import MAX_REFINE, cells_span, plan_run
 from .model import Model
 from .product_abstraction import Leaves, ProductAbstraction, build_abstraction
 from .spec import Spec
-from .synthesis import synthesize
+from .synthesis import best_of, synthesize
 
 DEFAULT_MAX_CELLS = 10_000  # --refine auto refines no further than this many cells (--max-cells)
 
@@ -74,7 +75,8 @@ def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, m
     p, everywhere = spec.threshold.p, spec.threshold.everywhere
     tried: list[dict] = []
     chosen: Refined | None = None
-    stopped_by = "--refine" if len(levels) == 1 else f"the cell budget ({model.n_cells * levels[-1] ** len(model.states)} cells at K = {levels[-1]})"
+    stopped_by = ("--refine" if len(levels) == 1
+                  else f"the cell budget ({model.n_cells * levels[-1] ** len(model.states)} cells at K = {levels[-1]})")
     for level, K in enumerate(levels):
         fine_model, fine_spec = refined(model, spec, K)
         if K > 1 and budget is not None:
@@ -98,7 +100,7 @@ def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, m
         with phase("interval bound" + where):
             t0 = time.perf_counter()
             ab = problem.abstraction
-            v_lo, plain = interval_bound(ab, getattr(result, "result", result).controller, progress, max_memory)
+            v_lo, plain = interval_bound(ab, best_of(result).controller, progress, max_memory)
             seconds = time.perf_counter() - t0
         del problem  # its tables and transition cache before the next level (limits.plan_run)
         mask = ab.init_mask
@@ -182,7 +184,7 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
         with phase("synthesis" + where):
             result = synthesize(lattice_model, lattice_spec, mode, device=device, max_memory=max_memory,
                                 progress=progress, problem=problem, objective=objective, **options)
-        best = getattr(result, "result", result)
+        best = best_of(result)
         with phase("interval bound" + where):
             t0 = time.perf_counter()
             controller = expand(best.controller, leaves.owner)
@@ -210,7 +212,8 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
         chosen = choose_splits(leaves, gap, max_cells - leaves.n_leaves, n)
         if chosen.size == 0:
             stopped_by = ("the finest lattice (every leaf with a gap is one lattice cell)"
-                          if leaves.n_leaves + 2 ** n - 1 <= max_cells else f"the cell budget (--max-cells {max_cells})")
+                          if leaves.n_leaves + 2 ** n - 1 <= max_cells
+                          else f"the cell budget (--max-cells {max_cells})")
             break
         leaves = leaves.split(lattice.grid, chosen)
     # the result on the certificate's grid: the controller per lattice cell, V there
@@ -218,7 +221,7 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
     on_lattice = dataclasses.replace(
         best, cells=int(lattice.n_cells), v_init=v_lattice, init_mask=mask, controller=controller,
         candidates=None if cand is None else np.asarray(cand)[:, leaves.owner], weights=None)
-    if result is not best:  # a guided result: the same history, the best round on the lattice
+    if isinstance(result, GuidedResult):  # the same history, the best round on the lattice
         result = dataclasses.replace(result, result=on_lattice)
     else:
         result = on_lattice

@@ -170,7 +170,8 @@ def _sliced(values: np.ndarray, grid: UniformGrid, sl: Slice) -> np.ndarray:
 
 def _region_masks(spec: Spec, model: Model, grid: UniformGrid, sl: Slice, resolution: int = 300):
     """Membership of each region on a fine mesh of the shown plane (others at the held cells' centres)."""
-    i, j = sl.dims  # type: ignore[misc]
+    assert len(sl.dims) == 2, "regions are drawn on a plane of two state dimensions"
+    i, j = sl.dims
     centre = grid.centres(np.array([0]))[0].copy()
     for d, k in sl.held.items():
         e = grid.edges(d)
@@ -199,7 +200,7 @@ def _heatmaps(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, v: np.ndar
         ax.legend(loc="lower right", fontsize=8)
         return Figure("Value functions", "V and V_lo per cell of the synthesis grid" + (f" ({where})" if where else ""),
                       _png(fig))
-    i, j = sl.dims  # type: ignore[misc]
+    i, j = sl.dims
     ex, ey = grid.edges(i), grid.edges(j)
     X, Y, regions = _region_masks(spec, model, grid, sl)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), constrained_layout=True)
@@ -220,7 +221,8 @@ def _heatmaps(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, v: np.ndar
                   + "; region outlines in colour.", _png(fig))
 
 
-def _trajectory_figures(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, ro, success: np.ndarray) -> list[Figure]:
+def _trajectory_figures(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, ro,
+                        success: np.ndarray) -> list[Figure]:
     import matplotlib.pyplot as plt
 
     figs = []
@@ -232,7 +234,7 @@ def _trajectory_figures(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, 
         return ro.left_at[k] + 1 if ro.left_at[k] >= 0 else H + 1
 
     if len(sl.dims) == 2:
-        i, j = sl.dims  # type: ignore[misc]
+        i, j = sl.dims
         X, Y, regions = _region_masks(spec, model, grid, sl)
         fig, ax = plt.subplots(figsize=(6, 5.4))
         for k, (name, mask) in enumerate(regions):
@@ -251,7 +253,8 @@ def _trajectory_figures(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, 
         ax.set_ylabel(model.states[j].name)
         figs.append(Figure("Closed-loop trajectories", f"{n} trajectories of the continuous closed loop from "
                            "uniform initial states of init (dots): green satisfy the spec, red do not"
-                           + (f"; projected onto {model.states[i].name}, {model.states[j].name}" if grid.dim > 2 else ""),
+                           + (f"; projected onto {model.states[i].name}, {model.states[j].name}"
+                              if grid.dim > 2 else ""),
                            _png(fig)))
     dims = grid.dim
     cols = min(dims, 3)
@@ -396,7 +399,8 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
         ("Synthesis", [("mode", _fmt(data["synthesis"].get("mode"))),
                        ("objective", {"centre": "centre: maximises V, the abstraction's value",
                                       "robust": "robust: maximises V_lo, the sound bound"}.get(
-                                          data["synthesis"].get("objective"), _fmt(data["synthesis"].get("objective")))),
+                                          data["synthesis"].get("objective"),
+                                          _fmt(data["synthesis"].get("objective")))),
                        ("grid", f"the model's grid refined {data['interval']['refine']}x per dimension"
                                 if data["interval"]["refine"] > 1 else "the model's grid"),
                        ("refinement", _refinement_text(data["synthesis"].get("refinement"))),
@@ -404,10 +408,13 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
                        ("settings", _fmt(data["synthesis"].get("settings") or {})),
                        ("seconds", _fmt(data["synthesis"].get("seconds")))]),
         ("Margin (paper, Theorem 1)", [
-            ("λ (cell diameter)", f"{m['lambda']:.6g}"), ("H", str(m["horizon"])), ("𝒜 (measure of X)", f"{m['measure']:.6g}"),
+            ("λ (cell diameter)", f"{m['lambda']:.6g}"), ("H", str(m["horizon"])),
+            ("𝒜 (measure of X)", f"{m['measure']:.6g}"),
             ("L_f", _lipschitz_text(m)),
-            ("L_τ", _fmt_value(m["l_tau"])), ("ς = λ·H·𝒜·L_τ", _fmt_value(m["value"]) + (" — vacuous (≥ 1)" if m["vacuous"] else "")),
-            ("needed λ", _fmt_value(m["needed_lambda"], ".3g") + (f" (about {m['needed_cells']:.3g} cells)" if m["needed_cells"] else "")),
+            ("L_τ", _fmt_value(m["l_tau"])),
+            ("ς = λ·H·𝒜·L_τ", _fmt_value(m["value"]) + (" — vacuous (≥ 1)" if m["vacuous"] else "")),
+            ("needed λ", _fmt_value(m["needed_lambda"], ".3g")
+             + (f" (about {m['needed_cells']:.3g} cells)" if m["needed_cells"] else "")),
             ("verdict", ("holds: " if m["verdict"] else "fails: ") + m["reason"])]),
         ("Sound interval bound", [
             ("grid", f"the synthesis grid: the model's, each cell split {iv['refine']} ways per dimension"
@@ -420,7 +427,8 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
     if mc["samples"]:
         sections.append(("Monte Carlo", [("samples, seed", f"{mc['samples']}, {mc['seed']}"),
                                          ("successes", str(mc["successes"])),
-                                         ("interval", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] at {100 * mc['confidence']:.0f}%"),
+                                         ("interval", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] "
+                                                      f"at {100 * mc['confidence']:.0f}%"),
                                          ("V_lo over the sampled cells", _fmt(mc["v_lo_sample_mean"])),
                                          ("supports p", "yes" if mc["supports_threshold"] else "no")]))
     sections.append(("Provenance", [("tool", f"{data['tool']['name']} {data['tool']['version']}"),
@@ -461,13 +469,17 @@ def _judge(spec: Spec, automaton: Automaton, ro) -> np.ndarray:
 # Rendering
 
 _CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#1b1f24;line-height:1.45}
-h1{font-size:1.6em;margin-bottom:.2em}h2{font-size:1.2em;margin-top:1.8em;border-bottom:1px solid #d0d7de;padding-bottom:.2em}
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;\
+margin:2em auto;padding:0 1em;color:#1b1f24;line-height:1.45}
+h1{font-size:1.6em;margin-bottom:.2em}\
+h2{font-size:1.2em;margin-top:1.8em;border-bottom:1px solid #d0d7de;padding-bottom:.2em}
 .badge{display:inline-block;padding:.25em .7em;border-radius:1em;font-weight:600;color:#fff}
 .ok{background:#1a7f37}.no{background:#cf222e}
-table{border-collapse:collapse;margin:.6em 0;width:100%}td,th{border:1px solid #d0d7de;padding:.35em .6em;vertical-align:top;text-align:left}
+table{border-collapse:collapse;margin:.6em 0;width:100%}\
+td,th{border:1px solid #d0d7de;padding:.35em .6em;vertical-align:top;text-align:left}
 th{background:#f6f8fa;width:24%}figure{margin:1.4em 0}figure img{max-width:100%;border:1px solid #d0d7de}
-figcaption{font-size:.9em;color:#57606a}.warn{background:#fff8c5;border:1px solid #d4a72c;padding:.5em .8em;border-radius:4px}
+figcaption{font-size:.9em;color:#57606a}\
+.warn{background:#fff8c5;border:1px solid #d4a72c;padding:.5em .8em;border-radius:4px}
 code{font-family:ui-monospace,monospace}
 """
 
@@ -478,7 +490,8 @@ window.addEventListener('load', function () {
   var imgs = document.querySelectorAll('figure img'), ok = 0;
   imgs.forEach(function (img) {
     if (img.complete && img.naturalWidth > 0) { ok += 1; }
-    else { var p = document.createElement('p'); p.className = 'warn'; p.textContent = 'This plot failed to load.'; img.after(p); }
+    else { var p = document.createElement('p'); p.className = 'warn'; \
+p.textContent = 'This plot failed to load.'; img.after(p); }
   });
   document.body.setAttribute('data-plots-loaded', ok + '/' + imgs.length);
 });

@@ -11,13 +11,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from . import expr as E
 from . import formula as L
-from .diagnostics import Collector, DiagnosticWarning, Source, Span, SpecError
+from .diagnostics import Collector, DiagnosticWarning, Source, Span, SpecError, at_line
 from .model import Model, check_expression, listing, suggest_name
 from .numeric import to_numpy
 from .syntax import (
@@ -47,7 +47,7 @@ class HalfSpace:
 
     def holds(self, x: np.ndarray) -> np.ndarray:
         lhs = np.asarray(x, dtype=np.float64) @ np.asarray(self.coefficients)
-        return lhs < self.bound if self.strict else lhs <= self.bound
+        return np.asarray(lhs < self.bound if self.strict else lhs <= self.bound)
 
 
 @dataclass(frozen=True)
@@ -237,9 +237,9 @@ def _check_formula_atoms(f: L.Formula, regions: Sequence[str], out: Collector, w
     L.walk(f, visit)
 
 
-def _single(items: list, what: str, out: Collector):
+def _single(items: list[Any], what: str, out: Collector) -> Any:
     for d in items[1:]:
-        out.error(f"{what} is given twice (first at line {items[0].span.line})", d.span, code="E318",
+        out.error(f"{what} is given twice (first at {at_line(items[0].span)})", d.span, code="E318",
                   hint="keep one")
     return items[0] if items else None
 
@@ -266,7 +266,7 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
                       hint=f"choose another name, e.g. '{r.name.lower()}_region'")
             continue
         if r.name in seen:
-            out.error(f"region '{r.name}' is already declared (line {seen[r.name].span.line})", r.name_span,
+            out.error(f"region '{r.name}' is already declared ({at_line(seen[r.name].span)})", r.name_span,
                       code="E302", hint="region names are unique")
             continue
         seen[r.name] = r
@@ -347,9 +347,9 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
     out.raise_if_any()
 
     used = L.atoms(require.formula) | (L.atoms(init.formula) if init is not None else set())
-    for r in regions:
-        if r.name not in used:
-            out.warn(f"region '{r.name}' is not used by the formula or init", r.span, code="W301")
+    for region in regions:
+        if region.name not in used:
+            out.warn(f"region '{region.name}' is not used by the formula or init", region.span, code="W301")
 
     return Spec(
         regions=tuple(regions), formula=require.formula, horizon=resolved_horizon,
@@ -375,7 +375,7 @@ def _unknown_state(name: str, span: Span | None, states: list[str], inputs: set[
     out.error(f"unknown state '{name}' (model {model.name})", span, code="E303", hint=hint)
 
 
-def _warn_outside(region: Region, model: Model, out: Collector, by_name: dict | None = None) -> None:
+def _warn_outside(region: Region, model: Model, out: Collector, by_name: dict[str, Any] | None = None) -> None:
     """Warn about a box region that misses the state space entirely (a likely unit mistake)."""
     by_name = by_name if by_name is not None else {s.name: s for s in model.states}
     for c in region.constraints:

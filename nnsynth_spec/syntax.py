@@ -13,7 +13,7 @@ import math
 import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Union
+from typing import Any, Callable, Union
 
 from lark import Lark, Token, Transformer, Tree, v_args
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, VisitError
@@ -281,7 +281,7 @@ def _next_steps(children: list) -> int:
     if not isinstance(number, Tree) or number.data != "expr__positive":
         return 1
     try:
-        k = float(number.children[0])
+        k = float(str(number.children[0]))
     except (ValueError, IndexError):
         return 1
     return int(k) if math.isfinite(k) and k == int(k) and 1 <= k <= MAX_COUNT else 1
@@ -313,9 +313,9 @@ class _DepthTree(Tree):
 def _position(item: Any, end: bool = False) -> tuple[int, int, int] | None:
     """(line, column, offset) where a child tree or token starts (or ends)."""
     if isinstance(item, Token):
-        if end:
-            return (item.end_line, item.end_column, item.end_pos) if item.end_line is not None else None
-        return (item.line, item.column, item.start_pos)
+        where = (item.end_line, item.end_column, item.end_pos) if end else (item.line, item.column, item.start_pos)
+        line, column, offset = where
+        return None if line is None or column is None or offset is None else (line, column, offset)
     if isinstance(item, Tree) and not item.meta.empty:
         m = item.meta
         return (m.end_line, m.end_column, m.end_pos) if end else (m.line, m.column, m.start_pos)
@@ -375,9 +375,10 @@ def _too_deep(exc: _TooDeep, source: Source) -> SyntaxDiagnostic:
 
 
 def _tok_span(source: Source, tok: Token) -> Span:
-    end_line = tok.end_line if tok.end_line is not None else tok.line
-    end_col = tok.end_column if tok.end_column is not None else tok.column + len(tok)
-    return Span(source, tok.line, tok.column, end_line, end_col)
+    line, col = tok.line or 1, tok.column or 1  # the parser's tokens always carry their position
+    end_line = tok.end_line if tok.end_line is not None else line
+    end_col = tok.end_column if tok.end_column is not None else col + len(tok)
+    return Span(source, line, col, end_line, end_col)
 
 
 def _meta_span(source: Source, meta: Any) -> Span | None:
@@ -445,7 +446,8 @@ class _Builder(Transformer):
     def expr__name(self, meta: Any, items: list) -> E.Expr:
         return E.Name(str(items[0]), span=self._s(meta))
 
-    def _bin(op: str):  # noqa: N805 - a small factory for the four arithmetic rules
+    @staticmethod
+    def _bin(op: str) -> Callable[..., E.Expr]:  # a small factory for the five arithmetic rules
         @v_args(meta=True)
         def rule(self: "_Builder", meta: Any, items: list) -> E.Expr:
             return E.BinOp(op, items[0], items[1], span=self._s(meta))
@@ -500,7 +502,8 @@ class _Builder(Transformer):
     def steps(self, meta: Any, items: list) -> tuple[Number, Span | None]:
         return (items[0], self._s(meta))
 
-    def _bool(cls):  # noqa: N805
+    @staticmethod
+    def _bool(cls: Callable[..., L.Formula]) -> Callable[..., L.Formula]:
         @v_args(meta=True)
         def rule(self: "_Builder", meta: Any, items: list) -> L.Formula:
             return cls(items[0], items[1], span=self._s(meta))
@@ -511,7 +514,8 @@ class _Builder(Transformer):
     implies = _bool(L.Implies)
     iff = _bool(L.Iff)
 
-    def _temporal2(cls):  # noqa: N805
+    @staticmethod
+    def _temporal2(cls: Callable[..., L.Formula]) -> Callable[..., L.Formula]:
         @v_args(meta=True)
         def rule(self: "_Builder", meta: Any, items: list) -> L.Formula:
             left, bounds, right = items
@@ -522,7 +526,8 @@ class _Builder(Transformer):
     release = _temporal2(L.Release)
     weak_until = _temporal2(L.WeakUntil)
 
-    def _temporal1(cls):  # noqa: N805
+    @staticmethod
+    def _temporal1(cls: Callable[..., L.Formula]) -> Callable[..., L.Formula]:
         @v_args(meta=True)
         def rule(self: "_Builder", meta: Any, items: list) -> L.Formula:
             bounds, arg = items
@@ -561,7 +566,8 @@ class _Builder(Transformer):
                                        f"number of steps, {MAX_COUNT}", n.span, code="E107",
                                        hint=f"steps, bounds and horizons are at most {MAX_COUNT} (10^6)")
         if lo.value > hi.value:
-            raise SyntaxDiagnostic(f"empty interval [{int(lo.value)},{int(hi.value)}]: the lower bound exceeds the upper",
+            raise SyntaxDiagnostic(f"empty interval [{int(lo.value)},{int(hi.value)}]: "
+                                   "the lower bound exceeds the upper",
                                    span, code="E103", hint=f"did you mean [{int(hi.value)},{int(lo.value)}]?")
         return L.Bounds(int(lo.value), int(hi.value), span=span)
 
@@ -578,7 +584,8 @@ class _ModelBuilder(_Builder):
     def constant(self, meta: Any, items: list) -> ConstDecl:
         return ConstDecl(str(items[0]), items[1], self._s(meta), self._t(items[0]))
 
-    def _variable(role: str):  # noqa: N805
+    @staticmethod
+    def _variable(role: str) -> Callable[..., VariableDecl]:
         @v_args(meta=True)
         def rule(self: "_ModelBuilder", meta: Any, items: list) -> VariableDecl:
             name, (lo, hi, range_span), grid = items
@@ -593,7 +600,8 @@ class _ModelBuilder(_Builder):
     def range(self, meta: Any, items: list) -> tuple[Number, Number, Span | None]:
         return (items[0], items[1], self._s(meta))
 
-    def _grid(kind: str):  # noqa: N805
+    @staticmethod
+    def _grid(kind: str) -> Callable[..., GridSpec]:
         @v_args(meta=True)
         def rule(self: "_ModelBuilder", meta: Any, items: list) -> GridSpec:
             return GridSpec(kind, items[0].value, self._s(meta), items[0].span)
@@ -617,7 +625,8 @@ class _ModelBuilder(_Builder):
     def value_list(self, items: list) -> tuple[bool, list[Number]]:
         return (True, list(items))
 
-    def _values(keyword: str):  # noqa: N805
+    @staticmethod
+    def _values(keyword: str) -> Callable[..., ValuesDecl]:
         @v_args(meta=True)
         def rule(self: "_ModelBuilder", meta: Any, items: list) -> ValuesDecl:
             kind, (is_list, numbers) = items
@@ -769,9 +778,10 @@ def _expected_text(parser: Lark, expected: set[str]) -> str:
 def _syntax_error(exc: UnexpectedInput, source: Source, parser: Lark, kind: str) -> SyntaxDiagnostic:
     text = source.text
     if isinstance(exc, UnexpectedCharacters):
-        char = text[exc.pos_in_stream]
+        pos = exc.pos_in_stream or 0  # the lexer always says where it stopped
+        char = text[pos]
         span = Span(source, exc.line, exc.column, exc.line, exc.column + 1)
-        hint = _character_hint(char, text, exc.pos_in_stream)
+        hint = _character_hint(char, text, pos)
         return SyntaxDiagnostic(f"unexpected character {char!r}", span, hint=hint, code="E100")
 
     expected = set(getattr(exc, "expected", None) or ())

@@ -24,3 +24,8 @@ def synthesize(model: Model, spec: Spec, mode: str = "guided", **options: Any) -
     if mode in ("exhaustive", "local"):
         return solve(model, spec, mode, **options)
     raise ValueError(f"synthesize: mode must be one of {', '.join(MODES)}, not {mode!r}")
+
+
+def best_of(result: SynthesisResult | GuidedResult) -> SynthesisResult:
+    """The synthesis result itself, or a guided loop's best round."""
+    return result.result if isinstance(result, GuidedResult) else result

@@ -56,7 +56,8 @@ EXACT_TOLERANCE = 1e-12  # V_lo and the margin: the same arithmetic, recomputed
 MAX_CERTIFICATE_BYTES = 16 << 20  # a certificate is a few kB; anything this large is not one
 MAX_JSON_DEPTH = 32  # the schema nests 4 levels deep
 FILE_NAMES = ("model", "spec", "controller", "expert", "error")
-SUFFIXES = {"model": ".nnm", "spec": ".ltl", "controller": ".npz", "expert": ".csv", "error": ".csv"}  # names of each kind
+SUFFIXES = {"model": ".nnm", "spec": ".ltl", "controller": ".npz", "expert": ".csv",
+            "error": ".csv"}  # names of each kind
 ARRAYS = ("controller", "layers", "v_init", "v_lo", "init_mask")
 PROVENANCE = ("tool.version", "created", "synthesis.seconds", "synthesis.settings", "synthesis.rounds",
               "synthesis.refinement", "margin.seconds",
@@ -239,7 +240,8 @@ def _iso_time(v: Any) -> str | None:
 
 _BOOL, _STR, _OBJ = _of(bool), _of(str), _of(dict)
 _SCHEMA: dict[str, Callable[[Any], str | None]] = {
-    "tool": _OBJ, "tool.name": lambda v: None if v == "nnsynth" else "is not \"nnsynth\"", "tool.version": _STR, "created": _iso_time, "files": _OBJ,
+    "tool": _OBJ, "tool.name": lambda v: None if v == "nnsynth" else "is not \"nnsynth\"", "tool.version": _STR,
+    "created": _iso_time, "files": _OBJ,
     "system": _OBJ, "threshold": _OBJ, "threshold.probability": _num(0, 1), "threshold.everywhere": _BOOL,
     "synthesis": _OBJ, "synthesis.mode": _STR, "synthesis.actions_per_cell": _int(1),
     "synthesis.objective": lambda v: None if v in ("centre", "robust") else "is not \"centre\" or \"robust\"",
@@ -305,11 +307,11 @@ def _schema_problems(data: dict) -> Iterable[tuple[str, str]]:
     settings = _lookup(data, "synthesis.settings")[1]
     if isinstance(settings, dict):
         for k, v in settings.items():
-            test = _SETTINGS.get(k)
-            if test is None:
+            check = _SETTINGS.get(k)
+            if check is None:
                 yield f"synthesis.settings.{k}", "is not a synthesis setting"
-            elif test(v):
-                yield f"synthesis.settings.{k}", test(v)  # type: ignore[misc]
+            elif (problem := check(v)) is not None:
+                yield f"synthesis.settings.{k}", problem
 
 
 # ---------------------------------------------------------------------------------------------
@@ -325,8 +327,8 @@ def default_roots(certificate: Path) -> tuple[Path, ...]:
 def resolve_file(folder: Path, entry: dict, name: str, roots: Sequence[Path]) -> Path:
     """The path a certificate's file entry names, when it may be read: relative to the certificate's
     folder; once links are resolved, inside one of ``roots`` or a file of its kind by name (a model
-    ``.nnm``, a spec ``.ltl``, a controller ``.npz``, data ``.csv``); and a regular file (never a device, a pipe or a folder).
-    Otherwise an InputFileError (E505) that says which rule it breaks."""
+    ``.nnm``, a spec ``.ltl``, a controller ``.npz``, data ``.csv``); and a regular file (never a device,
+    a pipe or a folder). Otherwise an InputFileError (E505) that says which rule it breaks."""
     given = entry["path"]
     hint = ("a certificate names its files relative to its own folder; outside its folder tree and the "
             "current directory's only files named like their kind (.nnm, .ltl, .npz, .csv) are read; pass "
@@ -454,18 +456,18 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
         if name not in files:
             continue
         try:
-            p = resolve_file(folder, files[name], name, roots)
+            found = resolve_file(folder, files[name], name, roots)
         except InputFileError as exc:
             if exc.code != "E001":
                 raise  # a file the rules forbid to read: refused, not a failed check
             v.add(f"file {name}", False, exc.message)
             continue
-        digest = sha256(p)
+        digest = sha256(found)
         if v.add(f"file {name}", digest == files[name]["sha256"],
-                 f"{_shown(p)}: sha256 matches" if digest == files[name]["sha256"] else
-                 f"{p} was changed since the certificate was written (sha256 {digest[:12]}..., "
+                 f"{_shown(found)}: sha256 matches" if digest == files[name]["sha256"] else
+                 f"{found} was changed since the certificate was written (sha256 {digest[:12]}..., "
                  f"certificate says {files[name]['sha256'][:12]}...)"):
-            resolved[name] = p
+            resolved[name] = found
     if not v.ok:  # a file missing or changed: nothing below can be re-derived from it
         return v
 

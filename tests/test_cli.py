@@ -159,8 +159,8 @@ def test_run_guided_is_the_default(tmp_path):
     import json
 
     model, spec = _tiny(tmp_path)
-    code, out, err = run(str(model), str(spec), "--json", "--iterations", "2", "--local-actions", "2", "--batch-size", "64",
-                         "--epochs", "5", "--seed", "3")
+    code, out, err = run(str(model), str(spec), "--json", "--iterations", "2", "--local-actions", "2",
+                         "--batch-size", "64", "--epochs", "5", "--seed", "3")
     assert code == 0, err
     s = json.loads(out)
     assert s["mode"] == "guided" and s["actions_per_cell"] == 2 and len(s["rounds"]) <= 2
@@ -219,8 +219,8 @@ def test_run_shows_phases_on_a_log_and_nothing_when_quiet(tmp_path):
     model, spec = _tiny(tmp_path)
     code, out, err = run(str(model), str(spec), "--exhaustive", "--mc", "200", "--no-report")
     assert code == 0
-    for phase in ("parse", "abstraction and automaton", "synthesis", "interval bound", "certificate (margin, Monte Carlo)",
-                  "writing"):
+    for phase in ("parse", "abstraction and automaton", "synthesis", "interval bound",
+                  "certificate (margin, Monte Carlo)", "writing"):
         assert f"] {phase}: done in " in err
     assert "time step 3/3" in err
     # the closing table

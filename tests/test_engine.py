@@ -168,7 +168,8 @@ def test_ties_go_to_the_lowest_action_index():
 
 def _plane_reach_avoid():
     model = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
-    return model, spec_from_text("region goal = x1 in [2, 3] & x2 in [1, 3]\nregion obst = x1 in [1, 2] & x2 in [0, 1]\n"
+    return model, spec_from_text("region goal = x1 in [2, 3] & x2 in [1, 3]\n"
+                                 "region obst = x1 in [1, 2] & x2 in [0, 1]\n"
                                  "require !obst U[0,3] goal\nprobability >= 0.5\n", model)
 
 

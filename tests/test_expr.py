@@ -66,7 +66,8 @@ def test_derivative_rules_by_hand():
     d = derivative(parse_expression("x^3 + 2*x"), "x")
     f = to_numpy(d, ["x"])
     assert f(2.0) == pytest.approx(3 * 4 + 2)
-    assert to_numpy(derivative(parse_expression("sin(x) * y"), "y"), ["x", "y"])(0.3, 5.0) == pytest.approx(math.sin(0.3))
+    assert (to_numpy(derivative(parse_expression("sin(x) * y"), "y"), ["x", "y"])(0.3, 5.0)
+            == pytest.approx(math.sin(0.3)))
     assert derivative(parse_expression("u^2"), "x") == Num(0)
 
 

@@ -89,7 +89,8 @@ def test_gradient_bound_holds(robot_gp):
     eps = 1e-5
     worst = 0.0
     for j in range(300):
-        J = np.stack([(gp.predict_numpy(z[[j]] + eps * np.eye(4)[i])[0] - gp.predict_numpy(z[[j]] - eps * np.eye(4)[i])[0])[0]
+        J = np.stack([(gp.predict_numpy(z[[j]] + eps * np.eye(4)[i])[0]
+                       - gp.predict_numpy(z[[j]] - eps * np.eye(4)[i])[0])[0]
                       / (2 * eps) for i in range(2)], 1)
         worst = max(worst, float(np.linalg.norm(J, 2)))
     assert worst <= bound
@@ -134,7 +135,8 @@ def test_per_pair_deviations_equal_to_sigma_change_nothing():
 BAD = [
     ("x1,x2,u1,u2,g_x1\n" + "0,0,0,0,0\n" * 6, "E241", "lacks the columns g_x2"),
     ("x1,x2,u1,u2,g_x1,g_x2\n" + "0,0,0,0,0,0\n" * 5 + "1,nan,0,0,0,0\n", "E243", "line 7: NaN or inf"),
-    ("x1,x2,u1,u2,g_x1,g_x2\n" + "0,0,0,0,0,0\n" * 5 + "1,abc,0,0,0,0\n", "E242", "line 7: a value that is not a number"),
+    ("x1,x2,u1,u2,g_x1,g_x2\n" + "0,0,0,0,0,0\n" * 5 + "1,abc,0,0,0,0\n", "E242",
+     "line 7: a value that is not a number"),
     ("x1,x2,u1,u2,g_x1,g_x2\n1,2,0,0,0.1,0.2\n2,1,0,0,0.1,0.2\n", "E244", "has 2 rows; a fit needs at least 5"),
 ]
 
@@ -169,7 +171,8 @@ def test_bad_gp_data_through_the_cli(tmp_path):
     (tmp_path / "e.csv").write_text("x,u,g_x\n1,0,nan\n" + "0,0,0\n" * 5)
     (tmp_path / "s.ltl").write_text("region a = x in [3, 4]\nrequire F[0,2] a\nprobability >= 0.5\n")
     err = io.StringIO()
-    code = main([str(tmp_path / "m.nnm"), str(tmp_path / "s.ltl"), "--out", str(tmp_path / "o")], out=io.StringIO(), err=err)
+    code = main([str(tmp_path / "m.nnm"), str(tmp_path / "s.ltl"), "--out", str(tmp_path / "o")],
+                out=io.StringIO(), err=err)
     assert code == 2 and "E243" in err.getvalue() and "Traceback" not in err.getvalue()
 
 

@@ -76,8 +76,10 @@ def test_benchmark_dynamics_agree(path):
 
     m = load_model(MODELS / path)
     rng = np.random.default_rng(0)
-    lo = np.array([s.lo for s in m.states]); hi = np.array([s.hi for s in m.states])
-    ulo = np.array([u.lo for u in m.inputs]); uhi = np.array([u.hi for u in m.inputs])
+    lo = np.array([s.lo for s in m.states])
+    hi = np.array([s.hi for s in m.states])
+    ulo = np.array([u.lo for u in m.inputs])
+    uhi = np.array([u.hi for u in m.inputs])
     x = rng.uniform(lo, hi, size=(1000, len(lo)))
     u = rng.uniform(ulo, uhi, size=(1000, len(ulo)))
     a = m.dynamics_numpy()(x, u)

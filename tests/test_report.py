@@ -39,7 +39,8 @@ def test_html_is_self_contained_with_every_section(cert_path):
     images = _images(page)
     titles = [f.title for f in report.figures]
     # an exhaustive run has no rounds, so no V_avg history
-    assert titles == ["Value functions", "Closed-loop trajectories", "States over time", "The specification's automaton"]
+    assert titles == ["Value functions", "Closed-loop trajectories", "States over time",
+                      "The specification's automaton"]
     assert len(images) == len(titles) and all(img[:8] == b"\x89PNG\r\n\x1a\n" and len(img) > 5000 for img in images)
     assert "http://" not in page and "https://" not in page  # nothing fetched from elsewhere
 
