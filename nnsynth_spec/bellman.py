@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from . import expr as E
 from . import limits
 from .diagnostics import DomainError, ModelError
+from .functions import derivative
 from .interval import Interval, enclose
 from .kernel import (
     IntervalKernel,
@@ -492,7 +493,7 @@ class CellImages:
         self.gradients: list[list[E.Expr | None]] = []
         for eq in m.dynamics:
             read = E.names(eq.expr)
-            self.gradients.append([E.simplify(E.derivative(eq.expr, s)) if s in read else None for s in self.states])
+            self.gradients.append([E.simplify(derivative(eq.expr, s)) if s in read else None for s in self.states])
         self.use_mean_value = True
 
     def enclose(self, cells: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

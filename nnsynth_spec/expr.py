@@ -1,65 +1,70 @@
-"""The expression AST of the model language: nodes, printing, simplification, derivatives.
+"""The expression AST of the model language: nodes, printing, structure, simplification.
 
 Expressions appear in dynamics, costs, constants and region constraints. They are trees of frozen
 dataclasses; spans never take part in equality, so a printed-and-reparsed tree equals the original.
-Compilation to numpy/torch lives in :mod:`nnsynth_spec.numeric`, interval enclosures in
+``Expr`` is the closed union of the five node types: code that dispatches on it matches every case
+and ends in ``assert_never`` (mypy checks that no case is missing). The functions a call may name,
+with their numpy, torch and interval rules and their derivatives, are the one table of
+:mod:`nnsynth_spec.functions`; compilation lives in :mod:`nnsynth_spec.numeric`, enclosures in
 :mod:`nnsynth_spec.interval`.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Union, cast
 
 from .diagnostics import Span
 
-# The functions of the language and their arities (docs/language.md, "Expressions").
-FUNCTIONS: Mapping[str, int] = {
-    "sin": 1, "cos": 1, "tan": 1, "exp": 1, "log": 1, "sqrt": 1, "abs": 1, "tanh": 1,
-    "min": 2, "max": 2, "clip": 3,
-}
-# Functions that only derivatives produce; users cannot write them.
-# ifpos(z, a, b) is a where z > 0, else b (the branch of min, max and clip).
-INTERNAL_FUNCTIONS: Mapping[str, int] = {"sign": 1, "ifpos": 3}
+if sys.version_info >= (3, 11):
+    from typing import assert_never as assert_never  # re-exported: numeric, interval, functions
+else:  # pragma: no cover - Python 3.10
+    from typing_extensions import assert_never as assert_never
 
 BINARY_OPERATORS = ("+", "-", "*", "/", "^")
 
 
 @dataclass(frozen=True)
-class Expr:
+class Node:
+    """What every expression node has: its span (never part of equality)."""
+
     span: Span | None = field(default=None, compare=False, repr=False, kw_only=True)
 
     def __str__(self) -> str:
-        return to_source(self)
+        return to_source(cast("Expr", self))
 
 
 @dataclass(frozen=True)
-class Num(Expr):
+class Num(Node):
     value: float
 
 
 @dataclass(frozen=True)
-class Name(Expr):
+class Name(Node):
     id: str
 
 
 @dataclass(frozen=True)
-class Neg(Expr):
+class Neg(Node):
     arg: Expr
 
 
 @dataclass(frozen=True)
-class BinOp(Expr):
+class BinOp(Node):
     op: str
     left: Expr
     right: Expr
 
 
 @dataclass(frozen=True)
-class Call(Expr):
+class Call(Node):
     func: str
     args: tuple[Expr, ...]
+
+
+Expr = Union[Num, Name, Neg, BinOp, Call]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -85,26 +90,27 @@ def to_source(expr: Expr) -> str:
 
 
 def _print(e: Expr, context: int) -> str:
-    if isinstance(e, Num):
-        if e.value < 0:  # only made by simplification; the parser reads -2 as Neg(Num(2))
-            return f"(-{format_number(-e.value)})" if context > _SUM else f"-{format_number(-e.value)}"
-        return format_number(e.value)
-    if isinstance(e, Name):
-        return e.id
-    if isinstance(e, Call):
-        return f"{e.func}({', '.join(_print(a, _SUM) for a in e.args)})"
-    if isinstance(e, Neg):
-        text = "-" + _print(e.arg, _UNARY)
-        return f"({text})" if context > _UNARY else text
-    if isinstance(e, BinOp):
-        level = _LEVEL[e.op]
-        if e.op == "^":  # right-associative; the base must be an atom
-            text = f"{_print(e.left, _ATOM)}^{_print(e.right, _UNARY)}"
-        else:
-            sep = f" {e.op} "
-            text = _print(e.left, level) + sep + _print(e.right, level + 1)
-        return f"({text})" if context > level else text
-    raise TypeError(f"not an expression: {e!r}")
+    match e:
+        case Num(value=value):
+            if value < 0:  # only made by simplification; the parser reads -2 as Neg(Num(2))
+                return f"(-{format_number(-value)})" if context > _SUM else f"-{format_number(-value)}"
+            return format_number(value)
+        case Name(id=name):
+            return name
+        case Call(func=func, args=args):
+            return f"{func}({', '.join(_print(a, _SUM) for a in args)})"
+        case Neg(arg=arg):
+            text = "-" + _print(arg, _UNARY)
+            return f"({text})" if context > _UNARY else text
+        case BinOp(op=op, left=left, right=right):
+            level = _LEVEL[op]
+            if op == "^":  # right-associative; the base must be an atom
+                text = f"{_print(left, _ATOM)}^{_print(right, _UNARY)}"
+            else:
+                text = _print(left, level) + f" {op} " + _print(right, level + 1)
+            return f"({text})" if context > level else text
+        case _:
+            assert_never(e)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -128,27 +134,34 @@ def walk(expr: Expr, visit: Callable[[Expr], None]) -> None:
 
 
 def children(expr: Expr) -> tuple[Expr, ...]:
-    if isinstance(expr, Neg):
-        return (expr.arg,)
-    if isinstance(expr, BinOp):
-        return (expr.left, expr.right)
-    if isinstance(expr, Call):
-        return expr.args
-    return ()
+    match expr:
+        case Num() | Name():
+            return ()
+        case Neg(arg=arg):
+            return (arg,)
+        case BinOp(left=left, right=right):
+            return (left, right)
+        case Call(args=args):
+            return args
+        case _:
+            assert_never(expr)
 
 
 def substitute(expr: Expr, mapping: Mapping[str, Expr]) -> Expr:
     """Replace names by expressions (used to inline constants)."""
-    if isinstance(expr, Name):
-        return mapping.get(expr.id, expr)
-    if isinstance(expr, Neg):
-        return Neg(substitute(expr.arg, mapping), span=expr.span)
-    if isinstance(expr, BinOp):
-        return BinOp(expr.op, substitute(expr.left, mapping), substitute(expr.right, mapping),
-                     span=expr.span)
-    if isinstance(expr, Call):
-        return Call(expr.func, tuple(substitute(a, mapping) for a in expr.args), span=expr.span)
-    return expr
+    match expr:
+        case Num():
+            return expr
+        case Name(id=name):
+            return mapping.get(name, expr)
+        case Neg(arg=arg):
+            return Neg(substitute(arg, mapping), span=expr.span)
+        case BinOp(op=op, left=left, right=right):
+            return BinOp(op, substitute(left, mapping), substitute(right, mapping), span=expr.span)
+        case Call(func=func, args=args):
+            return Call(func, tuple(substitute(a, mapping) for a in args), span=expr.span)
+        case _:
+            assert_never(expr)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -234,69 +247,3 @@ def simplify(expr: Expr) -> Expr:
         if _is(b, 0):
             return _num(1.0, expr.span)
     return BinOp(op, a, b, span=expr.span)
-
-
-# ---------------------------------------------------------------------------------------------
-# Symbolic differentiation
-
-
-def derivative(expr: Expr, var: str) -> Expr:
-    """d expr / d var, simplified. At the kinks of abs, min, max and clip the derivative takes one
-    side (through the internal ``sign`` and ``ifpos``); interval evaluation encloses both sides."""
-    return simplify(_d(expr, var))
-
-
-def _d(e: Expr, v: str) -> Expr:
-    if isinstance(e, Num):
-        return Num(0.0)
-    if isinstance(e, Name):
-        return Num(1.0 if e.id == v else 0.0)
-    if isinstance(e, Neg):
-        return Neg(_d(e.arg, v))
-    if isinstance(e, BinOp):
-        a, b = e.left, e.right
-        da, db = _d(a, v), _d(b, v)
-        if e.op in "+-":
-            return BinOp(e.op, da, db)
-        if e.op == "*":
-            return BinOp("+", BinOp("*", da, b), BinOp("*", a, db))
-        if e.op == "/":
-            return BinOp("/", BinOp("-", BinOp("*", da, b), BinOp("*", a, db)), BinOp("^", b, Num(2.0)))
-        # power: a constant exponent keeps the rule valid for negative bases
-        if v not in names(b):
-            return BinOp("*", BinOp("*", b, BinOp("^", a, BinOp("-", b, Num(1.0)))), da)
-        return BinOp("*", e, BinOp("+", BinOp("*", db, Call("log", (a,))),
-                                   BinOp("/", BinOp("*", b, da), a)))
-    if isinstance(e, Call):
-        f, args = e.func, e.args
-        x = args[0]
-        dx = _d(x, v)
-        if f == "sin":
-            return BinOp("*", Call("cos", (x,)), dx)
-        if f == "cos":
-            return Neg(BinOp("*", Call("sin", (x,)), dx))
-        if f == "tan":
-            return BinOp("*", BinOp("+", Num(1.0), BinOp("^", Call("tan", (x,)), Num(2.0))), dx)
-        if f == "exp":
-            return BinOp("*", Call("exp", (x,)), dx)
-        if f == "log":
-            return BinOp("/", dx, x)
-        if f == "sqrt":
-            return BinOp("/", dx, BinOp("*", Num(2.0), Call("sqrt", (x,))))
-        if f == "abs":
-            return BinOp("*", Call("sign", (x,)), dx)
-        if f == "tanh":
-            return BinOp("*", BinOp("-", Num(1.0), BinOp("^", Call("tanh", (x,)), Num(2.0))), dx)
-        if f == "sign":
-            return Num(0.0)
-        if f == "ifpos":
-            return Call("ifpos", (args[0], _d(args[1], v), _d(args[2], v)))
-        if f in ("min", "max"):
-            y = args[1]
-            dy = _d(y, v)
-            # min picks x where y - x > 0; max picks x where x - y > 0
-            z = BinOp("-", y, x) if f == "min" else BinOp("-", x, y)
-            return Call("ifpos", (z, dx, dy))
-        if f == "clip":
-            return _d(Call("min", (Call("max", (x, args[1])), args[2])), v)
-    raise TypeError(f"cannot differentiate {e!r}")

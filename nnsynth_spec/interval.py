@@ -16,12 +16,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Mapping
+from typing import Mapping
 
 import numpy as np
 
 from .diagnostics import DomainError
-from .expr import BinOp, Call, Expr, Name, Neg, Num, children, names, to_source
+from .expr import BinOp, Call, Expr, Name, Neg, Num, assert_never, children, names, to_source
+from .functions import BY_NAME
+from .functions import down as _down
+from .functions import up as _up
 from .numeric import to_numpy
 
 _INF = np.inf
@@ -52,18 +55,6 @@ class Interval:
     @property
     def width(self) -> np.ndarray:
         return np.asarray(self.hi - self.lo)
-
-
-def _down(x: np.ndarray, ulps: int = 1) -> np.ndarray:
-    for _ in range(ulps):
-        x = np.nextafter(x, -_INF)
-    return x
-
-
-def _up(x: np.ndarray, ulps: int = 1) -> np.ndarray:
-    for _ in range(ulps):
-        x = np.nextafter(x, _INF)
-    return x
 
 
 def _out(lo: np.ndarray, hi: np.ndarray, ulps: int = 1) -> Interval:
@@ -115,29 +106,6 @@ def _int_power(a: Interval, n: int) -> Interval:
     hi = np.where(a.lo >= 0, phi, np.where(a.hi <= 0, plo, np.maximum(plo, phi)))
     out = _out(lo, hi, 2)
     return Interval(np.maximum(out.lo, 0.0), out.hi)
-
-
-def _contains_point(lo: np.ndarray, hi: np.ndarray, offset: float, period: float) -> np.ndarray:
-    """Whether [lo, hi] contains offset + k*period for some integer k; errs towards True."""
-    slack = 1e-12 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
-    k = np.ceil((lo - slack - offset) / period)
-    return np.asarray(offset + k * period <= hi + slack)
-
-
-def _periodic(a: Interval, fn: Callable[[np.ndarray], np.ndarray], peak: float, trough: float) -> Interval:
-    two_pi = 2.0 * math.pi
-    flo, fhi = fn(a.lo), fn(a.hi)
-    lo = np.where(_contains_point(a.lo, a.hi, trough, two_pi), -1.0, _down(np.minimum(flo, fhi), 2))
-    hi = np.where(_contains_point(a.lo, a.hi, peak, two_pi), 1.0, _up(np.maximum(flo, fhi), 2))
-    wide = (a.hi - a.lo) >= two_pi
-    lo = np.where(wide, -1.0, np.maximum(lo, -1.0))
-    hi = np.where(wide, 1.0, np.minimum(hi, 1.0))
-    return Interval(lo, hi)
-
-
-def _monotone(a: Interval, fn: Callable[[np.ndarray], np.ndarray]) -> Interval:
-    with np.errstate(over="ignore"):
-        return _out(fn(a.lo), fn(a.hi), 2)
 
 
 def _is_constant(e: Expr, env: Mapping[str, Interval]) -> bool:
@@ -196,22 +164,24 @@ class _Enclosure:
         return results[0]
 
     def _node(self, e: Expr, args: list[Interval]) -> Interval:
-        if isinstance(e, Num):
-            return Interval.point(e.value)
-        if isinstance(e, Name):
-            if e.id in self.env:
-                return self.env[e.id]
-            if e.id in self.constants:
-                return Interval.point(self.constants[e.id])
-            raise KeyError(f"unbound name '{e.id}'")
-        if isinstance(e, Neg):
-            (a,) = args
-            return Interval(-a.hi, -a.lo)
-        if isinstance(e, BinOp):
-            return self.binop(e, args)
-        if isinstance(e, Call):
-            return self.call(e, args)
-        raise TypeError(f"not an expression: {e!r}")
+        match e:
+            case Num(value=value):
+                return Interval.point(value)
+            case Name(id=name):
+                if name in self.env:
+                    return self.env[name]
+                if name in self.constants:
+                    return Interval.point(self.constants[name])
+                raise KeyError(f"unbound name '{name}'")
+            case Neg():
+                (a,) = args
+                return Interval(-a.hi, -a.lo)
+            case BinOp():
+                return self.binop(e, args)
+            case Call():
+                return self.call(e, args)
+            case _:
+                assert_never(e)
 
     def binop(self, e: BinOp, args: list[Interval]) -> Interval:
         if e.op == "^":
@@ -268,58 +238,14 @@ class _Enclosure:
         return _out(np.minimum(a, b), np.maximum(a, b), 2)
 
     def call(self, e: Call, args: list[Interval]) -> Interval:
-        f = e.func
+        f = BY_NAME.get(e.func)
+        if f is None:
+            raise ValueError(f"unknown function {e.func}")
         a = args[0]
-        shape = np.broadcast_shapes(a.lo.shape, a.hi.shape)
-        if f == "sin":
-            return _periodic(a, np.sin, math.pi / 2, -math.pi / 2)
-        if f == "cos":
-            return _periodic(a, np.cos, 0.0, math.pi)
-        if f == "tan":
-            pole = _contains_point(a.lo, a.hi, math.pi / 2, math.pi) | ((a.hi - a.lo) >= math.pi)
-            if np.any(pole):
-                raise _domain_error(e.args[0], "tan has a pole (at pi/2 + k pi) in the range", a,
-                                    np.broadcast_to(pole, shape), "keep tan's argument inside (-pi/2, pi/2)")
-            return _monotone(a, np.tan)
-        if f == "exp":
-            out = _monotone(a, np.exp)
-            return Interval(np.maximum(out.lo, 0.0), out.hi)
-        if f == "log":
-            bad = a.lo <= 0
+        if f.domain is not None:
+            bad = f.domain.bad(a.lo, a.hi)
             if np.any(bad):
-                raise _domain_error(e.args[0], "log of a value that may be 0 or negative", a,
-                                    np.broadcast_to(bad, shape), "keep log's argument above 0")
-            return _monotone(a, np.log)
-        if f == "sqrt":
-            bad = a.lo < 0
-            if np.any(bad):
-                raise _domain_error(e.args[0], "sqrt of a value that may be negative", a,
-                                    np.broadcast_to(bad, shape), "keep sqrt's argument at or above 0")
-            out = _monotone(a, np.sqrt)
-            return Interval(np.maximum(out.lo, 0.0), out.hi)
-        if f == "tanh":
-            out = _monotone(a, np.tanh)
-            return Interval(np.maximum(out.lo, -1.0), np.minimum(out.hi, 1.0))
-        if f == "abs":
-            lo = np.where(a.lo >= 0, a.lo, np.where(a.hi <= 0, -a.hi, 0.0))
-            hi = np.maximum(np.abs(a.lo), np.abs(a.hi))
-            return Interval(lo, hi)
-        if f == "sign":
-            return Interval(np.sign(a.lo), np.sign(a.hi))
-        if f == "ifpos":
-            a_iv, b_iv = args[1], args[2]
-            pos, nonpos = a.lo > 0, a.hi <= 0
-            lo = np.where(pos, a_iv.lo, np.where(nonpos, b_iv.lo, np.minimum(a_iv.lo, b_iv.lo)))
-            hi = np.where(pos, a_iv.hi, np.where(nonpos, b_iv.hi, np.maximum(a_iv.hi, b_iv.hi)))
-            return Interval(lo, hi)
-        if f == "min":
-            b = args[1]
-            return Interval(np.minimum(a.lo, b.lo), np.minimum(a.hi, b.hi))
-        if f == "max":
-            b = args[1]
-            return Interval(np.maximum(a.lo, b.lo), np.maximum(a.hi, b.hi))
-        if f == "clip":
-            lo_b, hi_b = args[1], args[2]
-            m = Interval(np.maximum(a.lo, lo_b.lo), np.maximum(a.hi, lo_b.hi))
-            return Interval(np.minimum(m.lo, hi_b.lo), np.minimum(m.hi, hi_b.hi))
-        raise ValueError(f"unknown function {f}")
+                shape = np.broadcast_shapes(a.lo.shape, a.hi.shape)
+                raise _domain_error(e.args[0], f.domain.message, a, np.broadcast_to(bad, shape), f.domain.hint)
+        lo, hi = f.enclose(*[bound for iv in args for bound in (iv.lo, iv.hi)])
+        return Interval(lo, hi)

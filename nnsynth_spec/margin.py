@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import expr as E
 from .diagnostics import DomainError
+from .functions import derivative
 from .interval import Interval, enclose
 from .model import Model
 
@@ -109,7 +109,7 @@ def lipschitz_bound(model: Model) -> LipschitzBound:
         for j, s in enumerate(model.states):
             where = f"∂({eq.target}')/∂{s.name}"
             try:
-                d = E.derivative(eq.expr, s.name)
+                d = derivative(eq.expr, s.name)
                 iv = enclose(d, box, model.constant_values)
             except DomainError as exc:
                 return LipschitzBound(None, f"{where} cannot be bounded over X × U: {exc.message}")

@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterable, Mapping, Sized
 import numpy as np
 
 from . import expr as E
+from . import functions as F
 from .diagnostics import Collector, DiagnosticWarning, DomainError, ModelError, Source, Span, at_line, did_you_mean
 from .interval import Interval, enclose
 from .numeric import to_numpy, to_torch
@@ -42,7 +43,7 @@ KEYWORDS = frozenset({
     "model", "const", "state", "input", "in", "step", "cells", "points", "dynamics", "noise",
     "gaussian", "std", "variance", "cutoff", "probability", "radius", "error", "gp", "cost", "guide",
 })
-RESERVED = KEYWORDS | frozenset(E.FUNCTIONS) | frozenset(E.INTERNAL_FUNCTIONS)
+RESERVED = KEYWORDS | frozenset(F.FUNCTIONS) | frozenset(F.INTERNAL_FUNCTIONS)
 
 DEFAULT_CUTOFF_PROBABILITY = 1e-9  # docs/semantics.md, "Truncation"
 MAX_NOISE_STD = 1e100  # a standard deviation whose square and sums stay finite
@@ -342,18 +343,18 @@ def check_expression(expr: E.Expr, allowed: Mapping[str, str], out: Collector, *
 
     def visit(e: E.Expr) -> None:
         if isinstance(e, E.Name):
-            if e.id in E.FUNCTIONS:
+            if e.id in F.FUNCTIONS:
                 out.error(f"'{e.id}' is a function; call it with arguments: {e.id}(...)", e.span, code="E223")
             elif e.id not in allowed:
                 hint = extra_hint(e.id) or suggest_name(out, e.id, allowed, otherwise=(
                     f"{context} may use: {listing(allowed)}" if allowed else None))
                 out.error(f"unknown name '{e.id}' in {context}", e.span, code="E220", hint=hint)
         elif isinstance(e, E.Call):
-            arity = E.FUNCTIONS.get(e.func)
+            arity = F.FUNCTIONS.get(e.func)
             if arity is None:
                 out.error(f"unknown function '{e.func}'", _name_span(e), code="E221",
-                          hint=suggest_name(out, e.func, E.FUNCTIONS,
-                                            otherwise="functions: " + ", ".join(E.FUNCTIONS)))
+                          hint=suggest_name(out, e.func, F.FUNCTIONS,
+                                            otherwise="functions: " + ", ".join(F.FUNCTIONS)))
             elif len(e.args) != arity:
                 plural = "argument" if arity == 1 else "arguments"
                 out.error(f"{e.func} takes {arity} {plural}, got {len(e.args)}", e.span, code="E222",
@@ -497,7 +498,7 @@ def build_model(file: ModelFile) -> Model:
     for d in sorted(named, key=lambda d: (d.span.line, d.span.column) if d.span is not None else (0, 0)):
         role = "constant" if isinstance(d, ConstDecl) else d.role
         if d.name in RESERVED:
-            kind = "function name" if d.name in E.FUNCTIONS else "keyword"
+            kind = "function name" if d.name in F.FUNCTIONS else "keyword"
             out.error(f"'{d.name}' is a {kind} and cannot name a {role}", d.name_span, code="E201",
                       hint=f"choose another name, e.g. '{d.name}_'")
         elif d.name in declared:

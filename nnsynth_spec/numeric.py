@@ -12,49 +12,51 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .expr import BinOp, Call, Expr, Name, Neg, Num
+from .expr import BinOp, Call, Expr, Name, Neg, Num, assert_never
+from .functions import TABLE
 
 Fn = Callable[[Sequence[Any]], Any]
 
 
 def _build(expr: Expr, index: Mapping[str, int], constants: Mapping[str, float],
            ops: Mapping[str, Callable[..., Any]], literal: Callable[[float, Sequence[Any]], Any]) -> Fn:
-    if isinstance(expr, Num):
-        v = float(expr.value)
-        return lambda args: literal(v, args)
-    if isinstance(expr, Name):
-        if expr.id in index:
-            i = index[expr.id]
-            return lambda args: args[i]
-        if expr.id in constants:
-            c = float(constants[expr.id])
-            return lambda args: literal(c, args)
-        raise KeyError(f"unbound name '{expr.id}'")
-    if isinstance(expr, Neg):
-        f = _build(expr.arg, index, constants, ops, literal)
-        return lambda args: -f(args)
-    if isinstance(expr, BinOp):
-        a = _build(expr.left, index, constants, ops, literal)
-        b = _build(expr.right, index, constants, ops, literal)
-        op = ops[expr.op]
-        return lambda args: op(a(args), b(args))
-    if isinstance(expr, Call):
-        fs = [_build(arg, index, constants, ops, literal) for arg in expr.args]
-        fn = ops[expr.func]
-        if len(fs) == 1:
-            (f0,) = fs
-            return lambda args: fn(f0(args))
-        return lambda args: fn(*(f(args) for f in fs))
-    raise TypeError(f"not an expression: {expr!r}")
+    match expr:
+        case Num(value=value):
+            v = float(value)
+            return lambda args: literal(v, args)
+        case Name(id=name):
+            if name in index:
+                i = index[name]
+                return lambda args: args[i]
+            if name in constants:
+                c = float(constants[name])
+                return lambda args: literal(c, args)
+            raise KeyError(f"unbound name '{name}'")
+        case Neg(arg=arg):
+            f = _build(arg, index, constants, ops, literal)
+            return lambda args: -f(args)
+        case BinOp(op=op_name, left=left, right=right):
+            a = _build(left, index, constants, ops, literal)
+            b = _build(right, index, constants, ops, literal)
+            op = ops[op_name]
+            return lambda args: op(a(args), b(args))
+        case Call(func=func, args=call_args):
+            fs = [_build(arg, index, constants, ops, literal) for arg in call_args]
+            fn = ops[func]
+            if len(fs) == 1:
+                (f0,) = fs
+                return lambda args: fn(f0(args))
+            return lambda args: fn(*(g(args) for g in fs))
+        case _:
+            assert_never(expr)
 
 
-_NUMPY_OPS: dict[str, Callable[..., Any]] = {
-    "+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide, "^": np.power,
-    "sin": np.sin, "cos": np.cos, "tan": np.tan, "exp": np.exp, "log": np.log, "sqrt": np.sqrt,
-    "abs": np.abs, "tanh": np.tanh, "sign": np.sign, "min": np.minimum, "max": np.maximum,
-    "clip": lambda x, lo, hi: np.minimum(np.maximum(x, lo), hi),
-    "ifpos": lambda z, a, b: np.where(z > 0, a, b),
-}
+def _ops(xp: Any, operators: Mapping[str, Callable[..., Any]]) -> dict[str, Callable[..., Any]]:
+    """The operators, and every function of the table for the array module ``xp``."""
+    return {**operators, **{f.name: f.array(xp) for f in TABLE}}
+
+
+_NUMPY_OPS = _ops(np, {"+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide, "^": np.power})
 
 
 def to_numpy(expr: Expr, arg_names: Sequence[str],
@@ -82,14 +84,7 @@ def to_numpy(expr: Expr, arg_names: Sequence[str],
 def _torch_ops() -> dict[str, Callable[..., Any]]:
     import torch
 
-    return {
-        "+": torch.add, "-": torch.sub, "*": torch.mul, "/": torch.div, "^": torch.pow,
-        "sin": torch.sin, "cos": torch.cos, "tan": torch.tan, "exp": torch.exp, "log": torch.log,
-        "sqrt": torch.sqrt, "abs": torch.abs, "tanh": torch.tanh, "sign": torch.sign,
-        "min": torch.minimum, "max": torch.maximum,
-        "clip": lambda x, lo, hi: torch.minimum(torch.maximum(x, lo), hi),
-        "ifpos": lambda z, a, b: torch.where(z > 0, a, b),
-    }
+    return _ops(torch, {"+": torch.add, "-": torch.sub, "*": torch.mul, "/": torch.div, "^": torch.pow})
 
 
 def to_torch(expr: Expr, arg_names: Sequence[str],

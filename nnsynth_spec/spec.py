@@ -17,6 +17,7 @@ import numpy as np
 
 from . import expr as E
 from . import formula as L
+from . import functions as F
 from .diagnostics import Collector, DiagnosticWarning, Source, Span, SpecError, at_line
 from .model import Model, check_expression, listing, suggest_name
 from .numeric import to_numpy
@@ -34,7 +35,7 @@ from .syntax import (
 )
 
 KEYWORDS = frozenset({"region", "in", "horizon", "init", "require", "probability", "everywhere"})
-RESERVED = KEYWORDS | L.RESERVED | frozenset(E.FUNCTIONS)
+RESERVED = KEYWORDS | L.RESERVED | frozenset(F.FUNCTIONS)
 
 
 @dataclass(frozen=True)
@@ -261,7 +262,7 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
         if r.name in RESERVED:
             kind = ("a temporal operator" if r.name in L.RESERVED - {"true", "false"} else
                     "a Boolean constant" if r.name in ("true", "false") else
-                    "a function name" if r.name in E.FUNCTIONS else "a keyword")
+                    "a function name" if r.name in F.FUNCTIONS else "a keyword")
             out.error(f"'{r.name}' is {kind} and cannot name a region", r.name_span, code="E301",
                       hint=f"choose another name, e.g. '{r.name.lower()}_region'")
             continue

@@ -6,8 +6,12 @@ from hypothesis import strategies as st
 
 from nnsynth_spec import formula as L
 from nnsynth_spec.expr import BinOp, Call, Name, Neg, Num
+from nnsynth_spec.functions import FUNCTIONS
 
-UNARY_FUNCTIONS = ["sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh"]
+# every function a user may write, from the one table (nnsynth_spec/functions.py)
+UNARY_FUNCTIONS = [f for f, arity in FUNCTIONS.items() if arity == 1]
+BINARY_FUNCTIONS = [f for f, arity in FUNCTIONS.items() if arity == 2]
+TERNARY_FUNCTIONS = [f for f, arity in FUNCTIONS.items() if arity == 3]
 
 numbers = st.one_of(
     st.integers(0, 12).map(float),
@@ -23,8 +27,9 @@ def expressions(variables=("x", "y", "u"), max_leaves: int = 12):
             st.builds(Neg, children),
             st.builds(BinOp, st.sampled_from(["+", "-", "*", "/", "^"]), children, children),
             st.builds(lambda f, a: Call(f, (a,)), st.sampled_from(UNARY_FUNCTIONS), children),
-            st.builds(lambda f, a, b: Call(f, (a, b)), st.sampled_from(["min", "max"]), children, children),
-            st.builds(lambda a, b, c: Call("clip", (a, b, c)), children, children, children),
+            st.builds(lambda f, a, b: Call(f, (a, b)), st.sampled_from(BINARY_FUNCTIONS), children, children),
+            st.builds(lambda f, a, b, c: Call(f, (a, b, c)), st.sampled_from(TERNARY_FUNCTIONS), children, children,
+                      children),
         )
 
     return st.recursive(leaves, extend, max_leaves=max_leaves)

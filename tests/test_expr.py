@@ -10,7 +10,8 @@ import torch
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from nnsynth_spec.expr import BinOp, Call, Name, Neg, Num, derivative, names, simplify, substitute, to_source
+from nnsynth_spec.expr import BinOp, Call, Name, Neg, Num, names, simplify, substitute, to_source
+from nnsynth_spec.functions import derivative
 from nnsynth_spec.numeric import to_numpy, to_torch
 from nnsynth_spec.syntax import parse_expression
 
