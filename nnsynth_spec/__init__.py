@@ -21,7 +21,8 @@ from .version import __version__
 _WHERE = {
     "Diagnostic": "diagnostics", "DiagnosticWarning": "diagnostics", "DomainError": "diagnostics",
     "InputFileError": "diagnostics", "ModelError": "diagnostics", "SpecError": "diagnostics",
-    "SyntaxDiagnostic": "diagnostics",
+    "SyntaxDiagnostic": "diagnostics", "ResourceError": "diagnostics", "UsageError": "diagnostics",
+    "InternalError": "diagnostics", "exit_code": "diagnostics", "supported": "limits", "Support": "limits",
     "Model": "model", "format_model": "model", "load_model": "model", "model_from_text": "model",
     "Region": "spec", "Spec": "spec", "Threshold": "spec", "format_spec": "spec", "load_spec": "spec",
     "spec_from_text": "spec",

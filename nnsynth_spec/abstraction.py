@@ -165,7 +165,9 @@ def expand_masks(inside: int, partial: int) -> list[int]:
     if len(bits) > MAX_PARTIAL_REGIONS:  # 2^bits letters: refused before they are listed
         raise ResourceError(f"a cell lies partly inside {len(bits)} regions: its {2 ** len(bits):,} possible "
                             f"letters are more than the 2^{MAX_PARTIAL_REGIONS} nnsynth follows", None,
-                            code="E604", hint="align the regions with the grid (W303 names the unaligned ones)")
+                            code="E604", hint="align the regions with the grid (W303 names the unaligned ones)",
+                            needed=len(bits), limit=MAX_PARTIAL_REGIONS, unit="regions partly over one cell",
+                            knob="the regions' bounds (align them with the grid)")
     out = []
     for k in range(1 << len(bits)):
         m = inside

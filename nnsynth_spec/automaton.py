@@ -467,7 +467,8 @@ class Automaton:
                 raise AutomatonTooLarge(
                     f"the formula's automaton needs more than {max_letters:,} transitions (state {s} alone "
                     f"reads {len(mine)} regions: {2 ** len(mine):,} letters)", span, code="E604",
-                    hint="use fewer regions in one obligation, or combine regions into one")
+                    hint="use fewer regions in one obligation, or combine regions into one",
+                    needed=letters_so_far, limit=max_letters, unit="transitions", knob="the formula's regions")
             row = np.empty(1 << len(mine), dtype=np.int64)
             for m in range(1 << len(mine)):
                 letter = frozenset(a for i, a in enumerate(mine) if m >> i & 1)
@@ -478,7 +479,9 @@ class Automaton:
                             f"the formula's automaton has more than {max_states:,} states, the most nnsynth "
                             "builds", span, code="E604",
                             hint="shorten the intervals of its temporal operators (each step of F[0,k] or "
-                                 "G[0,k] is a state), or nest fewer of them")
+                                 "G[0,k] is a state), or nest fewer of them",
+                            needed=len(nodes) + 1, limit=max_states, unit="automaton states",
+                            knob="the formula's intervals")
                     ids[g] = len(nodes)
                     nodes.append(g)
                 row[m] = ids[g]
@@ -490,7 +493,9 @@ class Automaton:
                     f"the formula's automaton is too large to build: after {len(nodes):,} states its residual "
                     f"formulas hold more than {MAX_RESIDUAL_NODES:,} nodes", span, code="E604",
                     hint="shorten the intervals of nested temporal operators (F[0,a] (p & F[0,b] q) tracks "
-                         "every pending window), or nest fewer of them")
+                         "every pending window), or nest fewer of them",
+                    needed=len(bdd.node), limit=MAX_RESIDUAL_NODES, unit="residual formula nodes",
+                    knob="the formula's nested intervals")
         bits = [np.array([order[a] for a in mine], dtype=np.int64) for mine in state_atoms]
         accepting = np.array([bdd.nullable(n) for n in nodes], dtype=bool)
         cls = _minimize(tables, bits, accepting) if len(nodes) > 1 else np.zeros(1, dtype=np.int64)

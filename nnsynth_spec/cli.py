@@ -17,12 +17,23 @@ import time
 import traceback
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence, TextIO
+from typing import TYPE_CHECKING, NoReturn, Sequence, TextIO
 
 from . import __version__
 from .abstraction import Labelling, UniformGrid, label_cells
 from .automaton import Automaton, to_automaton
-from .diagnostics import Diagnostic, InputFileError, split_lines
+from .diagnostics import (
+    EXIT_BAD_INPUT,
+    EXIT_NOT_CERTIFIED,
+    EXIT_OK,
+    Diagnostic,
+    InputFileError,
+    InternalError,
+    UsageError,
+    exit_code,
+    split_lines,
+    too_deep,
+)
 from .formula import to_source as format_formula
 from .model import Model, format_model, load_model
 from .product import Product
@@ -31,11 +42,20 @@ from .spec import Spec, format_spec, load_spec
 if TYPE_CHECKING:
     import numpy as np
 
-EXIT_OK, EXIT_NOT_CERTIFIED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors raised as :class:`UsageError` (E011) instead of printed and exited
+    on: the one place that maps errors to exit codes (:func:`main`) sees them too."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(message, hint=f"'{self.prog} --help' lists the options", usage=self.format_usage())
+
+
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="nnsynth-check",
         description="NN-guided controller synthesis for stochastic systems, with certificates.",
         epilog="Run 'nnsynth-check COMMAND --help' for the options of a command.",
@@ -292,7 +312,7 @@ AUTO_MAX_CELLS = 10_000  # refinement.DEFAULT_MAX_CELLS, without importing the e
 
 
 def _run_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="nnsynth-check",
         usage="nnsynth-check MODEL SPEC [options]\n       nnsynth-check {parse,automaton,verify,report,export} ...",
         description="Synthesize a controller for MODEL (.nnm) that maximises the probability of SPEC "
@@ -749,11 +769,11 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
     first = next((a for a in argv if not a.startswith("-")), None)
     use_subcommand = first in SUBCOMMANDS or first is None
     try:
-        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):  # argparse prints to sys.*
-            args = (_parser() if use_subcommand else _run_parser()).parse_args(argv)
-    except SystemExit as exc:  # argparse: usage errors are bad input
-        return EXIT_BAD_INPUT if exc.code not in (0, None) else EXIT_OK
-    try:
+        try:
+            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):  # argparse prints to sys.*
+                args = (_parser() if use_subcommand else _run_parser()).parse_args(argv)
+        except SystemExit as exc:  # --help and --version
+            return EXIT_OK if exc.code in (0, None) else EXIT_BAD_INPUT
         # numpy's and torch's warnings (overflow in a user's dynamics, ...) are not for users: every
         # result they could concern is checked (finite dynamics, probabilities in [0, 1]) and reported
         # in our words; --debug shows them
@@ -762,27 +782,30 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
                 warnings.simplefilter("ignore")
             _preload(args, use_subcommand)
             return _dispatch(args, use_subcommand, out, err)
-    except Diagnostic as d:
-        emit(d, err)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        from .entry import INTERRUPTED, MESSAGE
+    except BaseException as exc:  # noqa: BLE001 - the one place that maps what went wrong to an exit code
+        if isinstance(exc, SystemExit):
+            raise
+        return _report_failure(exc, err, debug)
+
+
+def _report_failure(exc: BaseException, err: TextIO, debug: bool) -> int:
+    """Say what went wrong, in the user's terms, and return its exit code (diagnostics.exit_code)."""
+    if isinstance(exc, RecursionError):
+        exc = too_deep()
+    if isinstance(exc, UsageError):
+        print(exc.usage.rstrip(), file=err)
+        emit(exc, err)
+    elif isinstance(exc, Diagnostic):
+        emit(exc, err)
+    elif isinstance(exc, KeyboardInterrupt):
+        from .entry import MESSAGE
 
         print(MESSAGE, file=err)
-        return INTERRUPTED
-    except RecursionError:
-        print("error[E106]: an input is nested too deeply for nnsynth to follow\n"
-              "  hint: split long sums and deeply nested expressions or formulas (docs/language.md, \"Limits\")",
-              file=err)
-        return EXIT_BAD_INPUT
-    except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
-        if debug:
-            traceback.print_exc(file=err)
-        else:
-            print(f"internal error: {type(exc).__name__}: {exc}\n"
-                  "  this is a bug in nnsynth; run again with --debug for the traceback and report it",
-                  file=err)
-        return EXIT_INTERNAL
+    elif debug:
+        traceback.print_exc(file=err)
+    else:
+        print(InternalError(exc).render(), file=err)
+    return exit_code(exc)
 
 
 if __name__ == "__main__":

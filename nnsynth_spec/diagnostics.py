@@ -208,8 +208,59 @@ class DiagnosticWarning(Diagnostic):
 
 
 class ResourceError(Diagnostic):
-    """A problem too large to run: a size over a documented cap, or a memory estimate over the budget
-    (E601-E608, :mod:`nnsynth_spec.limits`), found before anything large is allocated."""
+    """A limit: a size over a documented cap, or a memory estimate over the budget (E601-E608,
+    :mod:`nnsynth_spec.limits`), found before anything large is allocated. ``needed`` is the
+    estimate and ``limit`` the cap or budget it exceeds, both in ``unit`` ("bytes", "cells", ...);
+    ``knob`` names the setting that changes it (an option, or a line of the model or spec)."""
+
+    def __init__(self, message: str, span: Span | None = None, *, code: str, hint: str | None = None,
+                 needed: float | None = None, limit: float | None = None, unit: str = "", knob: str | None = None,
+                 also: Sequence["Diagnostic"] = (), omitted: int = 0) -> None:
+        super().__init__(message, span, hint=hint, code=code, also=also, omitted=omitted)
+        self.needed, self.limit, self.unit, self.knob = needed, limit, unit, knob
+
+
+class UsageError(Diagnostic):
+    """A command-line option or argument that is wrong (E011): a value out of range, an unknown
+    option, a missing argument. It has no span; ``usage`` is the command's usage line."""
+
+    def __init__(self, message: str, *, code: str = "E011", hint: str | None = None, usage: str = "") -> None:
+        super().__init__(message, None, hint=hint, code=code)
+        self.usage = usage
+
+
+class InternalError(Exception):
+    """A bug in nnsynth, not in its input: any exception that is not a :class:`Diagnostic`. The CLI
+    reports it with the request to file it (exit 3); ``--debug`` shows the traceback."""
+
+    def __init__(self, cause: BaseException) -> None:
+        super().__init__(f"{type(cause).__name__}: {cause}")
+        self.cause = cause
+
+    def render(self) -> str:
+        return (f"internal error: {self}\n"
+                "  this is a bug in nnsynth; run again with --debug for the traceback and report it")
+
+
+# Exit codes (docs/cli.md): one mapping from what went wrong to the code a CI job sees.
+EXIT_OK, EXIT_NOT_CERTIFIED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+EXIT_INTERRUPTED = 130  # the shell's code for SIGINT
+
+
+def exit_code(exc: BaseException) -> int:
+    """The exit code of a run that ended with ``exc``: bad input, usage and limits are the user's to
+    fix (2); an interruption is 130; anything else is a bug (3)."""
+    if isinstance(exc, Diagnostic):
+        return EXIT_BAD_INPUT
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_INTERRUPTED
+    return EXIT_INTERNAL
+
+
+def too_deep() -> Diagnostic:
+    """An input nested beyond what the parser and the tree walkers follow (Python's recursion limit)."""
+    return Diagnostic("an input is nested too deeply for nnsynth to follow", code="E106",
+                      hint='split long sums and deeply nested expressions or formulas (docs/language.md, "Limits")')
 
 
 def suggest(name: str, candidates: Iterable[str]) -> str | None:

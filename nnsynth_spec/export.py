@@ -108,7 +108,9 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
     if transitions > MAX_EXPORT_TRANSITIONS:  # the cap of limits.plan_export, on the actual product
         raise ResourceError(f"the export would have up to {transitions:,} transitions, more than the "
                             f"{MAX_EXPORT_TRANSITIONS:,} nnsynth writes", None, code="E608",
-                            hint="export a controller's Markov chain or a guided run's windows")
+                            hint="export a controller's Markov chain or a guided run's windows",
+                            needed=transitions, limit=MAX_EXPORT_TRANSITIONS, unit="transitions",
+                            knob="export --actions / --controller")
     letters = _letter_masks(ab)
     aut, prod = ab.automaton, ab.product
     H, N, A = spec.horizon, ab.n_cells, model.n_inputs

@@ -195,19 +195,22 @@ def check_model(model: "Model") -> None:
         raise ResourceError(
             f"the grid has {N:,} cells ({_dims_text(model.state_names, cells)}), more than the "
             f"{MAX_CELLS:,} nnsynth works with", _grid_span(decl), code="E601",
-            hint=f"use a coarser step: '{_name(decl)}' alone has {c:,} cells")
+            hint=f"use a coarser step: '{_name(decl)}' alone has {c:,} cells",
+            needed=N, limit=MAX_CELLS, unit="cells", knob=f"the grid of state '{_name(decl)}'")
     if A > MAX_ACTIONS:
         decl, c = _largest(model.inputs, inputs)
         raise ResourceError(
             f"the input grid has {A:,} points ({_dims_text(model.input_names, inputs)}), more than the "
             f"{MAX_ACTIONS:,} nnsynth works with", _grid_span(decl), code="E602",
-            hint=f"use a coarser input step: '{_name(decl)}' alone has {c:,} points")
+            hint=f"use a coarser input step: '{_name(decl)}' alone has {c:,} points",
+            needed=A, limit=MAX_ACTIONS, unit="input points", knob=f"the grid of input '{_name(decl)}'")
     if N * A > MAX_PAIRS:
         decl, c = _largest(model.inputs, inputs)
         raise ResourceError(
             f"the model has {N:,} cells x {A:,} inputs = {N * A:,} state-input pairs, more than the "
             f"{MAX_PAIRS:,} nnsynth searches", _grid_span(decl), code="E602",
-            hint="use fewer input points or fewer cells")
+            hint="use fewer input points or fewer cells",
+            needed=N * A, limit=MAX_PAIRS, unit="state-input pairs", knob=f"the grid of input '{_name(decl)}'")
 
 
 def check_horizon(spec: "Spec") -> None:
@@ -215,7 +218,8 @@ def check_horizon(spec: "Spec") -> None:
         raise ResourceError(
             f"the horizon {spec.horizon:,} is longer than the {MAX_HORIZON:,} steps nnsynth runs",
             horizon_span(spec), code="E603",
-            hint=f"use a horizon of at most {MAX_HORIZON:,}; the dynamic program takes one pass per step")
+            hint=f"use a horizon of at most {MAX_HORIZON:,}; the dynamic program takes one pass per step",
+            needed=spec.horizon, limit=MAX_HORIZON, unit="steps", knob="the spec's horizon")
 
 
 def check_sizes(model: "Model", spec: "Spec | None" = None) -> None:
@@ -234,7 +238,8 @@ def check_samples(samples: int, span: Span | None = None, option: str = "--mc", 
         raise ResourceError(f"{samples:,} Monte Carlo trajectories are more than the {MAX_SAMPLES:,} nnsynth "
                             "simulates", span, code="E606",
                             hint=hint or f"use {option} {MAX_SAMPLES} or fewer: 10000 give the success rate "
-                                         "to about ±1.3% at 99%")
+                                         "to about ±1.3% at 99%",
+                            needed=samples, limit=MAX_SAMPLES, unit="trajectories", knob=option)
 
 
 def check_refine(model: "Model", refine: int, span: Span | None = None, option: str = "--refine",
@@ -244,12 +249,14 @@ def check_refine(model: "Model", refine: int, span: Span | None = None, option: 
         raise ResourceError(f"a refinement of {refine:,} per dimension is more than the {MAX_REFINE} nnsynth "
                             "splits a cell into", span, code="E607",
                             hint=hint or f"use {option} {MAX_REFINE} or less (the default, auto, keeps the "
-                                         "verification grid within 10000 cells)")
+                                         "verification grid within 10000 cells)",
+                            needed=refine, limit=MAX_REFINE, unit="splits per dimension", knob=option)
     fine = model.n_cells * refine ** len(model.states)
     if fine > MAX_CELLS:
         raise ResourceError(f"{option} {refine} splits the {model.n_cells:,} cells into {fine:,}, more than "
                             f"the {MAX_CELLS:,} nnsynth works with", span, code="E607",
-                            hint=hint or f"use a smaller {option}")
+                            hint=hint or f"use a smaller {option}",
+                            needed=fine, limit=MAX_CELLS, unit="cells", knob=option)
     return fine
 
 
@@ -434,7 +441,9 @@ def product_bound(automaton: "Automaton", horizon: int, partial: Iterable[str] =
                 f"{MAX_PRODUCT_STATES:,} live (step, state) pairs ({len(automaton):,} automaton states)",
                 span, code="E604",
                 hint="shorten the horizon or the formula's intervals: each live pair is one pass of the "
-                     "dynamic program over every cell")
+                     "dynamic program over every cell",
+                needed=total, limit=MAX_PRODUCT_STATES, unit="live (step, state) pairs",
+                knob="the spec's horizon and the formula's intervals")
         live += [len(layer)] * repeat
         columns += [width] * repeat
         t += repeat
@@ -728,7 +737,8 @@ class Plan:
 
 def _over_budget(e: Estimate, budget: int, span: Span | None, hint: str) -> ResourceError:
     return ResourceError(f"{e.what} needs about {format_bytes(e.peak)} ({e.describe()}) but the memory "
-                         f"budget is {format_bytes(budget)}", span, code="E605", hint=hint)
+                         f"budget is {format_bytes(budget)}", span, code="E605", hint=hint,
+                         needed=e.peak, limit=budget, unit="bytes", knob="--max-memory")
 
 
 def check_budget(e: Estimate, budget: int, span: Span | None, hint: str) -> Estimate:
@@ -787,6 +797,34 @@ def plan_run(model: "Model", spec: "Spec", budget: int, *, exhaustive: bool, loc
     # the grid (its cells and their windows) is what the interval bound's size follows: point at it
     plan.estimates.append(check_budget(cert, budget, cells_span(model), _certificate_hint(refine, samples)))
     return plan
+
+
+@dataclass(frozen=True)
+class Support:
+    """What :func:`supported` found: ``ok``, the limit hit (``problem``: a coded ResourceError with
+    its estimate, the cap or budget and the knob), or the plan with its estimates."""
+
+    ok: bool
+    problem: ResourceError | None = None
+    plan: Plan | None = None
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+
+def supported(model: "Model", spec: "Spec", mode: str = "guided", *, budget: int | None = None, refine: int = 1,
+              samples: int = 0, local_actions: int | None = None, hidden: Sequence[int] | None = None) -> Support:
+    """Whether nnsynth can synthesise and certify ``spec`` on ``model`` in ``mode`` ("guided",
+    "exhaustive" or "local") within ``budget`` bytes (default: half of the available memory), asked
+    before anything large exists (as Storm's canHandle is): the caps, the automaton and the product's
+    layers, and every memory estimate of :func:`plan_run`. The command line runs the same checks."""
+    try:
+        plan = plan_run(model, spec, budget if budget is not None else default_memory_budget(),
+                        exhaustive=mode == "exhaustive", local_actions=local_actions, hidden=hidden, refine=refine,
+                        samples=samples)
+    except ResourceError as problem:
+        return Support(False, problem)
+    return Support(True, None, plan)
 
 
 def _certificate_hint(refine: int, samples: int, refine_option: str = "--refine", mc_option: str = "--mc") -> str:
@@ -858,7 +896,9 @@ def plan_export(model: "Model", spec: "Spec", budget: int, *, actions_per_cell: 
     if transitions > MAX_EXPORT_TRANSITIONS:  # (which also keeps choice x state keys within int64)
         raise ResourceError(f"the export would have {states:,} states, {choices:,} choices and up to "
                             f"{transitions:,} transitions, more than the {MAX_EXPORT_TRANSITIONS:,} nnsynth "
-                            "writes", cells_span(model), code="E608", hint=hint)
+                            "writes", cells_span(model), code="E608", hint=hint,
+                            needed=transitions, limit=MAX_EXPORT_TRANSITIONS, unit="transitions",
+                            knob="export --actions / --controller")
     plan.estimates.append(check_budget(export_estimate(g, plan.bound, K), budget, cells_span(model),
                                        hint + f", or {MEMORY_HINT}"))
     if output is not None:
@@ -870,7 +910,8 @@ def plan_export(model: "Model", spec: "Spec", budget: int, *, actions_per_cell: 
             free = None
         if free is not None and size > free:
             raise ResourceError(f"the export would write about {format_bytes(size)} ({transitions:,} transitions) "
-                                f"but {folder} has {format_bytes(free)} free", None, code="E608", hint=hint)
+                                f"but {folder} has {format_bytes(free)} free", None, code="E608", hint=hint,
+                                needed=size, limit=free, unit="bytes", knob="export -o")
     return plan
 
 

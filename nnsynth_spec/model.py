@@ -479,21 +479,38 @@ def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Co
 
 
 def build_model(file: ModelFile) -> Model:
-    """Check a parsed model file against the rules of docs/language.md; raise ModelError if any fails."""
+    """Check a parsed model file against the rules of docs/language.md; raise ModelError if any fails.
+    Each rule is a short function below; every problem they find is reported at once, in file order."""
     out = Collector(ModelError)
-    source = file.source
-    model_dir = source.directory
-
     if file.name in RESERVED:
         out.error(f"'{file.name}' is a reserved word and cannot name a model", file.name_span, code="E201")
-
     constants = [d for d in file.declarations if isinstance(d, ConstDecl)]
     variables = [d for d in file.declarations if isinstance(d, VariableDecl)]
     states = [v for v in variables if v.role == "state"]
     inputs = [v for v in variables if v.role == "input"]
+    _check_names(constants, variables, out)
+    _check_variables(file, states, inputs, variables, out)
+    constant_values = _evaluate_constants(constants, variables, out)
+    blocks = _single_blocks(file, out)
+    state_names = [v.name for v in states]
+    input_names = [u.name for u in inputs]
+    expr_names = {**{k: "constant" for k in constant_values}, **{s: "state" for s in state_names},
+                  **{u: "input" for u in input_names}}
+    ordered = _ordered_equations(file, blocks.dynamics, states, set(input_names), constant_values, expr_names, out)
+    _check_blocks(file, blocks, len(states), state_names, input_names, expr_names, out)
+    out.raise_if_any()
+    assert blocks.noise is not None  # E230 otherwise
+    model = Model(
+        name=file.name, constants=tuple(constants), states=tuple(states), inputs=tuple(inputs),
+        dynamics=tuple(ordered), noise=blocks.noise, cutoff=blocks.cutoff, error=blocks.error, cost=blocks.cost,
+        guide=blocks.guide, source=file.source, constant_values=constant_values,
+    )
+    return _with_warnings(model, out)
 
-    # names: reserved words, then uniqueness across const/state/input
-    declared: dict[str, Any] = {}
+
+def _check_names(constants: list[ConstDecl], variables: list[VariableDecl], out: Collector) -> None:
+    """Reserved words, then uniqueness across const, state and input (in file order)."""
+    declared: dict[str, ConstDecl | VariableDecl] = {}
     named: list[ConstDecl | VariableDecl] = [*constants, *variables]
     for d in sorted(named, key=lambda d: (d.span.line, d.span.column) if d.span is not None else (0, 0)):
         role = "constant" if isinstance(d, ConstDecl) else d.role
@@ -508,6 +525,10 @@ def build_model(file: ModelFile) -> Model:
         else:
             declared[d.name] = d
 
+
+def _check_variables(file: ModelFile, states: list[VariableDecl], inputs: list[VariableDecl],
+                     variables: list[VariableDecl], out: Collector) -> None:
+    """At least one state and one input; every grid well formed."""
     if not states:
         out.error(f"model '{file.name}' needs at least one state", file.name_span, code="E208",
                   hint="declare one: state x in [lo, hi] step s")
@@ -517,7 +538,10 @@ def build_model(file: ModelFile) -> Model:
     for v in variables:
         _check_grid(v, out)
 
-    # constants: numbers and earlier constants only; evaluated here, once
+
+def _evaluate_constants(constants: list[ConstDecl], variables: list[VariableDecl], out: Collector
+                        ) -> dict[str, float]:
+    """Each constant from numbers and earlier constants only, evaluated here, once."""
     constant_values: dict[str, float] = {}
     ok_names: dict[str, str] = {}  # the constants with a value so far (kept as we go: no O(n^2))
     constant_names = {d.name for d in constants}
@@ -539,79 +563,85 @@ def build_model(file: ModelFile) -> Model:
         if c.name not in constant_values:
             constant_values[c.name] = value
             ok_names[c.name] = "constant"
+    return constant_values
 
-    # single blocks
-    dynamics_blocks = [d for d in file.declarations if isinstance(d, DynamicsBlock)]
-    dynamics_block = _first_and_duplicates(dynamics_blocks, "the dynamics block", out)
-    noise = _first_and_duplicates([d for d in file.declarations
-                                   if isinstance(d, ValuesDecl) and d.keyword == "noise"], "noise", out)
-    cutoff = _first_and_duplicates([d for d in file.declarations
-                                    if isinstance(d, ValuesDecl) and d.keyword == "cutoff"], "cutoff", out)
-    error = _first_and_duplicates([d for d in file.declarations if isinstance(d, ErrorDecl)], "error gp", out)
-    cost = _first_and_duplicates([d for d in file.declarations if isinstance(d, CostDecl)], "cost", out)
-    guide = _first_and_duplicates([d for d in file.declarations if isinstance(d, GuideBlock)], "the guide block",
-                                  out)
 
+@dataclass(frozen=True)
+class _Blocks:
+    """The declarations a model has at most one of (the first, when a second is reported)."""
+
+    dynamics: DynamicsBlock | None
+    noise: ValuesDecl | None
+    cutoff: ValuesDecl | None
+    error: ErrorDecl | None
+    cost: CostDecl | None
+    guide: GuideBlock | None
+
+
+def _single_blocks(file: ModelFile, out: Collector) -> _Blocks:
+    d = file.declarations
+    return _Blocks(
+        _first_and_duplicates([x for x in d if isinstance(x, DynamicsBlock)], "the dynamics block", out),
+        _first_and_duplicates([x for x in d if isinstance(x, ValuesDecl) and x.keyword == "noise"], "noise", out),
+        _first_and_duplicates([x for x in d if isinstance(x, ValuesDecl) and x.keyword == "cutoff"], "cutoff", out),
+        _first_and_duplicates([x for x in d if isinstance(x, ErrorDecl)], "error gp", out),
+        _first_and_duplicates([x for x in d if isinstance(x, CostDecl)], "cost", out),
+        _first_and_duplicates([x for x in d if isinstance(x, GuideBlock)], "the guide block", out))
+
+
+def _ordered_equations(file: ModelFile, block: DynamicsBlock | None, states: list[VariableDecl],
+                       input_set: set[str], constant_values: Mapping[str, float], expr_names: Mapping[str, str],
+                       out: Collector) -> list[Equation]:
+    """Exactly one dynamics equation per state, in the order of the states."""
     state_names = [s.name for s in states]
-    input_names = [u.name for u in inputs]
-    state_set, input_set = set(state_names), set(input_names)
-    expr_names = {**{k: "constant" for k in constant_values}, **{s: "state" for s in state_names},
-                  **{u: "input" for u in input_names}}
-
-    # dynamics: exactly one equation per state
-    ordered: list[Equation] = []
-    if dynamics_block is None:
+    if block is None:
         out.error(f"model '{file.name}' has no dynamics block", file.name_span, code="E210",
                   hint="add: dynamics { " + " ".join(f"{s}' = ..." for s in state_names) + " }")
-    else:
-        by_target: dict[str, Equation] = {}
-        for eq in dynamics_block.equations:
-            if eq.target in by_target:
-                out.error(f"'{eq.target}' has two equations (first at {at_line(by_target[eq.target].span)})",
-                          eq.target_span, code="E215", hint="keep one")
-                continue
-            if eq.target not in state_set:
-                if eq.target in input_set or eq.target in constant_values:
-                    what = "an input" if eq.target in input_set else "a constant"
-                    out.error(f"'{eq.target}' is {what}; only states have equations", eq.target_span,
-                              code="E214")
-                else:
-                    out.error(f"equation for undeclared state '{eq.target}'", eq.target_span, code="E213",
-                              hint=suggest_name(out, eq.target, state_names,
-                                                otherwise="states: " + listing(state_names)))
-                continue
-            by_target[eq.target] = eq
-            check_expression(eq.expr, expr_names, out, context=f"the equation of {eq.target}'")
-        for s in states:
-            if s.name not in by_target:
-                out.error(f"state '{s.name}' has no dynamics equation", dynamics_block.span, code="E212",
-                          hint=f"add {s.name}' = ... to the dynamics block")
+        return []
+    by_target: dict[str, Equation] = {}
+    for eq in block.equations:
+        if eq.target in by_target:
+            out.error(f"'{eq.target}' has two equations (first at {at_line(by_target[eq.target].span)})",
+                      eq.target_span, code="E215", hint="keep one")
+            continue
+        if eq.target not in set(state_names):
+            if eq.target in input_set or eq.target in constant_values:
+                what = "an input" if eq.target in input_set else "a constant"
+                out.error(f"'{eq.target}' is {what}; only states have equations", eq.target_span, code="E214")
             else:
-                ordered.append(by_target[s.name])
+                out.error(f"equation for undeclared state '{eq.target}'", eq.target_span, code="E213",
+                          hint=suggest_name(out, eq.target, state_names, otherwise="states: " + listing(state_names)))
+            continue
+        by_target[eq.target] = eq
+        check_expression(eq.expr, expr_names, out, context=f"the equation of {eq.target}'")
+    ordered = []
+    for s in states:
+        if s.name not in by_target:
+            out.error(f"state '{s.name}' has no dynamics equation", block.span, code="E212",
+                      hint=f"add {s.name}' = ... to the dynamics block")
+        else:
+            ordered.append(by_target[s.name])
+    return ordered
 
-    if noise is None:
+
+def _check_blocks(file: ModelFile, blocks: _Blocks, n_states: int, state_names: list[str], input_names: list[str],
+                  expr_names: Mapping[str, str], out: Collector) -> None:
+    """Noise (required), cutoff, cost, the GP error's data file and the guide block."""
+    if blocks.noise is None:
         out.error(f"model '{file.name}' has no noise declaration", file.name_span, code="E230",
                   hint="add e.g.: noise gaussian std 0.1   (one number, or a list with one per state)")
     else:
-        _check_values(noise, len(states), out)
-    if cutoff is not None:
-        _check_values(cutoff, len(states), out)
-    if cost is not None:
-        check_expression(cost.expr, expr_names, out, context="the cost")
-    if error is not None:
-        _check_data_file(model_dir, error.path, error.path_span,
+        _check_values(blocks.noise, n_states, out)
+    if blocks.cutoff is not None:
+        _check_values(blocks.cutoff, n_states, out)
+    if blocks.cost is not None:
+        check_expression(blocks.cost.expr, expr_names, out, context="the cost")
+    model_dir = file.source.directory
+    if blocks.error is not None:
+        _check_data_file(model_dir, blocks.error.path, blocks.error.path_span,
                          state_names + input_names + [f"g_{s}" for s in state_names], "GP error", out)
-    if guide is not None:
-        _check_guide(guide, model_dir, ["traj", "t"] + state_names + input_names, out)
-
-    out.raise_if_any()
-
-    model = Model(
-        name=file.name, constants=tuple(constants), states=tuple(states), inputs=tuple(inputs),
-        dynamics=tuple(ordered), noise=noise, cutoff=cutoff, error=error, cost=cost, guide=guide,
-        source=source, constant_values=constant_values,
-    )
-    return _with_warnings(model, out)
+    if blocks.guide is not None:
+        _check_guide(blocks.guide, model_dir, ["traj", "t"] + state_names + input_names, out)
 
 
 def _with_warnings(model: Model, out: Collector) -> Model:

@@ -246,16 +246,42 @@ def _single(items: list[Any], what: str, out: Collector) -> Any:
 
 
 def build_spec(file: SpecFile, model: Model) -> Spec:
-    """Check a parsed spec file against its model; raise SpecError if any rule fails."""
+    """Check a parsed spec file against its model; raise SpecError if any rule fails. Each rule is a
+    short function below; every problem they find is reported at once, in file order."""
     out = Collector(SpecError)
-    source = file.source
+    region_decls = [d for d in file.items if isinstance(d, RegionDecl)]
+    regions = _regions(region_decls, model, out)
+    region_names = [r.name for r in region_decls]
+    horizon = _single([d for d in file.items if isinstance(d, HorizonDecl)], "horizon", out)
+    init = _single([d for d in file.items if isinstance(d, InitDecl)], "init", out)
+    require = _single([d for d in file.items if isinstance(d, RequireDecl)], "require", out)
+    probability = _single([d for d in file.items if isinstance(d, ProbabilityDecl)], "probability", out)
+    _check_statements(file.source, region_names, init, require, probability, out)
+    resolved_horizon = _horizon(horizon, require, out)
+    out.raise_if_any()
+    assert require is not None and probability is not None  # E316 and E317 otherwise
+
+    used = L.atoms(require.formula) | (L.atoms(init.formula) if init is not None else set())
+    for region in regions:
+        if region.name not in used:
+            out.warn(f"region '{region.name}' is not used by the formula or init", region.span, code="W301")
+
+    return Spec(
+        regions=tuple(regions), formula=require.formula, horizon=resolved_horizon,
+        horizon_declared=horizon is not None, init=init.formula if init is not None else None,
+        threshold=Threshold(probability.value, probability.everywhere), state_names=tuple(model.state_names),
+        source=file.source, warnings=tuple(out.warnings),
+        horizon_span=horizon.value_span if horizon is not None else None,
+    )
+
+
+def _regions(region_decls: list[RegionDecl], model: Model, out: Collector) -> list[Region]:
+    """Each region: a free name, constraints over states only, non-empty intervals; as half-spaces."""
     states = list(model.state_names)
     inputs = set(model.input_names)
     state_kinds = {s: "state" for s in states}
     state_index = {s: i for i, s in enumerate(states)}
     state_decls = {s.name: s for s in model.states}
-
-    region_decls = [d for d in file.items if isinstance(d, RegionDecl)]
     regions: list[Region] = []
     seen: dict[str, RegionDecl] = {}
     for r in region_decls:
@@ -291,13 +317,12 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
             continue
         regions.append(Region(r.name, r.constraints, hs, r.span))
         _warn_outside(regions[-1], model, out, state_decls)
+    return regions
 
-    region_names = [r.name for r in region_decls]
-    horizon = _single([d for d in file.items if isinstance(d, HorizonDecl)], "horizon", out)
-    init = _single([d for d in file.items if isinstance(d, InitDecl)], "init", out)
-    require = _single([d for d in file.items if isinstance(d, RequireDecl)], "require", out)
-    probability = _single([d for d in file.items if isinstance(d, ProbabilityDecl)], "probability", out)
 
+def _check_statements(source: Source, region_names: list[str], init: InitDecl | None, require: RequireDecl | None,
+                      probability: ProbabilityDecl | None, out: Collector) -> None:
+    """A formula over declared regions; an init without temporal operators; a probability in [0, 1]."""
     if require is None:
         out.error("the specification has no formula", Span.at_end(source), code="E316",
                   hint="add e.g.: require !obst U[0,16] goal")
@@ -316,49 +341,37 @@ def build_spec(file: SpecFile, model: Model) -> Spec:
         out.error(f"a probability lies in [0, 1], not {E.format_number(probability.value)}",
                   probability.value_span, code="E315", hint="write e.g. probability >= 0.9")
 
+
+def _horizon(horizon: HorizonDecl | None, require: RequireDecl | None, out: Collector) -> int:
+    """The horizon: as declared (a whole number no shorter than the formula's windows reach), or
+    the formula's bounded depth."""
     depth = L.bounded_depth(require.formula) if require is not None else 0
-    resolved_horizon = 0
-    if horizon is not None:
-        h = horizon.value
-        if h != int(h) or h < 0:
-            out.error(f"the horizon is a whole number of steps >= 0, not {E.format_number(h)}",
-                      horizon.value_span, code="E312")
-        elif h > MAX_COUNT:
-            out.error(f"the horizon {E.format_number(h)} exceeds the largest number of steps, {MAX_COUNT}",
-                      horizon.value_span, code="E107",
-                      hint=f"steps, bounds and horizons are at most {MAX_COUNT} (10^6)")
-        else:
-            resolved_horizon = int(h)
-            # one rule for every formula: no bounded window may be cut by the end of the trace
-            needed = L.required_horizon(require.formula) if require is not None else 0
-            if resolved_horizon < needed:
-                what = (f"the formula's bounded depth {depth}" if depth is not None else
-                        f"step {needed}, which the formula's bounded windows reach")
-                out.error(f"horizon {resolved_horizon} is shorter than {what}", horizon.value_span, code="E313",
-                          hint=f"use horizon {needed} or more" + (
-                              ", or drop the line (it defaults to the depth)" if depth is not None else ""))
-    elif require is not None:
-        if depth is None:
+    if horizon is None:
+        if require is not None and depth is None:
             out.error("the formula has an unbounded temporal operator, so the horizon must be given",
                       require.span, code="E314",
                       hint="add 'horizon N' (the trace is x_0 .. x_N), or bound every operator: F[0,N]")
-        else:
-            resolved_horizon = depth
-
-    out.raise_if_any()
-
-    used = L.atoms(require.formula) | (L.atoms(init.formula) if init is not None else set())
-    for region in regions:
-        if region.name not in used:
-            out.warn(f"region '{region.name}' is not used by the formula or init", region.span, code="W301")
-
-    return Spec(
-        regions=tuple(regions), formula=require.formula, horizon=resolved_horizon,
-        horizon_declared=horizon is not None, init=init.formula if init is not None else None,
-        threshold=Threshold(probability.value, probability.everywhere), state_names=tuple(states),
-        source=source, warnings=tuple(out.warnings),
-        horizon_span=horizon.value_span if horizon is not None else None,
-    )
+            return 0
+        return depth if require is not None and depth is not None else 0
+    h = horizon.value
+    if h != int(h) or h < 0:
+        out.error(f"the horizon is a whole number of steps >= 0, not {E.format_number(h)}",
+                  horizon.value_span, code="E312")
+        return 0
+    if h > MAX_COUNT:
+        out.error(f"the horizon {E.format_number(h)} exceeds the largest number of steps, {MAX_COUNT}",
+                  horizon.value_span, code="E107", hint=f"steps, bounds and horizons are at most {MAX_COUNT} (10^6)")
+        return 0
+    resolved = int(h)
+    # one rule for every formula: no bounded window may be cut by the end of the trace
+    needed = L.required_horizon(require.formula) if require is not None else 0
+    if resolved < needed:
+        what = (f"the formula's bounded depth {depth}" if depth is not None else
+                f"step {needed}, which the formula's bounded windows reach")
+        out.error(f"horizon {resolved} is shorter than {what}", horizon.value_span, code="E313",
+                  hint=f"use horizon {needed} or more" + (
+                      ", or drop the line (it defaults to the depth)" if depth is not None else ""))
+    return resolved
 
 
 def _state_hint(name: str, inputs: set[str], model: Model) -> str | None:

@@ -1,11 +1,29 @@
-"""Rendering of diagnostics: location, quoted line, caret, hint; collecting several problems."""
+"""Rendering of diagnostics: location, quoted line, caret, hint; collecting several problems; the
+taxonomy of failures (bad input, usage, limits, internal) and its one mapping to exit codes."""
 
 from __future__ import annotations
 
+import io
+
 import pytest
 
-from nnsynth_spec import Diagnostic, ModelError, model_from_text
-from nnsynth_spec.diagnostics import Source, Span, did_you_mean
+from nnsynth_spec import Diagnostic, ModelError, load_model, load_spec, model_from_text, supported
+from nnsynth_spec import cli as cli_module
+from nnsynth_spec.diagnostics import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    InternalError,
+    ResourceError,
+    Source,
+    Span,
+    UsageError,
+    did_you_mean,
+    exit_code,
+)
+from nnsynth_spec.limits import check_model, check_refine, check_samples
+
+from .conftest import MODELS
 
 
 def test_render_has_location_source_caret_and_hint():
@@ -44,3 +62,78 @@ def test_did_you_mean():
 def test_diagnostic_without_span():
     assert Diagnostic("no such file: a.nnm", hint="check the path", code="E001").render() == \
         "error[E001]: no such file: a.nnm\n  hint: check the path"
+
+
+# ---------------------------------------------------------------------------------------------
+# The error taxonomy: four kinds, one mapping to exit codes (docs/cli.md)
+
+
+
+def test_each_kind_of_failure_has_its_exit_code():
+    src = Source("m.nnm", "model m\n")
+    assert exit_code(ModelError("bad", Span(src, 1, 1, 1, 2), code="E220")) == EXIT_BAD_INPUT
+    assert exit_code(UsageError("argument --mc: a count is 0 or more")) == EXIT_BAD_INPUT
+    assert exit_code(ResourceError("too big", code="E601", needed=2, limit=1, unit="cells", knob="x")) == 2
+    assert exit_code(KeyboardInterrupt()) == EXIT_INTERRUPTED == 130
+    assert exit_code(RuntimeError("kaboom")) == exit_code(InternalError(RuntimeError("x"))) == EXIT_INTERNAL == 3
+
+
+def _main(argv):
+    out, err = io.StringIO(), io.StringIO()
+    return cli_module.main(argv, out=out, err=err), err.getvalue()
+
+
+def test_a_bad_option_is_a_coded_usage_error_after_the_usage_line():
+    code, err = _main([str(MODELS / "robot2d" / "robot2d.nnm"), str(MODELS / "robot2d" / "reach-avoid.ltl"),
+                       "--mc=-5"])
+    lines = err.splitlines()
+    assert code == 2 and lines[0].startswith("usage: nnsynth-check")
+    assert "error[E011]: argument --mc: a count is 0 or more" in err and "hint: 'nnsynth-check --help'" in err
+    code, err = _main(["verify"])
+    assert code == 2 and "error[E011]" in err and "the following arguments are required" in err
+
+
+def test_internal_errors_interruptions_and_deep_inputs_are_mapped_in_one_place(monkeypatch):
+    for raised, want, text in ((RuntimeError("kaboom"), 3, "internal error: RuntimeError: kaboom"),
+                               (KeyboardInterrupt(), 130, "interrupted"),
+                               (RecursionError(), 2, "error[E106]")):
+        def boom(*args, raised=raised, **kwargs):
+            raise raised
+        monkeypatch.setattr(cli_module, "_dispatch", boom)
+        code, err = _main(["parse", str(MODELS / "robot2d" / "robot2d.nnm")])
+        assert code == want and text in err and "Traceback" not in err
+
+
+def _grid_model(cells: int, dims: int = 1):
+    states = "".join(f"state x{i} in [0, {cells}] step 1\n" for i in range(dims))
+    dynamics = " ".join(f"x{i}' = x{i} + u" for i in range(dims))
+    return model_from_text(f"model m\n{states}input u in [0, 1] step 1\ndynamics {{ {dynamics} }}\n"
+                           "noise gaussian std 1\n")
+
+
+def test_every_limit_says_its_estimate_its_cap_and_its_knob():
+    found = []
+    for check in (lambda: check_model(_grid_model(100_000, dims=2)),
+                  lambda: check_samples(10**8),
+                  lambda: check_refine(_grid_model(10), 65),
+                  lambda: check_refine(_grid_model(1000, dims=2), 64)):
+        with pytest.raises(ResourceError) as info:
+            check()
+        found.append(info.value)
+    m = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    s = load_spec(MODELS / "robot2d" / "reach-avoid.ltl", m)
+    small = supported(m, s, "exhaustive", budget=1 << 20)
+    assert not small and small.problem is not None and small.plan is None
+    found.append(small.problem)
+    for e in found:
+        assert e.code.startswith("E60"), e.code
+        assert e.needed is not None and e.limit is not None and e.needed > e.limit, e.code
+        assert e.unit and e.knob, e.code
+    assert found[-1].code == "E605" and found[-1].knob == "--max-memory" and found[-1].unit == "bytes"
+
+
+def test_supported_says_yes_with_the_plan_for_a_shipped_benchmark():
+    m = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    s = load_spec(MODELS / "robot2d" / "reach-avoid.ltl", m)
+    ok = supported(m, s, "guided", budget=8 << 30)
+    assert ok and ok.problem is None and ok.plan is not None and 0 < ok.plan.peak <= 8 << 30
