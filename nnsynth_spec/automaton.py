@@ -445,6 +445,10 @@ class Automaton:
 
     def __init__(self, formula: L.Formula, regions: Sequence[str] | None = None,
                  max_states: int = MAX_AUTOMATON_STATES, max_letters: int = MAX_AUTOMATON_LETTERS) -> None:
+        """Build the automaton of ``formula`` by progression over ``regions`` (default: the ones it
+        reads), then minimise it. Long: one worklist loop whose counters the caps check as it runs
+        (E604 before any state beyond a cap exists); split, those counters would travel between
+        functions."""
         start = normalize(formula)
         self.regions: tuple[str, ...] = tuple(regions) if regions is not None else tuple(sorted(atoms(start)))
         order = {r: i for i, r in enumerate(self.regions)}

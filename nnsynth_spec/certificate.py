@@ -174,7 +174,8 @@ def certify(model: Model, spec: Spec, result: Any, *, refine: int = 1, samples: 
     """The certificate of a controller synthesised on ``model``'s grid (see the module docstring).
     ``refine`` is the factor that grid was refined by from the model file's (recorded so that
     ``verify`` rebuilds the same grid); ``bound`` a (V_lo, plain, seconds) already computed for this
-    controller on this grid; ``refinement`` what the run's refinement tried (recorded as is)."""
+    controller on this grid; ``refinement`` what the run's refinement tried (recorded as is). Long:
+    the verdicts, then the sections of the JSON document one after another (docs/certificate.md)."""
     best = getattr(result, "result", result)
     p, everywhere = spec.threshold.p, spec.threshold.everywhere
     ab = abstraction if abstraction is not None else build_abstraction(model, spec)

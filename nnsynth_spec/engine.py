@@ -154,6 +154,9 @@ class _Run(Recursion):
 
     def solve(self, candidates: torch.Tensor | None, mode: str, preferred: torch.Tensor | None = None,
               objective: str = "centre") -> SynthesisResult:
+        """The synthesis DP: the caches for the candidate pairs, then the backward recursion with the
+        objective's maximisation at every step, then the result and its timings. Long: the caches it
+        builds first are what the step function closes over."""
         p = self.p
         H = p.spec.horizon
         A, N = p.n_actions, p.n_cells
@@ -302,7 +305,8 @@ class _Run(Recursion):
         none of those can exceed m by more than rounding (1e-14). The values are the unpruned
         maximum's. Where actions tie, the lowest candidate index among the evaluated ones is taken
         (C's order decides which are evaluated), and the preferred action (always evaluated) is kept
-        within TIE_TOLERANCE as before."""
+        within TIE_TOLERANCE as before. Long: one branch-and-bound loop per chunk whose arrays (bounds,
+        exact values, the open set) are its state."""
         p = self.p
         N, A = p.n_cells, p.n_actions
         S = stage.S

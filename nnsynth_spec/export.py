@@ -99,7 +99,8 @@ def build(model: Model, spec: Spec, actions: str | np.ndarray = "all",
     """The explicit product: ``actions="all"`` every input grid point, an array (H, cells, K) the
     candidate actions per (t, cell) (a guided run's windows), or ``controller`` (per layer, live
     states x cells) for the induced Markov chain; ``layers``, the live automaton states the
-    controller's rows stand for (a certificate's), must be the product's."""
+    controller's rows stand for (a certificate's), must be the product's. Long: one pass lays out the
+    unrolled product's states and their transitions in the same order, sharing its offsets."""
     ab = build_abstraction(model, spec)
     _check_actions(ab, model, actions, controller, layers)
     K = 1 if controller is not None else model.n_inputs if isinstance(actions, str) else int(np.shape(actions)[-1])

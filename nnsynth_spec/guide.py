@@ -302,7 +302,9 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                      device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
                      problem: Problem | None = None, lipschitz_f: float | None = None,
                      objective: str = "centre", baseline: Sequence[np.ndarray] | None = None) -> GuidedResult:
-    """The NNSynth loop. Settings default to the model's guide block, then to DEFAULTS. With the
+    """The NNSynth loop (Long: Algorithm 1 step by step, the bootstrap, then Project-by-Synth, Lift
+    and Update per round, kept in one function so that it reads as the paper's listing). Settings
+    default to the model's guide block, then to DEFAULTS. With the
     centre objective the loop stops early when Theorem 1's margin holds, with ``lipschitz_f`` declared
     as for the certificate (the margin's rules, :class:`~nnsynth_spec.margin.Margin`: only a sound ς
     can stop it); with the robust objective each round's values are the sound bound V_lo of its

@@ -239,6 +239,8 @@ def _too_many_points(v: VariableDecl, points: int, span: Span | None, out: Colle
 
 
 def _check_grid(v: VariableDecl, out: Collector) -> None:
+    """The rules of a state's or input's grid (docs/language.md, "Grids"). Long: one rule after the
+    other, in the order the language reference states them, each with its own message."""
     what = "state" if v.role == "state" else "input"
     if not v.lo < v.hi:
         out.error(f"empty range [{E.format_number(v.lo)}, {E.format_number(v.hi)}] for {what} '{v.name}': "

@@ -158,7 +158,8 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
     the leaf's cells unequally; summed over the leaf's init cells, its share of V_lo avg), or where
     the abstraction's value V exceeds V_lo most (``"gap"``), until V_lo meets p, no leaf can split,
     or the leaves would pass ``max_cells``. The certificate's grid is the lattice: the controller acts per leaf, and its
-    bound is the lattice's, which is what the returned :class:`Refined` carries."""
+    bound is the lattice's, which is what the returned :class:`Refined` carries. Long: one loop whose
+    round state (leaves, bounds, the best result) carries from round to round."""
     from .bound import evaluate  # the centre V of a controller, per leaf
     from .engine import SynthesisResult
 

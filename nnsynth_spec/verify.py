@@ -430,7 +430,9 @@ def _compare(v: Verification, section: str, stored: dict, derived: dict, tol: fl
 
 def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[Path] | None = None) -> Verification:
     """Re-derive every verdict of the certificate at ``path`` (see the module docstring). ``roots``:
-    the folders its files may lie in (default :func:`default_roots`)."""
+    the folders its files may lie in (default :func:`default_roots`). Long: the checks of
+    docs/certificate.md in their order (files, schema, grid, controller, each verdict); each needs what
+    the ones before it loaded."""
     path = Path(path)
     data = read_certificate(path)
     v = Verification(path)

@@ -76,3 +76,24 @@ def test_every_cited_doc_exists():
                     missing.append(f"{path.relative_to(ROOT)}:{n}: docs/{name}")
     assert missing == []
     assert (ROOT / "docs" / "design.md").is_file() and (ROOT / "docs" / "benchmarks.md").is_file()
+
+
+# the core's functions stay short enough to read at once; a longer one says why (docs/design.md)
+EDGE_MODULES = {"cli.py", "console.py", "report.py", "junit.py", "pytest_plugin.py", "__main__.py", "entry.py"}
+LONGEST = 60
+
+
+def test_no_long_function_in_the_core_without_a_reason():
+    import ast
+
+    offenders = []
+    for path in sorted(PACKAGE.glob("*.py")):
+        if path.name in EDGE_MODULES:
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = node.end_lineno - node.lineno + 1
+                doc = ast.get_docstring(node) or ""
+                if length > LONGEST and "Long:" not in doc:
+                    offenders.append(f"{path.name}:{node.lineno} {node.name} ({length} lines)")
+    assert offenders == [], "split these, or say in the docstring why not ('Long: ...')"
