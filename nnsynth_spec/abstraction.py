@@ -18,7 +18,6 @@ for the cells the vertex test leaves open.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -28,8 +27,8 @@ import numpy as np
 from . import formula as L
 from .diagnostics import DiagnosticWarning, ResourceError, SpecError
 from .limits import MAX_PARTIAL_REGIONS, check_refine
-from .model import Model, format_model, grid_count, model_from_text
-from .spec import Region, Spec, format_spec, spec_from_text
+from .model import Model, grid_count
+from .spec import Region, Spec
 
 ALIGN_TOLERANCE = 1e-9  # relative to the cell width, as the grid's (hi - lo) / step check
 MAX_REGIONS = 62  # region valuations are int64 bitmasks
@@ -298,9 +297,6 @@ def refined(model: Model, spec: Spec, factor: int) -> tuple[Model, Spec]:
 
 
 def regridded(model: Model, spec: Spec, cells: Sequence[int]) -> tuple[Model, Spec]:
-    """The model (and its spec, re-checked against it) with ``cells[i]`` cells along state i."""
-    states = tuple(dataclasses.replace(s, grid=dataclasses.replace(s.grid, kind="cells", value=float(c)))
-                   for s, c in zip(model.states, cells))
-    m = model_from_text(format_model(dataclasses.replace(model, states=states)),
-                        path=str(model.source.path) if model.source else "<regridded>")
-    return m, spec_from_text(format_spec(spec), m)
+    """The model with ``cells[i]`` cells along state i (:meth:`Model.with_cells`), and its spec: a
+    spec's checks read the states' names and boxes, never their grids, so it holds unchanged."""
+    return model.with_cells(cells), spec

@@ -15,7 +15,7 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sized
+from typing import Any, Callable, Iterable, Mapping, Sequence, Sized
 
 import numpy as np
 
@@ -122,6 +122,16 @@ class Model:
         """The grid points of input ``i``: lo, lo + step, ..., hi."""
         u = self.inputs[i]
         return np.linspace(u.lo, u.hi, grid_count(u))
+
+    def with_cells(self, cells: Sequence[int]) -> "Model":
+        """This model with ``cells[i]`` cells along state ``i`` over the same box: how the refined
+        and coarsened grids of synthesis and certificates are made (no text is printed or parsed;
+        the declarations keep their spans in the user's file)."""
+        if len(cells) != len(self.states) or any(int(c) != c or c < 1 for c in cells):
+            raise ValueError(f"with_cells: one whole number >= 1 per state ({len(self.states)}), not {list(cells)}")
+        states = tuple(dataclasses.replace(s, grid=dataclasses.replace(s.grid, kind="cells", value=float(c)))
+                       for s, c in zip(self.states, cells))
+        return dataclasses.replace(self, states=states)
 
     def cell_edges(self, i: int) -> np.ndarray:
         """The cell boundaries of state ``i`` (cells + 1 values)."""

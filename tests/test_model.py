@@ -138,3 +138,27 @@ def test_models_with_random_dynamics_round_trip(e):
     m = model_from_text(TEMPLATE.format(fx=to_source(e)))
     assert model_from_text(format_model(m)) == m
     assert m.dynamics[0].expr == e
+
+
+@pytest.mark.parametrize("path", ["robot2d/robot2d.nnm", "room5d/room5d.nnm", "traffic5d/traffic5d.nnm",
+                                  "double-integrator/double-integrator.nnm", "duffing/duffing.nnm"])
+def test_with_cells_equals_the_model_written_with_those_cells(path):
+    """Regridding builds the model directly; it is the model whose file says ``cells N`` instead."""
+    import dataclasses
+
+    from nnsynth_spec.model import format_model, model_from_text
+
+    m = load_model(MODELS / path)
+    cells = [2 * c + 1 for c in m.cell_counts]
+    got = m.with_cells(cells)
+    states = tuple(dataclasses.replace(s, grid=dataclasses.replace(s.grid, kind="cells", value=float(c)))
+                   for s, c in zip(m.states, cells))
+    assert got == model_from_text(format_model(dataclasses.replace(m, states=states)), path=str(MODELS / path))
+    assert got.cell_counts == tuple(cells) and got.input_counts == m.input_counts
+    assert got.source is m.source and got.states[0].span == m.states[0].span  # spans stay in the user's file
+    assert [got.cell_edges(i)[[0, -1]].tolist() for i in range(len(cells))] == \
+        [m.cell_edges(i)[[0, -1]].tolist() for i in range(len(cells))]
+    with pytest.raises(ValueError):
+        m.with_cells(cells[:-1])
+    with pytest.raises(ValueError):
+        m.with_cells([0] * len(cells))
