@@ -282,9 +282,14 @@ def _sink(s: int | None) -> str:
 
 def render_model(model: Model, path: Path) -> str:
     sigma = ", ".join(f"{s:.6g}" for s in model.std)
-    kind, values = model.truncation
-    trunc = (f"cutoff probability {values[0]:.3g} per dimension" if kind == "probability"
-             else "cutoff radius " + ", ".join(f"{v:.6g}" for v in values))
+    from .model import ProbabilityCutoff, RadiusCutoff
+
+    cut = model.truncation
+    match cut:
+        case ProbabilityCutoff(probability=p):
+            trunc = f"cutoff probability {p:.3g} per dimension"
+        case RadiusCutoff(radii=radii):
+            trunc = "cutoff radius " + ", ".join(f"{v:.6g}" for v in radii)
     default = " (the default)" if model.cutoff is None else ""
     head = [f"# {path}: valid model '{model.name}'",
             f"# grid: {grid_summary(model)}",

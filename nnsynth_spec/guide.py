@@ -40,13 +40,12 @@ from .bellman import Problem
 from .datafile import read_columns
 from .engine import SynthesisResult, synthesize, window_candidates
 from .margin import Margin, margin
-from .model import Model, grid_count
+from .model import GUIDE_DEFAULTS, Model, grid_count
 from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
 
-DEFAULTS: dict[str, Any] = {"hidden": (128, 128), "epochs": 50, "batch_size": 512, "local_actions": 10, "iterations": 5,
-            "learning_rate": 3e-3, "seed": 0, "lift_epochs": 100}
+DEFAULTS = GUIDE_DEFAULTS  # the guide settings' defaults live with the model's guide keys
 LIFT_BATCH = 2048  # lifting fits every (cell, t): large batches, far fewer optimiser steps
 LIFT_LEARNING_RATE = 2e-2  # memorisation, decaying to a tenth: measured fastest to 99 % on the robot
 LIFT_TARGET = 0.99  # docs/guide.md: after Lift the snapped network should equal Ψ_k on 99% of (cell, t)
@@ -314,14 +313,15 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     local DP's optimum over sets that contain the baseline's actions; up to H x TIE_TOLERANCE where
     a proposal is kept on a near tie)."""
     t_start = time.perf_counter()
-    g = model.guide_settings
-    pick = lambda key, given: given if given is not None else g.get(key, DEFAULTS[key])  # noqa: E731
+    def pick(key: str, given: Any) -> Any:
+        return given if given is not None else model.guide_setting(key)
+
     I, K = int(pick("local_actions", local_actions)), int(pick("iterations", iterations))
     E_, B = int(pick("epochs", epochs)), int(pick("batch_size", batch_size))
     lr, sd = float(pick("learning_rate", learning_rate)), int(pick("seed", seed))
     widths = tuple(pick("hidden", hidden))
-    lift_e = int(lift_epochs if lift_epochs is not None else DEFAULTS["lift_epochs"])
-    expert_path = expert if expert is not None else g.get("expert")
+    lift_e = int(pick("lift_epochs", lift_epochs))
+    expert_path = pick("expert", expert)
     progress = progress or (lambda what, done, total: None)
 
     problem = problem or Problem(model, spec, device)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from scipy.special import ndtri
 
-from .model import Model
+from .model import Model, ProbabilityCutoff
 
 TRIM_SIGMAS = 8.3  # Φ(-8.3) < 1e-16: wider windows only add mass below float64 resolution
 
@@ -60,16 +60,18 @@ class Window:
         sigma = np.array(model.std, dtype=np.float64)
         if extra_variance is not None:
             sigma = np.sqrt(sigma ** 2 + np.asarray(extra_variance, dtype=np.float64))
-        kind, values = model.truncation
-        if kind == "probability":
-            radius = sigma * float(-ndtri(values[0] / 2))
+        cut = model.truncation
+        kind = "probability" if isinstance(cut, ProbabilityCutoff) else "radius"
+        if isinstance(cut, ProbabilityCutoff):
+            radius = sigma * float(-ndtri(cut.probability / 2))
         else:
-            radius = np.array(values, dtype=np.float64)
+            radius = np.array(cut.radii, dtype=np.float64)
         radius = np.minimum(radius, TRIM_SIGMAS * sigma)
         # a closed interval of length 2r meets at most floor(2r / step) + 2 cells
         # (in floats first: noise far wider than the box gives a width beyond any integer)
         width = np.minimum(np.floor(2 * radius / step) + 2, counts).astype(np.int64)
-        return cls(lo, step, counts, sigma, radius, width, kind, float(values[0]) if kind == "probability" else None,
+        return cls(lo, step, counts, sigma, radius, width, kind,
+                   cut.probability if isinstance(cut, ProbabilityCutoff) else None,
                    np.array(model.std, dtype=np.float64))
 
     def radius_for(self, i: int, sigma: torch.Tensor) -> torch.Tensor:

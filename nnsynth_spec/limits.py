@@ -267,15 +267,16 @@ def check_refine(model: "Model", refine: int, span: Span | None = None, option: 
 def _window_widths(model: "Model", counts: Sequence[int]) -> list[int]:
     """Cells a window spans per dimension (kernel.Window.width) for ``counts`` cells per state."""
     from .kernel import TRIM_SIGMAS
+    from .model import ProbabilityCutoff
 
-    kind, values = model.truncation
+    cut = model.truncation
     out = []
     for i, (s, c) in enumerate(zip(model.states, counts)):
         sigma = model.std[i]
-        if kind == "probability":
-            radius = sigma * -NormalDist().inv_cdf(values[0] / 2)
+        if isinstance(cut, ProbabilityCutoff):
+            radius = sigma * -NormalDist().inv_cdf(cut.probability / 2)
         else:
-            radius = values[i]
+            radius = cut.radii[i]
         radius = min(radius, TRIM_SIGMAS * sigma)
         step = (s.hi - s.lo) / c
         width = math.floor(2 * radius / step * (1 + 1e-12)) + 2 if math.isfinite(2 * radius / step) else c
@@ -592,13 +593,14 @@ def synthesis_estimate(g: Geometry, pb: ProductBound, budget: int, *, exhaustive
 
 
 FREQUENCIES = 12  # guide.FREQUENCIES (the network's Fourier features)
-GUIDE_DEFAULTS: dict[str, Any] = {"local_actions": 10, "hidden": (128, 128)}
 
 
 def _guided_parts(g: Geometry, pb: ProductBound, local_actions: int | None, hidden: Sequence[int] | None,
                   budget: int) -> dict[str, int]:
     """The guided loop: the network and its optimiser, the (cell, t, state) lattice and its
     features, the candidate windows, the local DP's ids, the kept best result, the coarse bootstrap."""
+    from .model import GUIDE_DEFAULTS
+
     I = int(local_actions or GUIDE_DEFAULTS["local_actions"])
     widths = list(hidden or GUIDE_DEFAULTS["hidden"])
     H, W, N, n, m = pb.horizon, pb.widest, g.N, g.n, g.m

@@ -15,7 +15,7 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence, Sized
+from typing import Any, Callable, Iterable, Mapping, Sequence, Sized, Union
 
 import numpy as np
 
@@ -46,6 +46,31 @@ KEYWORDS = frozenset({
 RESERVED = KEYWORDS | frozenset(F.FUNCTIONS) | frozenset(F.INTERNAL_FUNCTIONS)
 
 DEFAULT_CUTOFF_PROBABILITY = 1e-9  # docs/semantics.md, "Truncation"
+
+
+@dataclass(frozen=True)
+class ProbabilityCutoff:
+    """``cutoff probability p``: per dimension, the cells within r_i = σ_i Φ⁻¹(1 - p/2) of the mean."""
+
+    probability: float
+
+
+@dataclass(frozen=True)
+class RadiusCutoff:
+    """``cutoff radius r``: per dimension, the cells within ``radii[i]`` of the mean."""
+
+    radii: tuple[float, ...]
+
+
+Truncation = Union[ProbabilityCutoff, RadiusCutoff]
+
+# The guide settings' defaults, the one place they live (docs/guide.md): the guided loop, the memory
+# estimates and the CLI read them here; a model's guide block overrides them key by key (lift_epochs
+# is set from the command line or the API only).
+GUIDE_DEFAULTS: Mapping[str, Any] = {
+    "hidden": (128, 128), "epochs": 50, "batch_size": 512, "local_actions": 10, "iterations": 5,
+    "learning_rate": 3e-3, "seed": 0, "lift_epochs": 100,
+}
 MAX_NOISE_STD = 1e100  # a standard deviation whose square and sums stay finite
 MIN_RELATIVE_WIDTH, MIN_WIDTH = 1e-9, 1e-200  # a range's width, relative to its bounds and absolute
 GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
@@ -147,13 +172,21 @@ class Model:
         return tuple(values)
 
     @property
-    def truncation(self) -> tuple[str, tuple[float, ...]]:
-        """("probability", (rho,)) or ("radius", per-state radii); the default when none is given."""
+    def truncation(self) -> Truncation:
+        """The Gaussian's truncation: a probability cut per dimension or a radius per state (the
+        default probability when the model declares none; docs/semantics.md, "Truncation")."""
         if self.cutoff is None:
-            return ("probability", (DEFAULT_CUTOFF_PROBABILITY,))
-        if self.cutoff.kind == "radius" and not self.cutoff.is_list:
-            return ("radius", self.cutoff.values * len(self.states))
-        return (self.cutoff.kind, self.cutoff.values)
+            return ProbabilityCutoff(DEFAULT_CUTOFF_PROBABILITY)
+        if self.cutoff.kind == "radius":
+            values = self.cutoff.values if self.cutoff.is_list else self.cutoff.values * len(self.states)
+            return RadiusCutoff(tuple(float(v) for v in values))
+        return ProbabilityCutoff(float(self.cutoff.values[0]))
+
+    def guide_setting(self, key: str) -> Any:
+        """A guide setting: the guide block's value, else :data:`GUIDE_DEFAULTS`' (None for ``expert``)."""
+        if key not in GUIDE_KEYS and key not in GUIDE_DEFAULTS:
+            raise KeyError(f"guide_setting: no guide setting {key!r}")
+        return self.guide_settings.get(key, GUIDE_DEFAULTS.get(key))
 
     @property
     def guide_settings(self) -> dict[str, Any]:

@@ -16,6 +16,7 @@ from nnsynth_spec.abstraction import UniformGrid, label_cells
 from nnsynth_spec.automaton import to_automaton
 from nnsynth_spec.engine import Problem, evaluate_policy, synthesize
 from nnsynth_spec.kernel import TRIM_SIGMAS
+from nnsynth_spec.model import ProbabilityCutoff
 
 LINE = """model line
 state x in [0, 4] step 1
@@ -48,8 +49,9 @@ def dense_transitions(model) -> np.ndarray:
     actions = np.array(list(itertools.product(*axes)))
     f = model.dynamics_numpy()
     sigma = np.array(model.std)
-    kind, values = model.truncation
-    radius = sigma * stats.norm.ppf(1 - values[0] / 2) if kind == "probability" else np.array(values)
+    cut = model.truncation
+    radius = (sigma * stats.norm.ppf(1 - cut.probability / 2) if isinstance(cut, ProbabilityCutoff)
+              else np.array(cut.radii))
     radius = np.minimum(radius, TRIM_SIGMAS * sigma)
     edges = [grid.edges(i) for i in range(grid.dim)]
     T = np.zeros((grid.n_cells, len(actions), grid.n_cells))

@@ -11,6 +11,7 @@ from hypothesis import given
 
 from nnsynth_spec import format_model, load_model, model_from_text
 from nnsynth_spec.expr import to_source
+from nnsynth_spec.model import ProbabilityCutoff, RadiusCutoff
 
 from .conftest import MODELS
 from .strategies import expressions
@@ -46,7 +47,7 @@ def test_robot_dynamics_and_noise():
     ft = m.dynamics_torch()
     np.testing.assert_allclose(ft(torch.tensor(x), torch.tensor(u)).numpy(), f(x, u), rtol=1e-15)
     assert m.std == (0.75, 0.75)
-    assert m.truncation == ("probability", (1e-3,))
+    assert m.truncation == ProbabilityCutoff(1e-3)
     assert m.input_points(0)[[0, 10, 20]].tolist() == pytest.approx([-1.0, 0.0, 1.0])
     assert m.cell_edges(0)[:3].tolist() == [-10.0, -9.5, -9.0]
     assert m.guide_settings == {"expert": MODELS / "robot2d" / "expert.csv", "hidden": (128, 128), "epochs": 50,
@@ -71,7 +72,7 @@ def test_room_constants_and_dynamics_by_hand():
         (1 - 2 * eta - beta) * T[4] + eta * (T[3] + T[0]) + beta * te,
     ]
     np.testing.assert_allclose(m.dynamics_numpy()(T, u), expected, rtol=1e-14)
-    assert m.truncation == ("radius", (0.7,) * 5)
+    assert m.truncation == RadiusCutoff((0.7,) * 5)
     assert m.std == (0.01,) * 5
 
 
@@ -92,7 +93,7 @@ noise gaussian variance 0.04
     assert m.cell_counts == (4,) and m.state_steps == (0.25,)
     assert m.input_counts == (5,) and m.input_steps == (0.5,)
     assert m.std == pytest.approx((0.2,))
-    assert m.truncation == ("probability", (1e-9,))
+    assert m.truncation == ProbabilityCutoff(1e-9)
 
 
 def test_grid_tolerance_accepts_float_noise():
