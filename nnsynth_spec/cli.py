@@ -534,6 +534,11 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         check_output_folder(folder, "--out")
         if args.junit:
             check_output_file(Path(args.junit), "--junit")
+    if model.error is not None:
+        from .gp import fitted
+
+        with reporter.phase("GP error fit"):
+            model = fitted(model)  # once: every grid of the run below carries it
     p, everywhere = spec.threshold.p, spec.threshold.everywhere
     if args.exhaustive:
         mode, options = "exhaustive", {}

@@ -21,7 +21,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -158,9 +158,6 @@ class GPError:
 # ---------------------------------------------------------------------------------------------
 # Data and fitting
 
-_FITTED: dict[tuple, GPError] = {}
-
-
 def load_data(path: Path, states: Sequence[str], inputs: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """(z, g): the state and input columns (rows, d) and the residuals g_<state> (rows, n)."""
     data = read_columns(path, [*states, *inputs, *(f"g_{s}" for s in states)], "GP error", max_abs=MAX_ABS)
@@ -238,12 +235,9 @@ def _posterior(z, y, ell, s2, noise, loglik, k=None) -> GPDimension:
 
 def fit(path: Path, states: Sequence[str], inputs: Sequence[str], *, seed: int = 0,
         restarts: int = RESTARTS) -> GPError:
-    """Fit (or reuse the fit of) the GP error of the data file ``path``."""
+    """Fit the GP error of the data file ``path`` (a few seconds: once per run, by :func:`fitted`)."""
     path = Path(path)
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
-    key = (str(path.resolve()), digest, tuple(states), tuple(inputs), seed, restarts)
-    if key in _FITTED:
-        return _FITTED[key]
     z, g = load_data(path, states, inputs)
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -255,9 +249,7 @@ def fit(path: Path, states: Sequence[str], inputs: Sequence[str], *, seed: int =
             raise InputFileError(f"the GP error file {path}: the fit of g_{name} is singular (the kernel "
                                  "matrix has no Cholesky factor even with jitter)", code="E245",
                                  hint="remove duplicated rows, or add observations that vary") from None
-    out = GPError(path, digest, (*states, *inputs), z, tuple(dims), time.perf_counter() - t0, seed)
-    _FITTED[key] = out
-    return out
+    return GPError(path, digest, (*states, *inputs), z, tuple(dims), time.perf_counter() - t0, seed)
 
 
 def from_hyperparameters(path: Path, states: Sequence[str], inputs: Sequence[str], params: Sequence[dict],
@@ -281,10 +273,22 @@ def from_hyperparameters(path: Path, states: Sequence[str], inputs: Sequence[str
     return GPError(Path(path), digest, (*states, *inputs), z, tuple(dims), 0.0, seed)
 
 
-def of_model(model, seed: int = 0) -> GPError | None:
-    """The fitted error of a model with ``error gp``, None without one. Fits are cached per file."""
+def fitted(model: Any, seed: int = 0) -> Any:
+    """The explicit stage that fits a model's ``error gp``: the model with its fit attached
+    (``Model.error_fit``), which every later stage reads; a model without one, or already fitted,
+    as it is. A run calls it once, after the checks and before the synthesis."""
+    if model.error is None or model.error_fit is not None:
+        return model
+    return model.with_error_fit(fit(error_path(model), model.state_names, model.input_names, seed=seed))
+
+
+def of_model(model: Any, seed: int = 0) -> GPError | None:
+    """A model's fitted error: the one :func:`fitted` attached; None without ``error gp``. A model
+    that was not through :func:`fitted` is fitted here, each time (a convenience of the Python API)."""
     if model.error is None:
         return None
+    if model.error_fit is not None:
+        return model.error_fit
     return fit(error_path(model), model.state_names, model.input_names, seed=seed)
 
 

@@ -107,6 +107,9 @@ class Model:
     source: Source | None = field(default=None, compare=False, repr=False)
     constant_values: Mapping[str, float] = field(default_factory=dict, compare=False, repr=False)
     warnings: tuple[DiagnosticWarning, ...] = field(default=(), compare=False, repr=False)
+    # the learned error g, fitted once by gp.fitted (the explicit stage) and carried from here on:
+    # the refined and coarsened grids keep it (with_cells), so no later stage fits it again
+    error_fit: Any = field(default=None, compare=False, repr=False)
 
     # --- names and grids ------------------------------------------------------------------
     @property
@@ -147,6 +150,10 @@ class Model:
         """The grid points of input ``i``: lo, lo + step, ..., hi."""
         u = self.inputs[i]
         return np.linspace(u.lo, u.hi, grid_count(u))
+
+    def with_error_fit(self, fit: Any) -> "Model":
+        """This model with its ``error gp`` fitted (:func:`nnsynth_spec.gp.fitted` makes it)."""
+        return dataclasses.replace(self, error_fit=fit)
 
     def with_cells(self, cells: Sequence[int]) -> "Model":
         """This model with ``cells[i]`` cells along state ``i`` over the same box: how the refined

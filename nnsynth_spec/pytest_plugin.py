@@ -123,7 +123,9 @@ class CheckItem(_Item):
         from .spec import load_spec
 
         c = self.check
-        model = load_model(self.base / c["model"])
+        from .gp import fitted
+
+        model = fitted(load_model(self.base / c["model"]))  # the GP error, if any, fitted once
         spec = load_spec(self.base / c["spec"], model)
         refine = c.get("refine", "auto")
         levels = auto_levels(model) if refine == "auto" else [int(refine)]

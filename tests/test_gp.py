@@ -14,7 +14,7 @@ from scipy import stats
 
 from nnsynth_spec import Diagnostic, load_model, load_spec, model_from_text
 from nnsynth_spec.cli import main
-from nnsynth_spec.gp import fit, of_model
+from nnsynth_spec.gp import fit, fitted, of_model
 from nnsynth_spec.kernel import Window, interval_window_probabilities, window_probabilities
 
 from .conftest import MODELS
@@ -24,7 +24,7 @@ GP_DIR = MODELS / "robot2d-gp"
 
 @pytest.fixture(scope="module")
 def robot_gp():
-    model = load_model(GP_DIR / "robot2d-gp.nnm")
+    model = fitted(load_model(GP_DIR / "robot2d-gp.nnm"))
     return model, of_model(model)
 
 
@@ -190,7 +190,7 @@ def test_gp_model_against_its_ground_truth(tmp_path, monkeypatch):
     (tmp_path / "robot2d").mkdir()
     shutil.copy(MODELS / "robot2d" / "expert.csv", tmp_path / "robot2d")
     here = tmp_path / "robot2d-gp"
-    model = load_model(here / "robot2d-gp.nnm")
+    model = fitted(load_model(here / "robot2d-gp.nnm"))  # the explicit stage: fitted once, carried below
     spec = load_spec(here / "reach-avoid.ltl", model)
     truth = load_model(GP_DIR / "robot2d-truth.nnm")
     problem = Problem(model, spec)
