@@ -35,13 +35,12 @@ from .diagnostics import (
     too_deep,
 )
 from .formula import to_source as format_formula
-from .model import Model, format_model, load_model
+from .model import Model, ProbabilityCutoff, RadiusCutoff, format_model, load_model
 from .product import Product
 from .spec import Spec, format_spec, load_spec
 
 if TYPE_CHECKING:
     import numpy as np
-
 
 
 class _Parser(argparse.ArgumentParser):
@@ -50,8 +49,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         raise UsageError(message, hint=f"'{self.prog} --help' lists the options", usage=self.format_usage())
-
-
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -282,8 +279,6 @@ def _sink(s: int | None) -> str:
 
 def render_model(model: Model, path: Path) -> str:
     sigma = ", ".join(f"{s:.6g}" for s in model.std)
-    from .model import ProbabilityCutoff, RadiusCutoff
-
     cut = model.truncation
     match cut:
         case ProbabilityCutoff(probability=p):
