@@ -20,8 +20,9 @@ sys.path.insert(0, str(ROOT))
 from nnsynth_spec import load_model, load_spec  # noqa: E402
 from nnsynth_spec.abstraction import refined  # noqa: E402
 from nnsynth_spec.certificate import certify  # noqa: E402
-from nnsynth_spec.gp import _FITTED, of_model  # noqa: E402
-from nnsynth_spec.synthesis import synthesize  # noqa: E402
+from nnsynth_spec.document import to_json  # noqa: E402
+from nnsynth_spec.gp import fitted  # noqa: E402
+from nnsynth_spec.synthesis import Outcome, synthesize  # noqa: E402
 
 GP_DIR = ROOT / "models" / "robot2d-gp"
 
@@ -29,11 +30,10 @@ GP_DIR = ROOT / "models" / "robot2d-gp"
 def main() -> None:
     print(f"# GP model error on {platform.node()}: {platform.machine()}, {torch.get_num_threads()} torch threads, "
           f"torch {torch.__version__}\n")
-    learned = load_model(GP_DIR / "robot2d-gp.nnm")
     truth = load_model(GP_DIR / "robot2d-truth.nnm")
-    _FITTED.clear()
     t0 = time.perf_counter()
-    gp = of_model(learned)
+    learned = fitted(load_model(GP_DIR / "robot2d-gp.nnm"))  # the run's fit stage: once, attached to the model
+    gp = learned.error_fit
     print(f"GP fit: {gp.rows} rows, {len(gp.dims)} dimensions, {time.perf_counter() - t0:.2f} s "
           f"(restarts per dimension: 4); length scales " +
           "; ".join(f"g_{n}: " + ", ".join(f"{v:.3g}" for v in d.lengthscales)
@@ -49,7 +49,7 @@ def main() -> None:
             r = synthesize(fine_model, fine_spec, mode)
             synth = time.perf_counter() - t0
             t0 = time.perf_counter()
-            c = certify(fine_model, fine_spec, r, refine=2, samples=10_000).data
+            c = to_json(certify(Outcome(fine_model, fine_spec, r, refine=2), samples=10_000).document)
             cert = time.perf_counter() - t0
             mc = c["monte_carlo"]
             print(f"| {label} | {mode} | {c['v_avg']:.5f} | {synth:.2f} | "

@@ -150,14 +150,14 @@ def adaptive_one(name: str, objective: str) -> dict:
     t0 = time.perf_counter()
     chosen = adaptive_refine(model, spec, mode="exhaustive", objective=objective)
     seconds = time.perf_counter() - t0
-    v_lo = chosen.bound[0]
+    v_lo = chosen.bound.v_lo
     ab = chosen.abstraction
     best = chosen.result
     mc = simulate(chosen.model, chosen.spec, ab.automaton, ab.product.layers, best.controller, ab.init_mask,
                   samples=SAMPLES, seed=0, v_lo=v_lo)
     mask = ab.init_mask
-    return {"name": name, "objective": objective, "leaves": [r["leaves"] for r in chosen.tried],
-            "v_lo_per_round": [r["v_lo"] for r in chosen.tried], "cells": int(ab.n_cells),
+    return {"name": name, "objective": objective, "leaves": [r.leaves for r in chosen.tried],
+            "v_lo_per_round": [r.v_lo for r in chosen.tried], "cells": int(ab.n_cells),
             "v_avg": float(best.v_init[mask].mean()), "v_lo_avg": float(v_lo[mask].mean()),
             "mc_low": mc.ci_low, "mc_high": mc.ci_high, "stopped_by": chosen.stopped_by, "seconds": seconds,
             "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

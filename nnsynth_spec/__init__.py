@@ -28,7 +28,9 @@ _WHERE = {
     "spec_from_text": "spec",
     "holds": "semantics", "Automaton": "automaton", "to_automaton": "automaton",
     "Problem": "engine", "SynthesisResult": "engine", "evaluate_policy": "engine",
-    "GuidedResult": "guide", "synthesize": "synthesis", "Certificate": "certificate", "certify": "certificate",
+    "GuidedResult": "guide", "synthesize": "synthesis", "Outcome": "synthesis", "Certificate": "certificate",
+    "certify": "certificate", "Document": "document", "load_certificate": "bundle",
+    "LoadedCertificate": "bundle",
     "Verification": "verify", "verify": "verify", "parse_expression": "syntax", "parse_formula": "syntax",
 }
 

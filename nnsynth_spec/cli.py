@@ -503,6 +503,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     from .abstraction import refined
     from .certificate import certify, write
     from .console import render_run, render_summary
+    from .document import to_json
     from .files import atomic_write_text
     from .limits import default_memory_budget, plan_run
     from .refinement import adaptive_refine, auto_levels, refine_until_certified
@@ -534,7 +535,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
 
         with reporter.phase("GP error fit"):
             model = fitted(model)  # once: every grid of the run below carries it
-    p, everywhere = spec.threshold.p, spec.threshold.everywhere
+    p = spec.threshold.p
     if args.exhaustive:
         mode, options = "exhaustive", {}
     else:
@@ -564,40 +565,32 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
             plan={"exhaustive": args.exhaustive, "local_actions": args.local_actions, "hidden": args.hidden,
                   "samples": args.mc},
             progress=progress, phase=reporter.phase, on_problem=warn_labels, **options)
-    result, K, model_k, spec_k = chosen.result, chosen.refine, chosen.model, chosen.spec
-    refinement = chosen.summary
+    result, K, model_k = chosen.result, chosen.refine, chosen.model
     with reporter.phase("certificate (margin, Monte Carlo)"):
-        cert = certify(model_k, spec_k, result, refine=K, samples=args.mc, seed=args.mc_seed,
-                       lipschitz_f=args.lipschitz, progress=progress, abstraction=chosen.abstraction,
-                       bound=chosen.bound, refinement=refinement)
+        cert = certify(chosen, samples=args.mc, seed=args.mc_seed, lipschitz_f=args.lipschitz, progress=progress)
     report_path = folder / "report.html"
     with reporter.phase("writing"):
         # what an earlier run left here no longer matches: a report must not outlive its certificate
         report_path.unlink(missing_ok=True)
-        extra = {}
-        settings = getattr(result, "settings", {}) or {}
-        if settings.get("expert"):
-            extra["expert"] = Path(settings["expert"])
-        cert_path = write(cert, folder, Path(args.model), Path(args.spec), extra)
+        cert_path = write(cert, folder, Path(args.model), Path(args.spec))
     if not args.no_report:
         from .report import build, to_html
 
         with reporter.phase("report"):
-            inputs = [Path(args.model), Path(args.spec), *extra.values(), *cert.inputs.values()]
+            inputs = [Path(args.model), Path(args.spec), *cert.inputs.values()]
             roots = [Path(os.path.realpath(f)).parent for f in inputs]  # the run's own files
             atomic_write_text(report_path, to_html(build(cert_path, trajectories=30, seed=args.mc_seed, roots=roots)))
-    d = cert.data
-    measured = d["v_min"] if everywhere else d["v_avg"]
-    summary = {"model": str(args.model), "spec": str(args.spec), **result.summary(), "refinement": refinement,
-               "refine": K, "cells": int(model_k.n_cells),
+    d = cert.document
+    summary = {"model": str(args.model), "spec": str(args.spec), **result.summary(),
+               "refinement": to_json(d.synthesis.refinement), "refine": K, "cells": int(model_k.n_cells),
                # V of the abstraction, also where the robust objective maximised V_lo instead
-               "v_avg": d["v_avg"], "v_min": d["v_min"], "v_max": d["v_max"],
-               "threshold": p, "everywhere": spec.threshold.everywhere, "meets_threshold": bool(measured >= p),
-               "verdict": d["verdict"], "certified": d["certified"], "reason": d["reason"],
+               "v_avg": d.v_avg, "v_min": d.v_min, "v_max": d.v_max,
+               "threshold": p, "everywhere": spec.threshold.everywhere, "meets_threshold": bool(d.measured >= p),
+               "verdict": d.verdict, "certified": d.certified, "reason": d.reason,
                "certificate": str(cert_path), "controller": str(cert_path.parent / "controller.npz"),
                "report": None if args.no_report else str(report_path), "junit": args.junit,
-               "v_lo_avg": d["interval"]["v_lo_avg"], "v_lo_min": d["interval"]["v_lo_min"],
-               "interval": d["interval"], "margin": d["margin"], "monte_carlo": d["monte_carlo"],
+               "v_lo_avg": d.interval.v_lo_avg, "v_lo_min": d.interval.v_lo_min,
+               "interval": to_json(d.interval), "margin": to_json(d.margin), "monte_carlo": to_json(d.monte_carlo),
                "phase_seconds": dict(reporter.times), "total_seconds": time.perf_counter() - t_start}
     if args.junit:
         from .junit import run_junit
@@ -613,7 +606,8 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
 
 
 def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .verify import default_roots, verify
+    from .bundle import default_roots
+    from .verify import verify
 
     roots = (*default_roots(Path(args.certificate)), *(Path(r) for r in args.root))
     result = verify(args.certificate, roots=roots)
@@ -669,10 +663,10 @@ def cmd_report(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
 
 def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .certificate import sha256, unpack_controller
+    from .bundle import open_bundle
     from .export import build, write
+    from .files import sha256
     from .limits import default_memory_budget, plan_export
-    from .verify import default_roots, load_controller, read_certificate, resolve_file
 
     check_output_file(Path(args.output), "--output")
     model = load_model(args.model)
@@ -688,31 +682,25 @@ def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
             raise InputFileError(f"--actions {actions} needs --controller CERT", code="E004",
                                  hint="give the certificate whose run it was")
         cert = Path(args.controller)
-        data = read_certificate(cert)
-        roots = default_roots(cert)
+        bundle = open_bundle(cert, names=("controller",))
         for name, given in (("model", Path(args.model)), ("spec", Path(args.spec))):
-            if name not in data["files"] or data["files"][name]["sha256"] != sha256(_existing(str(given))):
+            entry = bundle.document.files.get(name)
+            if entry is None or entry.sha256 != sha256(_existing(str(given))):
                 raise InputFileError(f"{given} is not the {name} the certificate {cert} was written for "
                                      "(its sha256 differs)", code="E004", hint="export the files it names")
-        if "controller" not in data["files"]:
+        if "controller" not in bundle.document.files:
             raise InputFileError(f"{cert} names no controller file", code="E004",
                                  hint="export with the certificate of a run")
-        npz = resolve_file(cert.parent, data["files"]["controller"], "controller", roots)
-        from .abstraction import refined
-
         # the controller lives on the grid the run synthesised on: the model file's, refined
-        model, spec = refined(model, spec, data["interval"]["refine"])
-        H, N = spec.horizon, model.n_cells
-        arrays = load_controller(npz, {"controller": ((H, None, N), "iu"), "layers": ((H + 1, None), "iu"),
-                                       "v_init": ((N,), "f"), "v_lo": ((N,), "f"), "init_mask": ((N,), "b"),
-                                       "candidates": ((H, N, None), "iu")})
+        model, spec = bundle.synthesis_grid(model, spec)
+        arrays = bundle.arrays(model, spec)
         if actions == "controller":
-            controller, layers = unpack_controller(arrays["controller"], arrays["layers"])
-        elif "candidates" not in arrays:
+            controller, layers = arrays.unpacked()
+        elif arrays.candidates is None:
             raise InputFileError(f"{cert} is of an exhaustive run: it has no guided windows", code="E004",
                                  hint="use --actions all or --actions controller")
         else:
-            candidates = arrays["candidates"]
+            candidates = arrays.candidates
             plan_export(model, spec, budget, actions_per_cell=int(candidates.shape[-1]), output=Path(args.output))
     t0 = time.perf_counter()
     ex = build(model, spec, candidates, controller, layers)

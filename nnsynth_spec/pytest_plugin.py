@@ -131,11 +131,9 @@ class CheckItem(_Item):
         levels = auto_levels(model) if refine == "auto" else [int(refine)]
         chosen = refine_until_certified(model, spec, levels, mode=c.get("mode", "guided"),
                                         objective=c.get("objective", "centre"))
-        cert = certify(chosen.model, chosen.spec, chosen.result, refine=chosen.refine,
-                       samples=int(c.get("mc", 10_000)), abstraction=chosen.abstraction, bound=chosen.bound,
-                       refinement=chosen.summary)
+        cert = certify(chosen, samples=int(c.get("mc", 10_000)))
         if not cert.certified:
-            raise NnsynthFailure(f"{c['model']} / {c['spec']}: not certified: {cert.data['reason']}")
+            raise NnsynthFailure(f"{c['model']} / {c['spec']}: not certified: {cert.reason}")
 
     def reportinfo(self):
         return self.base / MANIFEST, self.index, f"nnsynth check {self.check['model']} {self.check['spec']}"

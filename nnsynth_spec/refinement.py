@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable, ContextManager, Sequence
 
 import numpy as np
@@ -22,12 +21,13 @@ from .abstraction import refined
 from .bellman import Problem
 from .bound import interval_bound
 from .diagnostics import ResourceError
+from .document import RefinementLevel
 from .guide import GuidedResult
 from .limits import MAX_REFINE, cells_span, plan_run
 from .model import Model
-from .product_abstraction import Leaves, ProductAbstraction, build_abstraction
+from .product_abstraction import Leaves, build_abstraction
 from .spec import Spec
-from .synthesis import best_of, synthesize
+from .synthesis import IntervalBound, Outcome, best_of, synthesize
 
 DEFAULT_MAX_CELLS = 10_000  # --refine auto refines no further than this many cells (--max-cells)
 
@@ -42,30 +42,12 @@ def auto_levels(model: Model, max_cells: int = DEFAULT_MAX_CELLS) -> list[int]:
     return levels
 
 
-@dataclass
-class Refined:
-    """The chosen level: its result, grid, abstraction and bound, and what every level measured."""
-
-    result: Any
-    refine: int
-    model: Model
-    spec: Spec
-    abstraction: ProductAbstraction
-    bound: tuple[np.ndarray, np.ndarray, float]  # (V_lo, plain, seconds)
-    tried: list[dict] = field(default_factory=list)
-    stopped_by: str = ""
-
-    @property
-    def summary(self) -> dict:
-        return {"tried": self.tried, "stopped_by": self.stopped_by}
-
-
 def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, mode: str = "guided",
                            objective: str = "centre", device: str = "cpu", max_memory: int | None = None,
                            budget: int | None = None, plan: dict | None = None,
                            progress: Callable[[str, int, int], None] | None = None,
                            phase: Callable[[str], ContextManager] | None = None,
-                           on_problem: Callable[[Problem], None] | None = None, **options: Any) -> Refined:
+                           on_problem: Callable[[Problem], None] | None = None, **options: Any) -> Outcome:
     """Synthesise on ``refined(model, spec, K)`` for each K of ``levels`` in turn, stopping at the
     first whose V_lo (avg, or min for ``everywhere``) meets p. ``mode`` is guided, exhaustive or
     local; ``options`` go to the synthesis. With ``budget`` (bytes) each refined level is planned
@@ -73,8 +55,8 @@ def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, m
     (with the model file's position), of a later one the end of the refinement."""
     phase = phase or (lambda name: contextlib.nullcontext())
     p, everywhere = spec.threshold.p, spec.threshold.everywhere
-    tried: list[dict] = []
-    chosen: Refined | None = None
+    tried: list[RefinementLevel] = []
+    chosen: Outcome | None = None
     stopped_by = ("--refine" if len(levels) == 1
                   else f"the cell budget ({model.n_cells * levels[-1] ** len(model.states)} cells at K = {levels[-1]})")
     for level, K in enumerate(levels):
@@ -105,15 +87,14 @@ def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, m
         del problem  # its tables and transition cache before the next level (limits.plan_run)
         mask = ab.init_mask
         measured = float(v_lo[mask].min() if everywhere else v_lo[mask].mean())
-        tried.append({"refine": K, "cells": int(fine_model.n_cells), "v_lo": measured,
-                      "seconds": float(getattr(result, "seconds", 0.0)) + seconds})
-        chosen = Refined(result, K, fine_model, fine_spec, ab, (v_lo, plain, seconds))
+        tried.append(RefinementLevel(refine=K, cells=int(fine_model.n_cells), v_lo=measured,
+                                     seconds=float(result.seconds) + seconds, leaves=None))
+        chosen = Outcome(fine_model, fine_spec, result, K, ab, IntervalBound(v_lo, plain, seconds))
         if measured >= p:
             stopped_by = "certified" if len(levels) > 1 else stopped_by
             break
     assert chosen is not None
-    chosen.tried, chosen.stopped_by = tried, stopped_by
-    return chosen
+    return dataclasses.replace(chosen, tried=tuple(tried), stopped_by=stopped_by)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,15 +132,16 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
                     progress: Callable[[str, int, int], None] | None = None,
                     phase: Callable[[str], ContextManager] | None = None,
                     on_problem: Callable[[Problem], None] | None = None, criterion: str = "spread",
-                    **options: Any) -> Refined:
+                    **options: Any) -> Outcome:
     """Synthesise on leaves over the finest lattice (:func:`finest_level`), starting from the
     model's own cells and splitting, round by round, the leaves whose lattice cells' bounds fall
     furthest below the best of their leaf (``criterion="spread"``, the default: one action serves
     the leaf's cells unequally; summed over the leaf's init cells, its share of V_lo avg), or where
     the abstraction's value V exceeds V_lo most (``"gap"``), until V_lo meets p, no leaf can split,
-    or the leaves would pass ``max_cells``. The certificate's grid is the lattice: the controller acts per leaf, and its
-    bound is the lattice's, which is what the returned :class:`Refined` carries. Long: one loop whose
-    round state (leaves, bounds, the best result) carries from round to round."""
+    or the leaves would pass ``max_cells``. The certificate's grid is the lattice: the controller acts
+    per leaf, and its bound is the lattice's, which is what the returned
+    :class:`~nnsynth_spec.synthesis.Outcome` carries. Long: one loop whose round state (leaves,
+    bounds, the best result) carries from round to round."""
     from .bound import evaluate  # the centre V of a controller, per leaf
     from .engine import SynthesisResult
 
@@ -172,7 +154,7 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
     p, everywhere = spec.threshold.p, spec.threshold.everywhere
     mask = lattice.init_mask
     n = lattice.grid.dim
-    tried: list[dict] = []
+    tried: list[RefinementLevel] = []
     stopped_by = ""
     while True:
         t_level = time.perf_counter()
@@ -193,8 +175,8 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
             v_lattice = evaluate(lattice, controller, "centre").v_init  # V on the certificate's grid
             bound_s = time.perf_counter() - t0
         measured = float(v_lo[mask].min() if everywhere else v_lo[mask].mean())
-        tried.append({"refine": finest, "cells": int(lattice.n_cells), "leaves": leaves.n_leaves, "v_lo": measured,
-                      "seconds": time.perf_counter() - t_level})
+        tried.append(RefinementLevel(refine=finest, cells=int(lattice.n_cells), v_lo=measured,
+                                     seconds=time.perf_counter() - t_level, leaves=leaves.n_leaves))
         v_leaf = best.v_init if objective == "centre" else evaluate(ab, best.controller, "centre").v_init
         del problem
         if measured >= p:
@@ -227,6 +209,5 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
     else:
         result = on_lattice
     assert isinstance(on_lattice, SynthesisResult)
-    chosen_level = Refined(result, finest, lattice_model, lattice_spec, lattice, (v_lo, plain, bound_s), tried,
-                           stopped_by)
-    return chosen_level
+    return Outcome(lattice_model, lattice_spec, result, finest, lattice, IntervalBound(v_lo, plain, bound_s),
+                   tuple(tried), stopped_by)

@@ -19,16 +19,15 @@ from typing import Sequence
 
 import numpy as np
 
-from .abstraction import UniformGrid, label_cells, refined
+from .abstraction import UniformGrid
 from .automaton import Automaton, to_automaton
-from .certificate import sha256, unpack_controller
+from .bundle import load
 from .diagnostics import InputFileError
+from .document import MarginSection, Refinement, to_json
 from .formula import to_source as format_formula
-from .model import Model, load_model
+from .model import Model
 from .montecarlo import rollout
-from .product import Product
-from .spec import Spec, load_spec
-from .verify import default_roots, load_controller, read_certificate, resolve_file
+from .spec import Spec
 
 MAX_DRAWN_STATES = 30
 # region outlines: none of them green or red, which mark satisfying and failing trajectories
@@ -70,18 +69,18 @@ def _fmt_value(v: float | None, spec: str = ".6g") -> str:
     return "unavailable" if v is None else format(v, spec)
 
 
-def _lipschitz_text(m: dict) -> str:
+def _lipschitz_text(m: MarginSection) -> str:
     """Where the margin's L_f came from: derived, declared and checked, refuted or unchecked."""
-    if m["lipschitz_f"] is None:
-        return f"unavailable: {m['lipschitz_unavailable']}"
-    text = f"{m['lipschitz_f']:.6g}"
-    if m["lipschitz_declared"] is None:
+    if m.lipschitz_f is None:
+        return f"unavailable: {m.lipschitz_unavailable}"
+    text = f"{m.lipschitz_f:.6g}"
+    if m.lipschitz_declared is None:
         return text + " (interval bound of the Jacobian)"
-    if m["lipschitz_derived"] is None:
-        return text + f" (declared; cannot be checked: {m['lipschitz_unavailable']})"
-    if m["lipschitz_declared"] < m["lipschitz_derived"]:
-        return text + f" (the sound bound; the declared {m['lipschitz_declared']:.6g} is below it)"
-    return text + f" (declared; at least the sound bound {m['lipschitz_derived']:.6g})"
+    if m.lipschitz_derived is None:
+        return text + f" (declared; cannot be checked: {m.lipschitz_unavailable})"
+    if m.lipschitz_declared < m.lipschitz_derived:
+        return text + f" (the sound bound; the declared {m.lipschitz_declared:.6g} is below it)"
+    return text + f" (declared; at least the sound bound {m.lipschitz_derived:.6g})"
 
 
 def _fmt(x: object) -> str:
@@ -143,19 +142,10 @@ def choose_slice(model: Model, dims: Sequence[str] | None = None, at: dict[str, 
     return Slice(shown, held)  # type: ignore[arg-type]
 
 
-def _refinement_text(ref) -> str:
-    if not isinstance(ref, dict) or not isinstance(ref.get("tried"), list):
-        return "—"
-    steps = []
-    for r in ref["tried"]:
-        if isinstance(r, dict) and "refine" in r:
-            where = (f"{r['leaves']} leaves" if isinstance(r.get("leaves"), int) else
-                     f"{r['cells']} cells" if isinstance(r.get("cells"), int) else "")
-            value = f": V_lo {r['v_lo']:.4f}" if isinstance(r.get("v_lo"), float) else ""
-            steps.append(f"K={r['refine']}" + (f" ({where})" if where else "") + value)
-        elif isinstance(r, int):
-            steps.append(f"K={r}")
-    return "; ".join(steps) + f" (stopped: {ref.get('stopped_by', '?')})"
+def _refinement_text(ref: Refinement) -> str:
+    steps = [f"K={r.refine} ({f'{r.leaves} leaves' if r.leaves is not None else f'{r.cells} cells'}): "
+             f"V_lo {r.v_lo:.4f}" for r in ref.tried]
+    return "; ".join(steps) + f" (stopped: {ref.stopped_by})"
 
 
 def _sliced(values: np.ndarray, grid: UniformGrid, sl: Slice) -> np.ndarray:
@@ -321,119 +311,87 @@ def _automaton_figure(automaton: Automaton) -> Figure | None:
     return Figure("The specification's automaton", caption, _png(fig))
 
 
-def _is_finite_probability(a: np.ndarray) -> bool:
-    return bool(np.all(np.isfinite(a)) and np.all((a >= 0) & (a <= 1)))
-
-
 def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict[str, float] | None = None,
           trajectories: int = 30, seed: int = 0, figures: bool = True,
           roots: Sequence[Path] = ()) -> Report:
     """The report of the certificate at ``path``; ``roots``: folders its files may lie in besides the
-    default ones (:func:`~nnsynth_spec.verify.resolve_file`)."""
+    default ones (:func:`~nnsynth_spec.bundle.resolve_file`)."""
     path = Path(path)
-    data = read_certificate(path)
-    folder = path.parent
-    files = data["files"]
-    warnings = []
-    resolved = {}
-    roots = (*default_roots(path), *(Path(r).resolve() for r in roots))
-    for name in ("model", "spec", "controller"):
-        if name not in files:
-            raise InputFileError(f"the certificate names no {name} file", code="E504",
-                                 hint="the report needs the files the certificate names")
-        p = resolve_file(folder, files[name], name, roots)
-        if sha256(p) != files[name]["sha256"]:
-            warnings.append(f"{p} was changed since the certificate was written: run nnsynth-check verify")
-        resolved[name] = p
-    model = load_model(resolved["model"])
-    spec = load_spec(resolved["spec"], model)
-    from .limits import default_memory_budget, plan_report
-
-    # the caps, the labels, the controller's arrays and the drawn trajectories (E601-E606)
-    plan_report(model, spec, default_memory_budget(), trajectories=trajectories if figures else 0)
-    # the controller lives on the grid the run synthesised on: the model file's, refined
-    model, spec = refined(model, spec, data["interval"]["refine"])
-    H, N = spec.horizon, model.n_cells
-    arrays = load_controller(resolved["controller"], {
-        "controller": ((H, None, N), "iu"), "layers": ((H + 1, None), "iu"), "v_init": ((N,), "f"),
-        "v_lo": ((N,), "f"), "init_mask": ((N,), "b"), "candidates": ((H, N, None), "iu")})
-    controller, layers = unpack_controller(arrays["controller"], arrays["layers"])
+    loaded = load(path, roots, strict=False, trajectories=trajectories if figures else 0)
+    doc, model, spec, arrays = loaded.document, loaded.model, loaded.spec, loaded.arrays
+    controller, layers = loaded.controller, loaded.layers
+    warnings = [f"{changed} was changed since the certificate was written: run nnsynth-check verify"
+                for changed in loaded.changed]
     grid = UniformGrid.of(model)
     automaton = to_automaton(spec)
-    product = Product.build(automaton, spec.horizon, label_cells(grid, spec))
-    if layers != tuple(product.layers) or any(np.any((c < 0) | (c >= model.n_inputs)) for c in controller):
-        raise InputFileError(f"{resolved['controller']} does not fit the model's grid and the spec's product",
-                             code="E503", hint="run nnsynth-check verify on the certificate")
-    if not all(_is_finite_probability(arrays[k]) for k in ("v_init", "v_lo")):
-        raise InputFileError(f"{resolved['controller']}: V or V_lo holds values outside [0, 1]", code="E503",
-                             hint="run nnsynth-check verify on the certificate")
-    m, iv, mc = data["margin"], data["interval"], data["monte_carlo"]
-    p = data["threshold"]["probability"]
-    which = "everywhere" if data["threshold"]["everywhere"] else "on the average over init"
+    files = doc.files
+    m, iv, mc = doc.margin, doc.interval, doc.monte_carlo
+    p = doc.threshold.probability
+    which = "everywhere" if doc.threshold.everywhere else "on the average over init"
 
     summary = [
-        ("verdict", f"{data['verdict']}: {data['reason']}"),
-        ("V_avg (abstraction)", f"{data['v_avg']:.6f} (min {data['v_min']:.6f}, max {data['v_max']:.6f})"),
-        ("margin ς (Theorem 1)", ("" if m["value"] is None else f"{m['value']:.4g}: ")
-         + f"{'holds' if m['verdict'] else 'fails'} — {m['reason']}"),
-        ("V_lo (sound bound)", f"avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}: "
-                               f"{'holds' if iv['verdict'] else 'fails'} — {iv['reason']}"),
+        ("verdict", f"{doc.verdict}: {doc.reason}"),
+        ("V_avg (abstraction)", f"{doc.v_avg:.6f} (min {doc.v_min:.6f}, max {doc.v_max:.6f})"),
+        ("margin ς (Theorem 1)", ("" if m.value is None else f"{m.value:.4g}: ")
+         + f"{'holds' if m.verdict else 'fails'} — {m.reason}"),
+        ("V_lo (sound bound)", f"avg {iv.v_lo_avg:.6f}, min {iv.v_lo_min:.6f}: "
+                               f"{'holds' if iv.verdict else 'fails'} — {iv.reason}"),
     ]
-    if mc["samples"]:
-        summary.append(("Monte Carlo", f"{mc['successes']} of {mc['samples']} trajectories: "
-                                       f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% "
+    if mc.samples:
+        summary.append(("Monte Carlo", f"{mc.successes} of {mc.samples} trajectories: "
+                                       f"[{mc.ci_low:.4f}, {mc.ci_high:.4f}] ({100 * mc.confidence:.0f}% "
                                        f"Clopper–Pearson), consistent with V_lo"))
-    sys_ = data["system"]
+    sys_ = doc.system
     sections = [
-        ("Inputs", [("model", f"{files['model']['path']} (sha256 {files['model']['sha256'][:16]}…)"),
-                    ("spec", f"{files['spec']['path']} (sha256 {files['spec']['sha256'][:16]}…)"),
+        ("Inputs", [("model", f"{files['model'].path} (sha256 {files['model'].sha256[:16]}…)"),
+                    ("spec", f"{files['spec'].path} (sha256 {files['spec'].sha256[:16]}…)"),
                     ("formula", format_formula(spec.formula)),
                     ("threshold", f"probability >= {p:g} {which}"),
                     ("states", ", ".join(f"{s.name} in [{s.lo:g}, {s.hi:g}] step {st:g}"
                                          for s, st in zip(model.states, model.state_steps))),
                     ("inputs", ", ".join(f"{u.name}: {c} points in [{u.lo:g}, {u.hi:g}]"
                                          for u, c in zip(model.inputs, model.input_counts))),
-                    ("grid", f"{sys_['cells']} cells x {sys_['actions']} inputs, horizon {sys_['horizon']}, "
-                             f"{sys_['init_cells']} init cells"),
+                    ("grid", f"{sys_.cells} cells x {sys_.actions} inputs, horizon {sys_.horizon}, "
+                             f"{sys_.init_cells} init cells"),
                     ("noise", "Gaussian, std " + ", ".join(f"{v:g}" for v in model.std))]),
-        ("Synthesis", [("mode", _fmt(data["synthesis"].get("mode"))),
+        ("Synthesis", [("mode", _fmt(doc.synthesis.mode)),
                        ("objective", {"centre": "centre: maximises V, the abstraction's value",
                                       "robust": "robust: maximises V_lo, the sound bound"}.get(
-                                          data["synthesis"].get("objective"),
-                                          _fmt(data["synthesis"].get("objective")))),
-                       ("grid", f"the model's grid refined {data['interval']['refine']}x per dimension"
-                                if data["interval"]["refine"] > 1 else "the model's grid"),
-                       ("refinement", _refinement_text(data["synthesis"].get("refinement"))),
-                       ("actions per cell", _fmt(data["synthesis"].get("actions_per_cell"))),
-                       ("settings", _fmt(data["synthesis"].get("settings") or {})),
-                       ("seconds", _fmt(data["synthesis"].get("seconds")))]),
+                                          doc.synthesis.objective,
+                                          _fmt(doc.synthesis.objective))),
+                       ("grid", f"the model's grid refined {iv.refine}x per dimension"
+                                if iv.refine > 1 else "the model's grid"),
+                       ("refinement", _refinement_text(doc.synthesis.refinement)),
+                       ("actions per cell", _fmt(doc.synthesis.actions_per_cell)),
+                       ("settings", _fmt(to_json(doc.synthesis.settings) or {})),
+                       ("seconds", _fmt(doc.synthesis.seconds))]),
         ("Margin (paper, Theorem 1)", [
-            ("λ (cell diameter)", f"{m['lambda']:.6g}"), ("H", str(m["horizon"])),
-            ("𝒜 (measure of X)", f"{m['measure']:.6g}"),
+            ("λ (cell diameter)", _fmt_value(m.cell_diameter)), ("H", str(m.horizon)),
+            ("𝒜 (measure of X)", _fmt_value(m.measure)),
             ("L_f", _lipschitz_text(m)),
-            ("L_τ", _fmt_value(m["l_tau"])),
-            ("ς = λ·H·𝒜·L_τ", _fmt_value(m["value"]) + (" — vacuous (≥ 1)" if m["vacuous"] else "")),
-            ("needed λ", _fmt_value(m["needed_lambda"], ".3g")
-             + (f" (about {m['needed_cells']:.3g} cells)" if m["needed_cells"] else "")),
-            ("verdict", ("holds: " if m["verdict"] else "fails: ") + m["reason"])]),
+            ("L_τ", _fmt_value(m.l_tau)),
+            ("ς = λ·H·𝒜·L_τ", _fmt_value(m.value) + (" — vacuous (≥ 1)" if m.vacuous else "")),
+            ("needed λ", _fmt_value(m.needed_lambda, ".3g")
+             + (f" (about {m.needed_cells:.3g} cells)" if m.needed_cells else "")),
+            ("verdict", ("holds: " if m.verdict else "fails: ") + m.reason)]),
         ("Sound interval bound", [
-            ("grid", f"the synthesis grid: the model's, each cell split {iv['refine']} ways per dimension"
-                     if iv["refine"] > 1 else "the synthesis grid: the model's"),
-            ("V_lo avg / min over init", f"{iv['v_lo_avg']:.6f} / {iv['v_lo_min']:.6f}"),
-            ("Σ P_lo·V cross-check", f"{iv['plain_avg']:.6f} (never above V_lo)"),
-            ("seconds", f"{iv['seconds']:.2f}"),
-            ("verdict", ("holds: " if iv["verdict"] else "fails: ") + iv["reason"])]),
+            ("grid", f"the synthesis grid: the model's, each cell split {iv.refine} ways per dimension"
+                     if iv.refine > 1 else "the synthesis grid: the model's"),
+            ("V_lo avg / min over init", f"{iv.v_lo_avg:.6f} / {iv.v_lo_min:.6f}"),
+            ("Σ P_lo·V cross-check", f"{iv.plain_avg:.6f} (never above V_lo)"),
+            ("seconds", f"{iv.seconds:.2f}"),
+            ("verdict", ("holds: " if iv.verdict else "fails: ") + iv.reason)]),
     ]
-    if mc["samples"]:
-        sections.append(("Monte Carlo", [("samples, seed", f"{mc['samples']}, {mc['seed']}"),
-                                         ("successes", str(mc["successes"])),
-                                         ("interval", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] "
-                                                      f"at {100 * mc['confidence']:.0f}%"),
-                                         ("V_lo over the sampled cells", _fmt(mc["v_lo_sample_mean"])),
-                                         ("supports p", "yes" if mc["supports_threshold"] else "no")]))
-    sections.append(("Provenance", [("tool", f"{data['tool']['name']} {data['tool']['version']}"),
-                                    ("created", data["created"]), ("certificate", str(path))]))
-    report = Report(f"{model.name} / {Path(files['spec']['path']).name}", data["verdict"], bool(data["certified"]),
+    if mc.samples:
+        sections.append(("Monte Carlo", [("samples, seed", f"{mc.samples}, {mc.seed}"),
+                                         ("successes", str(mc.successes)),
+                                         ("interval", f"[{mc.ci_low:.4f}, {mc.ci_high:.4f}] "
+                                                      f"at {100 * mc.confidence:.0f}%"),
+                                         ("V_lo over the sampled cells", _fmt(mc.v_lo_sample_mean)),
+                                         ("supports p", "yes" if mc.supports_threshold else "no")]))
+    sections.append(("Provenance", [("tool", f"{doc.tool.name} {doc.tool.version}"),
+                                    ("created", doc.created), ("certificate", str(path))]))
+    report = Report(f"{model.name} / {Path(files['spec'].path).name}", doc.verdict, doc.certified,
                     summary, sections, warnings=warnings)
     if not figures:
         return report
@@ -441,12 +399,12 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
 
     matplotlib.use("Agg")
     sl = choose_slice(model, slice_dims, at)
-    report.figures.append(_heatmaps(model, spec, grid, sl, arrays["v_init"], arrays["v_lo"]))
-    rounds = data["synthesis"].get("rounds") or []
+    report.figures.append(_heatmaps(model, spec, grid, sl, arrays.v_init, arrays.v_lo))
+    rounds = list(doc.synthesis.rounds)
     if len(rounds) >= 1:
-        report.figures.append(_history(rounds, p, data["synthesis"].get("objective", "centre")))
+        report.figures.append(_history(rounds, p, doc.synthesis.objective))
     if trajectories > 0:
-        ro = rollout(model, spec, automaton, layers, controller, arrays["init_mask"].astype(bool),
+        ro = rollout(model, spec, automaton, layers, controller, arrays.init_mask.astype(bool),
                      samples=trajectories, rng=np.random.default_rng(seed))
         success = _judge(spec, automaton, ro)
         report.figures += _trajectory_figures(model, spec, grid, sl, ro, success)
@@ -455,7 +413,7 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
         report.figures.append(drawn)
     else:
         report.warnings.append(f"the automaton has {len(automaton)} states; draw it with "
-                               f"nnsynth-check automaton {files['spec']['path']} --dot")
+                               f"nnsynth-check automaton {files['spec'].path} --dot")
     return report
 
 

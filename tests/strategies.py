@@ -81,3 +81,52 @@ def formulas_of_depth(depth: int, atoms=("a", "b", "c"), max_bound: int = 3):
 def traces(atoms=("a", "b", "c"), max_length: int = 9):
     letter = st.frozensets(st.sampled_from(list(atoms)))
     return st.lists(letter, min_size=1, max_size=max_length)
+
+
+# certificate documents: every section built from its type annotations and its fields' rules
+# (nnsynth_spec/document.py), so that a new field is covered without an edit here
+
+def _of_type(tp, meta):
+    import dataclasses
+    import types
+    import typing
+
+    from nnsynth_spec import document as D
+
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return st.one_of(st.none(), _of_type(inner[0], meta))
+    if origin is typing.Literal:
+        return st.sampled_from(args)
+    if origin is tuple:
+        return st.lists(_of_type(args[0], meta), max_size=3).map(tuple)
+    if origin is dict:  # the files of a certificate: keyed by the names it may use
+        return st.dictionaries(st.sampled_from(D.FILE_NAMES), _of_type(args[1], {}), max_size=3)
+    if dataclasses.is_dataclass(tp):
+        return documents(tp)
+    if tp is bool:
+        return st.booleans()
+    if tp is int:
+        return st.integers(min_value=int(meta.get("lo", -(1 << 63))), max_value=(1 << 63) - 1)
+    if tp is float:
+        return st.floats(min_value=meta.get("lo"), max_value=meta.get("hi"), allow_nan=False, allow_infinity=False)
+    if tp is str:
+        if "pattern" in meta:
+            return st.from_regex(meta["pattern"], fullmatch=True)
+        if meta.get("check") is D._iso_time:
+            return st.datetimes().map(lambda t: t.isoformat(timespec="seconds"))
+        return st.text(min_size=1 if meta.get("check") is D._file_name else 0, max_size=12)
+    raise AssertionError(f"no strategy for {tp!r}")
+
+
+def documents(cls=None):
+    """Any value of a certificate section (the whole document by default) that the schema allows."""
+    import dataclasses
+    import typing
+
+    from nnsynth_spec.document import Document
+
+    cls = cls or Document
+    hints = typing.get_type_hints(cls)
+    return st.builds(cls, **{f.name: _of_type(hints[f.name], f.metadata) for f in dataclasses.fields(cls)})

@@ -15,6 +15,7 @@ from nnsynth_spec.abstraction import refined
 from nnsynth_spec.certificate import CERTIFICATE_FILE, CONTROLLER_FILE, certify, write
 from nnsynth_spec.cli import main
 from nnsynth_spec.engine import synthesize
+from nnsynth_spec.synthesis import Outcome
 from nnsynth_spec.verify import verify
 
 from .conftest import MODELS
@@ -32,7 +33,7 @@ def toy_certificate(folder, *, refine: int, samples: int, seed: int):
     model = load_model(mp)
     spec = load_spec(sp, model)
     model, spec = refined(model, spec, refine)  # the controller lives on the refined grid
-    cert = certify(model, spec, synthesize(model, spec), refine=refine, samples=samples, seed=seed)
+    cert = certify(Outcome(model, spec, synthesize(model, spec), refine=refine), samples=samples, seed=seed)
     return write(cert, folder / "out", mp, sp), cert, mp, sp
 
 
@@ -45,7 +46,7 @@ def written(tmp_path, monkeypatch):
 def test_schema_has_the_documented_keys(written):
     path, cert, _, _ = written
     data = json.loads(path.read_text())
-    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 3
+    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 4
     assert {"v_avg", "margin", "interval", "monte_carlo", "verdict", "files", "tool", "system",
             "synthesis", "threshold"} <= set(data)
     assert {"lambda", "horizon", "measure", "lipschitz_f", "l_tau", "value", "verdict"} <= set(data["margin"])
@@ -61,17 +62,17 @@ def test_schema_has_the_documented_keys(written):
 
 def test_verdicts_follow_their_inputs(written):
     _, cert, _, _ = written
-    d = cert.data
-    p = d["threshold"]["probability"]
-    m = d["margin"]
-    assert m["value"] == pytest.approx(m["lambda"] * m["horizon"] * m["measure"] * m["l_tau"], rel=1e-12)
-    assert m["verdict"] is (d["v_avg"] >= p + m["value"])
-    assert d["interval"]["verdict"] is (d["interval"]["v_lo_avg"] >= p)
-    assert d["interval"]["v_lo_avg"] <= d["v_avg"]
-    assert d["certified"] is (m["verdict"] or d["interval"]["verdict"])
-    mc = d["monte_carlo"]
-    assert mc["ci_low"] <= mc["successes"] / mc["samples"] <= mc["ci_high"]
-    assert mc["ci_high"] >= mc["v_lo_sample_mean"]
+    d = cert.document
+    p = d.threshold.probability
+    m = d.margin
+    assert m.value == pytest.approx(m.cell_diameter * m.horizon * m.measure * m.l_tau, rel=1e-12)
+    assert m.verdict is (d.v_avg >= p + m.value)
+    assert d.interval.verdict is (d.interval.v_lo_avg >= p)
+    assert d.interval.v_lo_avg <= d.v_avg
+    assert d.certified is (m.verdict or d.interval.verdict)
+    mc = d.monte_carlo
+    assert mc.ci_low <= mc.successes / mc.samples <= mc.ci_high
+    assert mc.ci_high >= mc.v_lo_sample_mean
 
 
 def test_verify_accepts_an_untouched_certificate(written):
@@ -191,20 +192,20 @@ def test_cli_run_writes_and_verify_reads(tmp_path, monkeypatch):
 def test_robot_margin_parts_and_needed_grid():
     model = load_model(MODELS / "robot2d" / "robot2d.nnm")
     spec = load_spec(MODELS / "robot2d" / "reach-avoid.ltl", model)
-    from nnsynth_spec.certificate import margin_section
+    from nnsynth_spec.verdicts import margin_section
     from nnsynth_spec.margin import margin
 
     mg = margin(model, spec.horizon)
     s = margin_section(mg, 0.98, 0.9, model, False, 0.0)
     lam_needed = 0.08 / (16 * 400 * mg.l_tau)
-    assert s["needed_lambda"] == pytest.approx(lam_needed, rel=1e-12)
-    assert s["needed_cells"] == pytest.approx(1600 * (math.sqrt(0.5) / lam_needed) ** 2, rel=1e-9)
-    assert not s["verdict"] and s["vacuous"] and "vacuous" in s["reason"]
+    assert s.needed_lambda == pytest.approx(lam_needed, rel=1e-12)
+    assert s.needed_cells == pytest.approx(1600 * (math.sqrt(0.5) / lam_needed) ** 2, rel=1e-9)
+    assert not s.verdict and s.vacuous and "vacuous" in s.reason
     # a declared L_f below the sound bound is refuted: ς uses the bound, and the verdict cannot change
     refuted = margin_section(margin(model, spec.horizon, 1e-7), 0.98, 0.9, model, False, 0.0)
-    assert refuted["lipschitz_declared"] == 1e-7 and refuted["lipschitz_f"] == mg.lipschitz_f
-    assert not refuted["verdict"] and "below the sound bound" in refuted["reason"]
-    assert refuted["lipschitz_source"].startswith("derived")
+    assert refuted.lipschitz_declared == 1e-7 and refuted.lipschitz_f == mg.lipschitz_f
+    assert not refuted.verdict and "below the sound bound" in refuted.reason
+    assert refuted.lipschitz_source.startswith("derived")
     # a larger one is a Lipschitz constant too: used, and still sound
     larger = margin_section(margin(model, spec.horizon, 10 * mg.lipschitz_f), 0.98, 0.9, model, False, 0.0)
-    assert larger["lipschitz_f"] == 10 * mg.lipschitz_f and larger["sound"] and larger["lipschitz_source"] == "declared"
+    assert larger.lipschitz_f == 10 * mg.lipschitz_f and larger.sound and larger.lipschitz_source == "declared"

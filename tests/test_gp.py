@@ -182,6 +182,7 @@ def test_gp_model_against_its_ground_truth(tmp_path, monkeypatch):
 
     from nnsynth_spec.bound import Abstraction, evaluate
     from nnsynth_spec.certificate import certify, write
+    from nnsynth_spec.synthesis import Outcome
     from nnsynth_spec.engine import Problem, evaluate_policy, synthesize
     from nnsynth_spec.verify import verify
 
@@ -203,9 +204,9 @@ def test_gp_model_against_its_ground_truth(tmp_path, monkeypatch):
     _, v = evaluate_policy(problem, learned.controller)
     np.testing.assert_allclose(v, learned.v_init, rtol=0, atol=1e-12)
     # its certificate: relative to the GP posterior model, margin estimated, re-derived by verify
-    cert = certify(model, spec, learned, refine=1, samples=1000, seed=2)
-    assert cert.data["interval"]["relative_to"] == "the GP posterior model" and cert.data["margin"]["estimated"]
-    assert np.all(cert.arrays["v_lo"] <= learned.v_init + 1e-12)
+    cert = certify(Outcome(model, spec, learned), samples=1000, seed=2)
+    assert cert.document.interval.relative_to == "the GP posterior model" and cert.document.margin.estimated
+    assert np.all(cert.arrays.v_lo <= learned.v_init + 1e-12)
     path = write(cert, tmp_path / "out", here / "robot2d-gp.nnm", here / "reach-avoid.ltl")
     result = verify(path)
     assert result.ok, [c.detail for c in result.failures]

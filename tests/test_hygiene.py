@@ -35,9 +35,11 @@ def test_grammars_are_lark_files_in_grammars():
 
 
 def test_the_checker_shares_no_synthesis_code():
-    # the certificate's checker (docs/certificate.md) shares only the schema and the kernel with the synthesis
-    banned = re.compile(r"from \.(engine|guide|synthesis)\b|import nnsynth_spec\.(engine|guide|synthesis)")
-    for name in ("bound.py", "montecarlo.py", "certificate.py", "verify.py"):
+    # the certificate's checker (docs/certificate.md) shares only the schema and the kernel with the
+    # synthesis: neither it nor what it reads imports the synthesis, or the run's certify
+    banned = re.compile(r"from \.(engine|guide|synthesis|certificate|refinement)\b"
+                        r"|import nnsynth_spec\.(engine|guide|synthesis|certificate|refinement)")
+    for name in ("bound.py", "montecarlo.py", "verdicts.py", "document.py", "bundle.py", "verify.py"):
         text = (PACKAGE / name).read_text(encoding="utf-8")
         assert not banned.search(text), name
 
@@ -97,3 +99,14 @@ def test_no_long_function_in_the_core_without_a_reason():
                 if length > LONGEST and "Long:" not in doc:
                     offenders.append(f"{path.name}:{node.lineno} {node.name} ({length} lines)")
     assert offenders == [], "split these, or say in the docstring why not ('Long: ...')"
+
+
+def test_every_benchmark_script_imports(monkeypatch):
+    """The scripts the docs quote still import what they use (one once imported a removed name)."""
+    import runpy
+    import sys
+
+    for path in sorted((ROOT / "benchmarks").glob("*.py")):
+        monkeypatch.setattr(sys, "argv", [str(path)])
+        namespace = runpy.run_path(str(path), run_name="benchmark_import_check")  # main() is not called
+        assert namespace, path.name

@@ -79,10 +79,10 @@ def test_auto_levels_and_the_first_certified_level():
     model, spec = _plane(p=0.4)
     assert auto_levels(model, 10_000) == [1, 2, 4, 8, 16, 32] and auto_levels(model, 100) == [1, 2]
     chosen = refine_until_certified(model, spec, [1, 2, 4, 8], mode="exhaustive")
-    measured = [r["v_lo"] for r in chosen.tried]
-    assert chosen.stopped_by == "certified" and [r["refine"] for r in chosen.tried] == [1, 2, 4]
+    measured = [r.v_lo for r in chosen.tried]
+    assert chosen.stopped_by == "certified" and [r.refine for r in chosen.tried] == [1, 2, 4]
     assert measured[-1] >= 0.4 and all(v < 0.4 for v in measured[:-1]) and measured == sorted(measured)
-    assert chosen.refine == 4 and chosen.model.n_cells == chosen.tried[-1]["cells"] == 144
+    assert chosen.refine == 4 and chosen.model.n_cells == chosen.tried[-1].cells == 144
     stopped = refine_until_certified(model, spec, [1, 2], mode="exhaustive")
     assert stopped.refine == 2 and stopped.stopped_by.startswith("the cell budget")
 

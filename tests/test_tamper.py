@@ -16,6 +16,7 @@ from nnsynth_spec.abstraction import refined
 from nnsynth_spec.certificate import CERTIFICATE_FILE, CONTROLLER_FILE, certify, sha256, write
 from nnsynth_spec.cli import main
 from nnsynth_spec.engine import synthesize
+from nnsynth_spec.synthesis import Outcome
 from nnsynth_spec.verify import PROVENANCE, verify
 
 from .test_certificate import SPEC
@@ -38,7 +39,7 @@ def _toy(folder, *, mode: str, p: float = 0.2, samples: int = 300):
         result = run(model, spec, "guided", iterations=2, hidden=(16, 16), lift_epochs=20, seed=1)
     else:
         result = synthesize(model, spec)
-    cert = certify(model, spec, result, refine=2, samples=samples, seed=3)
+    cert = certify(Outcome(model, spec, result, refine=2), samples=samples, seed=3)
     return write(cert, folder / "out", mp, sp)
 
 
@@ -191,9 +192,9 @@ def test_a_consistently_forged_certificate_is_rejected(tmp_path, monkeypatch):
     # a threshold the abstraction meets and the sound bound does not: only the margin could certify
     sp.write_text(SPEC.format(p=round(v_avg - 1e-3, 6)))
     spec = load_spec(sp, model)
-    forged = certify(model, spec, synthesize(model, spec), refine=1, samples=200, seed=0)
-    assert not forged.data["interval"]["verdict"]
-    assert forged.certified and forged.data["margin"]["verdict"]  # the lie, told consistently
+    forged = certify(Outcome(model, spec, synthesize(model, spec)), samples=200, seed=0)
+    assert not forged.document.interval.verdict
+    assert forged.certified and forged.document.margin.verdict  # the lie, told consistently
     path = write(forged, tmp_path / "out", mp, sp)
     monkeypatch.setattr(margin_module, "lipschitz_bound", real)
     result = verify(path)

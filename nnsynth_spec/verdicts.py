@@ -1,0 +1,107 @@
+"""The sections a certificate derives, shared by the run (:func:`nnsynth_spec.certificate.certify`)
+and the checker (:func:`nnsynth_spec.verify.verify`) so that both state a verdict in the same words:
+Theorem 1's margin, the sound interval bound, the Monte Carlo run, the system, the overall verdict.
+Nothing here belongs to the synthesis (docs/certificate.md: the checker shares no synthesis code).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+import numpy as np
+
+from .document import IntervalSection, MarginSection, ModelError, MonteCarloSection, System, from_json
+from .margin import Margin
+from .model import Model
+from .montecarlo import CONFIDENCE as MC_CONFIDENCE
+from .spec import Spec
+
+
+def _number(x: float) -> float | None:
+    """A float as JSON can hold it: null when it overflowed (a box too large for λ or 𝒜 to be one)."""
+    return float(x) if math.isfinite(x) else None
+
+
+def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: bool, seconds: float) -> MarginSection:
+    """The margin as the certificate states it: every number of ς, where L_f came from, the verdict
+    (which only a sound ς can carry, :attr:`Margin.sound`) and a reason in words."""
+    holds = mg.holds(v, p)
+    which: Literal["V_avg", "V_min"] = "V_min" if everywhere else "V_avg"
+    lam = mg.needed_diameter(v, p)
+    cells = mg.needed_cells(v, p, model)
+    if mg.declared and mg.lipschitz_derived is not None:
+        source = "declared" if not mg.refuted else "derived (the declared value is below the sound bound)"
+    else:
+        source = "declared" if mg.declared else "derived"
+    if mg.value is None:
+        reason = f"unavailable: {mg.unavailable}" + (
+            "; declare one with --lipschitz to see ς" if mg.lipschitz_f is None else "")
+    elif holds:
+        reason = f"{which} {v:.6f} >= p + ς = {p:g} + {mg.value:.4g}"
+    elif not mg.sound:
+        why = (f"it rests on a declared L_f that nnsynth cannot check ({mg.unavailable})" if mg.unavailable
+               else "L_τ is estimated, not a proven bound, for a GP model error")  # unavailable: no sound L_f
+        reason = f"ς = {mg.value:.4g} for information only: {why}"
+    elif v <= p:
+        reason = f"{which} {v:.6f} does not exceed p = {p:g}: no margin can hold"
+    else:
+        reason = (f"{which} {v:.6f} < p + ς = {p:g} + {mg.value:.4g}" + (" (ς >= 1: vacuous)" if mg.vacuous else "")
+                  + (f"; it would need λ <= {lam:.3g}, about {cells:.3g} cells" if lam is not None else ""))
+    if mg.refuted:
+        reason += (f"; the declared L_f = {mg.lipschitz_declared:.6g} is below the sound bound "
+                   f"{mg.lipschitz_derived:.6g}, which ς uses instead")
+    return MarginSection(
+        cell_diameter=_number(mg.cell_diameter), horizon=mg.horizon, measure=_number(mg.measure),
+        lipschitz_f=mg.lipschitz_f, lipschitz_source=source, lipschitz_declared=mg.lipschitz_declared,
+        lipschitz_derived=mg.lipschitz_derived, lipschitz_unavailable=mg.unavailable, sound=mg.sound,
+        l_tau=mg.l_tau, value=mg.value, vacuous=mg.vacuous, estimated=mg.estimated, compared=which,
+        needed_lambda=lam, needed_cells=None if math.isinf(cells) else cells, verdict=bool(holds), reason=reason,
+        seconds=seconds)
+
+
+def monte_carlo_section(mc: Any, samples: int, seed: int, p: float) -> MonteCarloSection:
+    """The Monte Carlo run as the certificate states it; with ``samples`` 0 (``--mc 0``) a section
+    that says no run was made, so that a removed section cannot pass for one that was never there."""
+    if mc is None:
+        return MonteCarloSection(samples=0, successes=None, seed=seed, confidence=MC_CONFIDENCE, ci_low=None,
+                                 ci_high=None, v_lo_sample_mean=None, consistent=None, supports_threshold=None,
+                                 seconds=0.0)
+    return MonteCarloSection(samples=mc.samples, successes=mc.successes, seed=mc.seed, confidence=mc.confidence,
+                             ci_low=mc.ci_low, ci_high=mc.ci_high, v_lo_sample_mean=mc.v_lo_sample_mean,
+                             consistent=True, supports_threshold=bool(mc.ci_low >= p), seconds=mc.seconds)
+
+
+def interval_section(v_lo: np.ndarray, plain: np.ndarray, init_mask: np.ndarray, p: float, everywhere: bool,
+                     refine: int, seconds: float, gp: bool = False) -> IntervalSection:
+    avg, low = float(v_lo[init_mask].mean()), float(v_lo[init_mask].min())
+    measured, which = (low, "V_lo min") if everywhere else (avg, "V_lo avg")
+    holds = measured >= p
+    reason = f"{which} {measured:.6f} {'>=' if holds else '<'} p = {p:g}" + (
+        f" (on the grid refined {refine} ways per dimension)" if refine > 1 else "")
+    return IntervalSection(refine=refine, v_lo_avg=avg, v_lo_min=low, plain_avg=float(plain[init_mask].mean()),
+                           compared="V_lo min" if everywhere else "V_lo avg",
+                           relative_to="the GP posterior model" if gp else "the model", verdict=bool(holds),
+                           reason=reason, seconds=seconds)
+
+
+def overall(margin_s: MarginSection, interval_s: IntervalSection) -> tuple[bool, str]:
+    if interval_s.verdict:
+        return True, "the sound interval bound: " + interval_s.reason
+    if margin_s.verdict:
+        return True, "Theorem 1's margin: " + margin_s.reason
+    return False, f"neither holds: interval bound {interval_s.reason}; margin {margin_s.reason}"
+
+
+def system_section(model: Model, spec: Spec, layers: Any, init_mask: np.ndarray) -> System:
+    """The synthesis grid and the product as the model and the spec dictate them."""
+    return System(model=model.name, states=tuple(model.state_names), inputs=tuple(model.input_names),
+                  cell_counts=tuple(int(c) for c in model.cell_counts),
+                  state_steps=tuple(float(s) for s in model.state_steps), cells=int(model.n_cells),
+                  input_counts=tuple(int(c) for c in model.input_counts), actions=int(model.n_inputs),
+                  horizon=spec.horizon, live_states_per_layer=tuple(len(layer) for layer in layers),
+                  init_cells=int(np.asarray(init_mask).sum()))
+
+
+def model_error_section(gp: Any) -> ModelError | None:
+    return None if gp is None else from_json(gp.summary(), ModelError)
