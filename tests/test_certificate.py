@@ -192,8 +192,8 @@ def test_cli_run_writes_and_verify_reads(tmp_path, monkeypatch):
 def test_robot_margin_parts_and_needed_grid():
     model = load_model(MODELS / "robot2d" / "robot2d.nnm")
     spec = load_spec(MODELS / "robot2d" / "reach-avoid.ltl", model)
-    from nnsynth_spec.verdicts import margin_section
     from nnsynth_spec.margin import margin
+    from nnsynth_spec.verdicts import margin_section
 
     mg = margin(model, spec.horizon)
     s = margin_section(mg, 0.98, 0.9, model, False, 0.0)

@@ -182,8 +182,8 @@ def test_gp_model_against_its_ground_truth(tmp_path, monkeypatch):
 
     from nnsynth_spec.bound import Abstraction, evaluate
     from nnsynth_spec.certificate import certify, write
-    from nnsynth_spec.synthesis import Outcome
     from nnsynth_spec.engine import Problem, evaluate_policy, synthesize
+    from nnsynth_spec.synthesis import Outcome
     from nnsynth_spec.verify import verify
 
     # a copy of the example, so that its data file can be edited below
