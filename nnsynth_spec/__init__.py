@@ -24,6 +24,8 @@ _WHERE = {
     "SyntaxDiagnostic": "diagnostics", "ResourceError": "diagnostics", "UsageError": "diagnostics",
     "InternalError": "diagnostics", "exit_code": "diagnostics", "supported": "limits", "Support": "limits",
     "Model": "model", "format_model": "model", "load_model": "model", "model_from_text": "model",
+    "StateAxis": "model", "InputAxis": "model", "Noise": "model", "ErrorSource": "model",
+    "ProbabilityCutoff": "model", "RadiusCutoff": "model", "Equation": "syntax",
     "Region": "spec", "Spec": "spec", "Threshold": "spec", "format_spec": "spec", "load_spec": "spec",
     "spec_from_text": "spec",
     "holds": "semantics", "Automaton": "automaton", "to_automaton": "automaton",

@@ -27,7 +27,7 @@ import numpy as np
 from . import formula as L
 from .diagnostics import DiagnosticWarning, ResourceError, SpecError
 from .limits import MAX_PARTIAL_REGIONS, check_refine
-from .model import Model, grid_count
+from .model import Model
 from .spec import Region, Spec
 
 ALIGN_TOLERANCE = 1e-9  # relative to the cell width, as the grid's (hi - lo) / step check
@@ -54,7 +54,7 @@ class UniformGrid:
     @classmethod
     def of(cls, model: Model) -> "UniformGrid":
         return cls(tuple(s.lo for s in model.states), tuple(s.hi for s in model.states),
-                   tuple(grid_count(s) for s in model.states))
+                   model.cell_counts)
 
     def __post_init__(self) -> None:
         if not (len(self.lo) == len(self.hi) == len(self.counts)):
@@ -293,7 +293,7 @@ def refined(model: Model, spec: Spec, factor: int) -> tuple[Model, Spec]:
     check_refine(model, factor)  # E607 before the refined grid exists
     if factor == 1:
         return model, spec
-    return regridded(model, spec, [grid_count(s) * factor for s in model.states])
+    return regridded(model, spec, [c * factor for c in model.cell_counts])
 
 
 def regridded(model: Model, spec: Spec, cells: Sequence[int]) -> tuple[Model, Spec]:

@@ -292,6 +292,6 @@ def of_model(model: Any, seed: int = 0) -> GPError | None:
     return fit(error_path(model), model.state_names, model.input_names, seed=seed)
 
 
-def error_path(model) -> Path:
-    base = Path(model.source.path).parent if model.source is not None and model.source.path else Path(".")
-    return base / model.error.path
+def error_path(model: Any) -> Path:
+    """The data file of the model's ``error gp`` (resolved against the model file's folder)."""
+    return Path(model.error.path)

@@ -40,7 +40,7 @@ from .bellman import Problem
 from .datafile import read_columns
 from .engine import SynthesisResult, synthesize, window_candidates
 from .margin import Margin, margin
-from .model import GUIDE_DEFAULTS, Model, grid_count
+from .model import GUIDE_DEFAULTS, Model
 from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
@@ -288,7 +288,7 @@ def lift(net: PolicyNet, problem: Problem, controller: Sequence[np.ndarray], *, 
 
 def coarsened(model: Model, spec: Spec, factor: int) -> tuple[Model, Spec]:
     """The model with every state dimension's cells divided by ``factor`` (at least 1 cell)."""
-    return regridded(model, spec, [max(1, grid_count(s) // factor) for s in model.states])
+    return regridded(model, spec, [max(1, c // factor) for c in model.cell_counts])
 
 
 StoppingRule = Callable[[SynthesisResult], bool]

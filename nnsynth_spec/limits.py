@@ -31,7 +31,7 @@ from .diagnostics import ResourceError, Span
 
 if TYPE_CHECKING:  # pragma: no cover
     from .automaton import Automaton
-    from .model import Model
+    from .model import Axis, Model
     from .spec import Spec
 
 # ---------------------------------------------------------------------------------------------
@@ -155,10 +155,9 @@ def chunk_elements(budget: int) -> int:
 _Decl = TypeVar("_Decl")
 
 
-def _grid_span(decl) -> Span | None:
-    grid = getattr(decl, "grid", None)
-    return (getattr(grid, "value_span", None) or getattr(grid, "span", None)) if grid is not None else \
-        getattr(decl, "span", None)
+def _grid_span(axis: "Axis | None") -> Span | None:
+    """Where an axis's grid was written (its number), else its declaration."""
+    return None if axis is None else axis.grid_span or axis.span
 
 
 def _largest(decls: Sequence[_Decl], counts: Sequence[int]) -> tuple[_Decl | None, int]:
@@ -191,12 +190,12 @@ def check_model(model: "Model") -> None:
     cells, inputs = model.cell_counts, model.input_counts
     N, A = math.prod(cells), math.prod(inputs)
     if N > MAX_CELLS:
-        decl, c = _largest(model.states, cells)
+        state, c = _largest(model.states, cells)
         raise ResourceError(
             f"the grid has {N:,} cells ({_dims_text(model.state_names, cells)}), more than the "
-            f"{MAX_CELLS:,} nnsynth works with", _grid_span(decl), code="E601",
-            hint=f"use a coarser step: '{_name(decl)}' alone has {c:,} cells",
-            needed=N, limit=MAX_CELLS, unit="cells", knob=f"the grid of state '{_name(decl)}'")
+            f"{MAX_CELLS:,} nnsynth works with", _grid_span(state), code="E601",
+            hint=f"use a coarser step: '{_name(state)}' alone has {c:,} cells",
+            needed=N, limit=MAX_CELLS, unit="cells", knob=f"the grid of state '{_name(state)}'")
     if A > MAX_ACTIONS:
         decl, c = _largest(model.inputs, inputs)
         raise ResourceError(

@@ -102,7 +102,7 @@ def lipschitz_bound(model: Model) -> LipschitzBound:
     """A sound upper bound of sup ‖∂f/∂x‖₂ over X × U by interval evaluation of the Jacobian, or
     the reason none can be derived (a derivative that may divide by 0 or leave its domain, one too
     deep to evaluate, or unbounded)."""
-    box = {v.name: Interval.of(v.lo, v.hi) for v in (*model.states, *model.inputs)}
+    box = {v.name: Interval.of(v.lo, v.hi) for v in model.axes}
     n = len(model.states)
     bound = np.zeros((n, n))
     for i, eq in enumerate(model.dynamics):

@@ -31,6 +31,7 @@ from .syntax import (
     DynamicsBlock,
     Equation,
     ErrorDecl,
+    GridSpec,
     GuideBlock,
     GuideEntry,
     ModelFile,
@@ -53,6 +54,7 @@ class ProbabilityCutoff:
     """``cutoff probability p``: per dimension, the cells within r_i = σ_i Φ⁻¹(1 - p/2) of the mean."""
 
     probability: float
+    span: Span | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -60,9 +62,92 @@ class RadiusCutoff:
     """``cutoff radius r``: per dimension, the cells within ``radii[i]`` of the mean."""
 
     radii: tuple[float, ...]
+    span: Span | None = field(default=None, compare=False, repr=False)
 
 
 Truncation = Union[ProbabilityCutoff, RadiusCutoff]
+
+
+# The semantic model: what a model *is*, whichever way it was written. A model file's declarations
+# become these (keeping their spans for later messages, and how they were written, so that
+# format_model prints them back as the user wrote them); Python code builds them directly.
+
+
+@dataclass(frozen=True)
+class StateAxis:
+    """A state dimension: [lo, hi] divided into ``cells`` cells of width ``step`` (the declared step,
+    or (hi - lo) / cells)."""
+
+    name: str
+    lo: float
+    hi: float
+    cells: int
+    step: float
+    span: Span | None = field(default=None, compare=False, repr=False)
+    name_span: Span | None = field(default=None, compare=False, repr=False)
+    grid_span: Span | None = field(default=None, compare=False, repr=False)  # the grid's number
+    written: GridSpec | None = field(default=None, compare=False, repr=False)  # as declared
+
+    @classmethod
+    def uniform(cls, name: str, lo: float, hi: float, cells: int) -> "StateAxis":
+        return cls(name, float(lo), float(hi), int(cells), (float(hi) - float(lo)) / int(cells))
+
+    @property
+    def count(self) -> int:
+        return self.cells
+
+    def edges(self) -> np.ndarray:
+        """The cell boundaries (cells + 1 values)."""
+        return np.linspace(self.lo, self.hi, self.cells + 1)
+
+
+@dataclass(frozen=True)
+class InputAxis:
+    """An input dimension: ``points`` grid points lo, lo + step, ..., hi."""
+
+    name: str
+    lo: float
+    hi: float
+    points: int
+    step: float
+    span: Span | None = field(default=None, compare=False, repr=False)
+    name_span: Span | None = field(default=None, compare=False, repr=False)
+    grid_span: Span | None = field(default=None, compare=False, repr=False)
+    written: GridSpec | None = field(default=None, compare=False, repr=False)
+
+    @classmethod
+    def uniform(cls, name: str, lo: float, hi: float, points: int) -> "InputAxis":
+        return cls(name, float(lo), float(hi), int(points), (float(hi) - float(lo)) / max(1, int(points) - 1))
+
+    @property
+    def count(self) -> int:
+        return self.points
+
+    def grid(self) -> np.ndarray:
+        return np.linspace(self.lo, self.hi, self.points)
+
+
+Axis = Union[StateAxis, InputAxis]
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Additive Gaussian noise: its standard deviation per state dimension."""
+
+    std: tuple[float, ...]
+    span: Span | None = field(default=None, compare=False, repr=False)
+    written: ValuesDecl | None = field(default=None, compare=False, repr=False)  # as declared
+
+
+@dataclass(frozen=True)
+class ErrorSource:
+    """``error gp "file.csv"``: the data of the learned model error g (docs/gp.md), ``path`` resolved
+    against the model file's folder; ``written`` as the file names it."""
+
+    path: Path
+    written: str | None = field(default=None, compare=False, repr=False)
+    span: Span | None = field(default=None, compare=False, repr=False)
+    path_span: Span | None = field(default=None, compare=False, repr=False)
 
 # The guide settings' defaults, the one place they live (docs/guide.md): the guided loop, the memory
 # estimates and the CLI read them here; a model's guide block overrides them key by key (lift_epochs
@@ -92,19 +177,22 @@ GUIDE_KEYS: Mapping[str, tuple[str, str]] = {
 
 @dataclass(frozen=True)
 class Model:
-    """A validated model. Equality ignores spans and the file it came from."""
+    """A validated model: its axes, dynamics, noise, truncation, GP error source, cost and guide
+    settings. Equality ignores spans and the file it came from. :func:`load_model` builds one from a
+    file; Python code can build one directly and check it with :meth:`checked`."""
 
     name: str
-    constants: tuple[ConstDecl, ...]
-    states: tuple[VariableDecl, ...]
-    inputs: tuple[VariableDecl, ...]
+    states: tuple[StateAxis, ...]
+    inputs: tuple[InputAxis, ...]
     dynamics: tuple[Equation, ...]  # one per state, in state order
-    noise: ValuesDecl
-    cutoff: ValuesDecl | None = None
-    error: ErrorDecl | None = None
-    cost: CostDecl | None = None
-    guide: GuideBlock | None = None
+    noise: Noise
+    cutoff: Truncation | None = None  # None: the default (Model.truncation)
+    error: ErrorSource | None = None
+    cost: E.Expr | None = None  # c(x, u), as declared
+    guide: Mapping[str, Any] = field(default_factory=dict, hash=False)  # the guide settings (paths resolved)
+    constants: tuple[ConstDecl, ...] = ()  # as declared; their values are constant_values
     source: Source | None = field(default=None, compare=False, repr=False)
+    guide_written: GuideBlock | None = field(default=None, compare=False, repr=False)  # for printing back
     constant_values: Mapping[str, float] = field(default_factory=dict, compare=False, repr=False)
     warnings: tuple[DiagnosticWarning, ...] = field(default=(), compare=False, repr=False)
     # the learned error g, fitted once by gp.fitted (the explicit stage) and carried from here on:
@@ -121,14 +209,19 @@ class Model:
         return tuple(u.name for u in self.inputs)
 
     @property
+    def axes(self) -> tuple[Axis, ...]:
+        """The states, then the inputs."""
+        return (*self.states, *self.inputs)
+
+    @property
     def cell_counts(self) -> tuple[int, ...]:
         """Cells per state dimension."""
-        return tuple(grid_count(s) for s in self.states)
+        return tuple(s.cells for s in self.states)
 
     @property
     def input_counts(self) -> tuple[int, ...]:
         """Grid points per input dimension."""
-        return tuple(grid_count(u) for u in self.inputs)
+        return tuple(u.points for u in self.inputs)
 
     @property
     def n_cells(self) -> int:
@@ -140,16 +233,24 @@ class Model:
 
     @property
     def state_steps(self) -> tuple[float, ...]:
-        return tuple(grid_step(s) for s in self.states)
+        return tuple(s.step for s in self.states)
 
     @property
     def input_steps(self) -> tuple[float, ...]:
-        return tuple(grid_step(u) for u in self.inputs)
+        return tuple(u.step for u in self.inputs)
 
     def input_points(self, i: int) -> np.ndarray:
         """The grid points of input ``i``: lo, lo + step, ..., hi."""
-        u = self.inputs[i]
-        return np.linspace(u.lo, u.hi, grid_count(u))
+        return self.inputs[i].grid()
+
+    def checked(self) -> "Model":
+        """This model with its warnings, when it keeps the rules of docs/language.md: how a model built
+        in Python (no source text) is checked; a file's model is checked as it is built. Raises a
+        ModelError (the file's codes) listing every rule it breaks."""
+        out = Collector(ModelError)
+        check_semantics(self, out)
+        out.raise_if_any()
+        return _with_warnings(self, out)
 
     def with_error_fit(self, fit: Any) -> "Model":
         """This model with its ``error gp`` fitted (:func:`nnsynth_spec.gp.fitted` makes it)."""
@@ -161,33 +262,27 @@ class Model:
         the declarations keep their spans in the user's file)."""
         if len(cells) != len(self.states) or any(int(c) != c or c < 1 for c in cells):
             raise ValueError(f"with_cells: one whole number >= 1 per state ({len(self.states)}), not {list(cells)}")
-        states = tuple(dataclasses.replace(s, grid=dataclasses.replace(s.grid, kind="cells", value=float(c)))
+        # each axis keeps its spans (in the user's file) and is printed back in the cells form
+        states = tuple(dataclasses.replace(s, cells=int(c), step=(s.hi - s.lo) / int(c),
+                                           written=dataclasses.replace(s.written, kind="cells", value=float(c))
+                                           if s.written is not None else None)
                        for s, c in zip(self.states, cells))
         return dataclasses.replace(self, states=states)
 
     def cell_edges(self, i: int) -> np.ndarray:
         """The cell boundaries of state ``i`` (cells + 1 values)."""
-        s = self.states[i]
-        return np.linspace(s.lo, s.hi, grid_count(s) + 1)
+        return self.states[i].edges()
 
     @property
     def std(self) -> tuple[float, ...]:
         """Noise standard deviation per state dimension."""
-        values = self.noise.values if self.noise.is_list else self.noise.values * len(self.states)
-        if self.noise.kind == "variance":
-            return tuple(math.sqrt(v) for v in values)
-        return tuple(values)
+        return self.noise.std
 
     @property
     def truncation(self) -> Truncation:
         """The Gaussian's truncation: a probability cut per dimension or a radius per state (the
         default probability when the model declares none; docs/semantics.md, "Truncation")."""
-        if self.cutoff is None:
-            return ProbabilityCutoff(DEFAULT_CUTOFF_PROBABILITY)
-        if self.cutoff.kind == "radius":
-            values = self.cutoff.values if self.cutoff.is_list else self.cutoff.values * len(self.states)
-            return RadiusCutoff(tuple(float(v) for v in values))
-        return ProbabilityCutoff(float(self.cutoff.values[0]))
+        return self.cutoff if self.cutoff is not None else ProbabilityCutoff(DEFAULT_CUTOFF_PROBABILITY)
 
     def guide_setting(self, key: str) -> Any:
         """A guide setting: the guide block's value, else :data:`GUIDE_DEFAULTS`' (None for ``expert``)."""
@@ -198,24 +293,7 @@ class Model:
     @property
     def guide_settings(self) -> dict[str, Any]:
         """The guide block's keys with their values (paths resolved against the model's folder)."""
-        if self.guide is None:
-            return {}
-        out: dict[str, Any] = {}
-        for e in self.guide.entries:
-            kind = GUIDE_KEYS[e.key][0]
-            if kind == "path":
-                out[e.key] = self.resolve_path(str(e.value))
-            elif kind in ("int", "seed"):
-                out[e.key] = int(e.value)  # type: ignore[arg-type]
-            elif kind == "ints":
-                out[e.key] = tuple(int(v) for v in e.value)  # type: ignore[union-attr]
-            else:
-                out[e.key] = float(e.value)  # type: ignore[arg-type]
-        return out
-
-    def resolve_path(self, path: str) -> Path:
-        base = self.source.directory if self.source is not None else Path(".")
-        return (base / path) if not Path(path).is_absolute() else Path(path)
+        return dict(self.guide)
 
     # --- functions ------------------------------------------------------------------------
     @property
@@ -553,11 +631,63 @@ def build_model(file: ModelFile) -> Model:
     out.raise_if_any()
     assert blocks.noise is not None  # E230 otherwise
     model = Model(
-        name=file.name, constants=tuple(constants), states=tuple(states), inputs=tuple(inputs),
-        dynamics=tuple(ordered), noise=blocks.noise, cutoff=blocks.cutoff, error=blocks.error, cost=blocks.cost,
-        guide=blocks.guide, source=file.source, constant_values=constant_values,
+        name=file.name, states=tuple(_state_axis(v) for v in states), inputs=tuple(_input_axis(u) for u in inputs),
+        dynamics=tuple(ordered), noise=_noise(blocks.noise, len(states)),
+        cutoff=None if blocks.cutoff is None else _truncation(blocks.cutoff, len(states)),
+        error=None if blocks.error is None else ErrorSource(
+            file.source.directory / blocks.error.path, blocks.error.path, blocks.error.span, blocks.error.path_span),
+        cost=None if blocks.cost is None else blocks.cost.expr,
+        guide={} if blocks.guide is None else _guide_settings(blocks.guide, file.source.directory),
+        constants=tuple(constants), source=file.source, constant_values=constant_values,
+        guide_written=blocks.guide,
     )
     return _with_warnings(model, out)
+
+
+# ---------------------------------------------------------------------------------------------
+# From declarations to the semantic model (each declaration already checked)
+
+
+def _state_axis(v: VariableDecl) -> StateAxis:
+    return StateAxis(v.name, v.lo, v.hi, grid_count(v), grid_step(v), v.span, v.name_span,
+                     v.grid.value_span or v.grid.span, v.grid)
+
+
+def _input_axis(v: VariableDecl) -> InputAxis:
+    return InputAxis(v.name, v.lo, v.hi, grid_count(v), grid_step(v), v.span, v.name_span,
+                     v.grid.value_span or v.grid.span, v.grid)
+
+
+def _per_state(decl: ValuesDecl, n_states: int) -> tuple[float, ...]:
+    return tuple(float(v) for v in (decl.values if decl.is_list else decl.values * n_states))
+
+
+def _noise(decl: ValuesDecl, n_states: int) -> Noise:
+    values = _per_state(decl, n_states)
+    return Noise(tuple(math.sqrt(v) for v in values) if decl.kind == "variance" else values, decl.span, decl)
+
+
+def _guide_settings(block: GuideBlock, folder: Path) -> dict[str, Any]:
+    """The guide block's keys with their values as the loop reads them (a path resolved against the
+    model file's folder, counts as ints)."""
+    out: dict[str, Any] = {}
+    for e in block.entries:
+        kind = GUIDE_KEYS[e.key][0]
+        if kind == "path":
+            out[e.key] = folder / str(e.value) if not Path(str(e.value)).is_absolute() else Path(str(e.value))
+        elif kind in ("int", "seed"):
+            out[e.key] = int(e.value)  # type: ignore[arg-type]
+        elif kind == "ints":
+            out[e.key] = tuple(int(v) for v in e.value)  # type: ignore[union-attr]
+        else:
+            out[e.key] = float(e.value)  # type: ignore[arg-type]
+    return out
+
+
+def _truncation(decl: ValuesDecl, n_states: int) -> Truncation:
+    if decl.kind == "radius":
+        return RadiusCutoff(_per_state(decl, n_states), decl.span)
+    return ProbabilityCutoff(float(decl.values[0]), decl.span)
 
 
 def _check_names(constants: list[ConstDecl], variables: list[VariableDecl], out: Collector) -> None:
@@ -696,13 +826,69 @@ def _check_blocks(file: ModelFile, blocks: _Blocks, n_states: int, state_names: 
         _check_guide(blocks.guide, model_dir, ["traj", "t"] + state_names + input_names, out)
 
 
+def check_semantics(model: Model, out: Collector) -> None:
+    """The language's rules on a semantic model (one built in Python): names, axes, one equation per
+    state over declared names, noise and truncation per state. Long: the rules one after another,
+    each with the code a model file breaking it gets."""
+    for what, group in (("state", model.states), ("input", model.inputs)):
+        if not group:
+            out.error(f"model '{model.name}' needs at least one {what}", None, code="E208")
+    seen: set[str] = set(model.constant_values)
+    for a in model.axes:
+        if a.name in RESERVED:
+            out.error(f"'{a.name}' is a keyword or function name and cannot name a variable", a.name_span,
+                      code="E201")
+        elif a.name in seen:
+            out.error(f"'{a.name}' is already declared", a.name_span, code="E202",
+                      hint="names are unique across const, state and input")
+        seen.add(a.name)
+        what, least, most = ("state", 1, MAX_COUNT) if isinstance(a, StateAxis) else ("input", 2, MAX_INPUT_POINTS)
+        if not (math.isfinite(a.lo) and math.isfinite(a.hi) and a.lo < a.hi):
+            out.error(f"{what} '{a.name}': [{_num(a.lo)}, {_num(a.hi)}] is not a finite range with lo < hi",
+                      a.span, code="E203")
+        elif not least <= a.count <= most:
+            out.error(f"{what} '{a.name}' has {a.count} {'cells' if what == 'state' else 'points'}", a.span,
+                      code="E206", hint=f"at least {least}, at most {most}")
+        else:
+            intervals = a.count if what == "state" else a.count - 1
+            if not abs(a.step * intervals - (a.hi - a.lo)) <= GRID_TOLERANCE * (a.hi - a.lo):
+                out.error(f"{what} '{a.name}': step {_num(a.step)} x {intervals} is not hi - lo = "
+                          f"{_num(a.hi - a.lo)}", a.span, code="E205",
+                          hint=f"use {what.capitalize()}Axis.uniform(name, lo, hi, count)")
+    names = {**{k: "constant" for k in model.constant_values}, **{a: "state" for a in model.state_names},
+             **{u: "input" for u in model.input_names}}
+    targets = [eq.target for eq in model.dynamics]
+    if targets != list(model.state_names):
+        out.error(f"the dynamics give {', '.join(targets) or 'no'} equations; one per state is needed, in the "
+                  f"states' order ({', '.join(model.state_names)})", None, code="E212")
+    for eq in model.dynamics:
+        check_expression(eq.expr, names, out, context=f"the equation of {eq.target}'")
+    if model.cost is not None:
+        check_expression(model.cost, names, out, context="the cost")
+    n = len(model.states)
+    if len(model.noise.std) != n:
+        out.error(f"noise lists one std per state: {n} states, {len(model.noise.std)} values", model.noise.span,
+                  code="E232")
+    if not all(0 < v <= MAX_NOISE_STD for v in model.noise.std):
+        out.error(f"noise std must lie in (0, 1e100], not {list(model.noise.std)}", model.noise.span, code="E231")
+    cut = model.cutoff
+    if isinstance(cut, ProbabilityCutoff) and not 0 < cut.probability < 1:
+        out.error(f"cutoff probability must lie in (0, 1), not {_num(cut.probability)}", cut.span, code="E233")
+    elif isinstance(cut, RadiusCutoff):
+        if not all(r > 0 for r in cut.radii):
+            out.error(f"cutoff radius must be > 0, not {list(cut.radii)}", cut.span, code="E234")
+        if len(cut.radii) != n:
+            out.error(f"cutoff radius lists one radius per state: {n} states, {len(cut.radii)} values", cut.span,
+                      code="E236")
+
+
 def _with_warnings(model: Model, out: Collector) -> Model:
     """Warnings about a valid model: unused inputs and constants, expressions that may leave their
     domain somewhere in X x U (interval arithmetic over the whole box)."""
     in_dynamics: set[str] = set().union(*(E.names(eq.expr) for eq in model.dynamics))
     used = in_dynamics.union(*(E.names(c.expr) for c in model.constants))
     if model.cost is not None:
-        used |= E.names(model.cost.expr)
+        used |= E.names(model.cost)
     for u in model.inputs:
         if u.name not in in_dynamics:
             out.warn(f"input '{u.name}' does not appear in the dynamics", u.name_span, code="W201",
@@ -710,10 +896,10 @@ def _with_warnings(model: Model, out: Collector) -> Model:
     for c in model.constants:
         if c.name not in used:
             out.warn(f"constant '{c.name}' is never used", c.name_span, code="W202")
-    box = {v.name: Interval.of(v.lo, v.hi) for v in (*model.states, *model.inputs)}
+    box = {v.name: Interval.of(v.lo, v.hi) for v in model.axes}
     exprs = [(eq.expr, f"{eq.target}'") for eq in model.dynamics]
     if model.cost is not None:
-        exprs.append((model.cost.expr, "the cost"))
+        exprs.append((model.cost, "the cost"))
     for e, where in exprs:
         try:
             enclose(e, box, model.constant_values)
@@ -760,29 +946,36 @@ def format_model(model: Model, *, annotate: bool = False) -> str:
     lines = [f"model {model.name}", ""]
     if model.constants:
         lines += [f"const {c.name} = {E.to_source(c.expr)}" for c in model.constants] + [""]
-    for group in (model.states, model.inputs):
-        for v in group:
-            text = f"{v.role} {v.name} in [{_num(v.lo)}, {_num(v.hi)}] {v.grid.kind} {_num(v.grid.value)}"
+    for role, group in (("state", model.states), ("input", model.inputs)):
+        for a in group:
+            default = f"cells {a.count}" if role == "state" else f"points {a.count}"
+            grid = f"{a.written.kind} {_num(a.written.value)}" if a.written is not None else default
+            text = f"{role} {a.name} in [{_num(a.lo)}, {_num(a.hi)}] {grid}"
             if annotate:
-                unit = "cells" if v.role == "state" else "points"
-                text += f"    # {grid_count(v)} {unit} of width {grid_step(v):.6g}" if v.role == "state" \
-                    else f"    # {grid_count(v)} {unit}, spacing {grid_step(v):.6g}"
+                text += (f"    # {a.count} cells of width {a.step:.6g}" if role == "state"
+                         else f"    # {a.count} points, spacing {a.step:.6g}")
             lines.append(text)
         lines.append("")
     lines.append("dynamics {")
     lines += [f"  {eq.target}' = {E.to_source(eq.expr)}" for eq in model.dynamics]
     lines += ["}", ""]
-    lines.append(f"noise gaussian {model.noise.kind} {_values(model.noise)}")
-    if model.cutoff is not None:
-        lines.append(f"cutoff {model.cutoff.kind} {_values(model.cutoff)}")
+    written = model.noise.written
+    lines.append(f"noise gaussian {written.kind} {_values(written)}" if written is not None else
+                 f"noise gaussian std [{', '.join(_num(v) for v in model.noise.std)}]")
+    cut = model.cutoff
+    if isinstance(cut, ProbabilityCutoff):
+        lines.append(f"cutoff probability {_num(cut.probability)}")
+    elif isinstance(cut, RadiusCutoff):
+        lines.append(f"cutoff radius [{', '.join(_num(r) for r in cut.radii)}]")
     elif annotate:
         lines.append(f"# cutoff probability {_num(DEFAULT_CUTOFF_PROBABILITY)} (the default)")
     if model.error is not None:
-        lines.append(f'error gp "{model.error.path}"')
+        lines.append(f'error gp "{model.error.written if model.error.written is not None else model.error.path}"')
     if model.cost is not None:
-        lines.append(f"cost {E.to_source(model.cost.expr)}")
-    if model.guide is not None:
-        lines += ["", "guide {"]
-        lines += [f"  {e.key} {_guide_value(e.value)}" for e in model.guide.entries]
-        lines.append("}")
+        lines.append(f"cost {E.to_source(model.cost)}")
+    if model.guide_written is not None:  # as the file wrote it (a path relative to its folder)
+        lines += ["", "guide {"] + [f"  {e.key} {_guide_value(e.value)}" for e in model.guide_written.entries] + ["}"]
+    elif model.guide:
+        lines += ["", "guide {"] + [f"  {k} {_guide_value(str(v) if isinstance(v, Path) else v)}"
+                                    for k, v in model.guide.items()] + ["}"]
     return "\n".join(lines).rstrip() + "\n"

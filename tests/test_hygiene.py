@@ -110,3 +110,11 @@ def test_every_benchmark_script_imports(monkeypatch):
         monkeypatch.setattr(sys, "argv", [str(path)])
         namespace = runpy.run_path(str(path), run_name="benchmark_import_check")  # main() is not called
         assert namespace, path.name
+
+
+def test_one_reader_of_certificates():
+    """certificate.json and controller.npz are read in one place (nnsynth_spec/bundle.py): verify,
+    report, export and the API all open them there."""
+    readers = sorted(p.name for p in PACKAGE.glob("*.py")
+                     if re.search(r"np\.load\(|json\.loads?\(", p.read_text(encoding="utf-8")))
+    assert readers == ["bundle.py"]

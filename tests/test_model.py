@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 import torch
 from hypothesis import given
 
-from nnsynth_spec import format_model, load_model, model_from_text
+from nnsynth_spec import ModelError, format_model, load_model, model_from_text, parse_expression, spec_from_text
 from nnsynth_spec.expr import to_source
 from nnsynth_spec.model import ProbabilityCutoff, RadiusCutoff
 
@@ -145,16 +146,19 @@ def test_models_with_random_dynamics_round_trip(e):
                                   "double-integrator/double-integrator.nnm", "duffing/duffing.nnm"])
 def test_with_cells_equals_the_model_written_with_those_cells(path):
     """Regridding builds the model directly; it is the model whose file says ``cells N`` instead."""
-    import dataclasses
+    import re
 
     from nnsynth_spec.model import format_model, model_from_text
 
     m = load_model(MODELS / path)
     cells = [2 * c + 1 for c in m.cell_counts]
     got = m.with_cells(cells)
-    states = tuple(dataclasses.replace(s, grid=dataclasses.replace(s.grid, kind="cells", value=float(c)))
-                   for s, c in zip(m.states, cells))
-    assert got == model_from_text(format_model(dataclasses.replace(m, states=states)), path=str(MODELS / path))
+    text = format_model(m)
+    for s, c in zip(m.states, cells):  # the file, with each state's grid written as cells N
+        text, n = re.subn(rf"^(state {s.name} in \[[^\]]*\]) \w+ \S+", rf"\g<1> cells {c}", text, flags=re.M)
+        assert n == 1
+    assert got == model_from_text(text, path=str(MODELS / path))
+    assert format_model(got) == text  # and prints as that file
     assert got.cell_counts == tuple(cells) and got.input_counts == m.input_counts
     assert got.source is m.source and got.states[0].span == m.states[0].span  # spans stay in the user's file
     assert [got.cell_edges(i)[[0, -1]].tolist() for i in range(len(cells))] == \
@@ -163,3 +167,59 @@ def test_with_cells_equals_the_model_written_with_those_cells(path):
         m.with_cells(cells[:-1])
     with pytest.raises(ValueError):
         m.with_cells([0] * len(cells))
+
+
+def _plane_in_python(**changes):
+    """The test plane of tests/test_engine.py, built in Python without any source text."""
+    import dataclasses
+
+    from nnsynth_spec import parse_expression
+    from nnsynth_spec.model import InputAxis, Model, Noise, ProbabilityCutoff, StateAxis
+    from nnsynth_spec.syntax import Equation
+
+    model = Model(
+        name="plane",
+        states=(StateAxis.uniform("x1", 0, 3, 3), StateAxis.uniform("x2", 0, 3, 3)),
+        inputs=(InputAxis.uniform("u", -1, 1, 5),),
+        dynamics=(Equation("x1", parse_expression("x1 + 0.7 * u * cos(x2) + 0.2")),
+                  Equation("x2", parse_expression("0.9 * x2 + 0.3 * x1"))),
+        noise=Noise((0.5, 0.7)), cutoff=ProbabilityCutoff(0.01))
+    return dataclasses.replace(model, **changes)
+
+
+def test_a_model_built_in_python_is_the_model_its_file_declares():
+    from .test_engine import PLANE
+
+    built = _plane_in_python().checked()
+    assert built == model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
+    assert built.source is None and built.n_cells == 9 and built.n_inputs == 5 and built.std == (0.5, 0.7)
+    # it prints as a model file that reads back as itself, and it synthesises like the file's
+    assert model_from_text(format_model(built)) == built
+    from nnsynth_spec.engine import synthesize
+
+    from .test_certificate import SPEC
+
+    spec_text = SPEC.format(p=0.2)
+    from_file = model_from_text(PLANE.format(cutoff="cutoff probability 0.01"))
+    assert synthesize(built, spec_from_text(spec_text, built)).v_avg == \
+        synthesize(from_file, spec_from_text(spec_text, from_file)).v_avg
+
+
+@pytest.mark.parametrize("changes, code", [
+    (lambda m: {"states": ()}, "E208"),
+    (lambda m: {"inputs": (dataclasses.replace(m.inputs[0], name="x1"),)}, "E202"),
+    (lambda m: {"states": (dataclasses.replace(m.states[0], lo=5.0), m.states[1])}, "E203"),
+    (lambda m: {"states": (dataclasses.replace(m.states[0], step=0.5), m.states[1])}, "E205"),
+    (lambda m: {"inputs": (dataclasses.replace(m.inputs[0], points=1),)}, "E206"),
+    (lambda m: {"dynamics": m.dynamics[:1]}, "E212"),
+    (lambda m: {"dynamics": (m.dynamics[0], dataclasses.replace(m.dynamics[1],
+                                                                expr=parse_expression("y + 1")))}, "E220"),
+    (lambda m: {"noise": dataclasses.replace(m.noise, std=(0.5,))}, "E232"),
+    (lambda m: {"noise": dataclasses.replace(m.noise, std=(0.5, -1.0))}, "E231"),
+    (lambda m: {"cutoff": dataclasses.replace(m.cutoff, probability=2.0)}, "E233"),
+])
+def test_a_model_built_in_python_is_checked_by_the_files_rules(changes, code):
+    model = _plane_in_python()
+    with pytest.raises(ModelError) as info:
+        dataclasses.replace(model, **changes(model)).checked()
+    assert code in [info.value.code, *(d.code for d in info.value.also)], info.value.render()
