@@ -91,6 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     ver.add_argument("certificate", metavar="CERT", help="a certificate.json written by nnsynth-check")
     ver.add_argument("--json", action="store_true", help="print the checks as JSON")
+    ver.add_argument("--junit", metavar="FILE", help="also write the checks as JUnit XML (one case per check)")
     ver.add_argument("--root", action="append", default=[], metavar="DIR",
                      help="a folder whose files the certificate may name, besides its own folder's tree and "
                           "the current directory's (repeatable)")
@@ -595,7 +596,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     if args.junit:
         from .junit import run_junit
 
-        atomic_write_text(Path(args.junit), run_junit(summary))
+        atomic_write_text(Path(args.junit), run_junit(d, args.model, args.spec, summary["total_seconds"]))
     reporter.close()
     if args.json:
         out.write(json.dumps(summary, indent=2) + "\n")
@@ -609,8 +610,24 @@ def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .bundle import default_roots
     from .verify import verify
 
+    if args.junit:
+        check_output_file(Path(args.junit), "--junit")
     roots = (*default_roots(Path(args.certificate)), *(Path(r) for r in args.root))
-    result = verify(args.certificate, roots=roots)
+    t0 = time.perf_counter()
+    try:
+        result = verify(args.certificate, roots=roots)
+    except Diagnostic as d:  # not a certificate verify can read: one error case
+        if args.junit:
+            from .files import atomic_write_text
+            from .junit import error_junit
+
+            atomic_write_text(Path(args.junit), error_junit(str(args.certificate), "verify", d.render()))
+        raise
+    if args.junit:
+        from .files import atomic_write_text
+        from .junit import verify_junit
+
+        atomic_write_text(Path(args.junit), verify_junit(result, time.perf_counter() - t0))
     if args.json:
         out.write(json.dumps({"certificate": str(result.path), "ok": result.ok, "certified": result.certified,
                               "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in result.checks]},

@@ -1,16 +1,24 @@
-"""JUnit XML of a run's verdicts, for CI systems that show test reports.
+"""JUnit XML of a run's verdicts and of a verification's checks, for CI systems that show test
+reports.
 
-One ``testsuite`` with one ``testcase`` per verdict — Theorem 1's margin, the sound interval bound,
-Monte Carlo's consistency with the bound, and the overall certification — each carrying its reason.
-A verdict that fails is a ``failure``, unless the controller is certified by the other verdict: then
-the case is ``skipped`` with the reason (it did not hold, and was not needed). A run that stopped on
-bad input or an internal error is a single ``error`` case.
+A run (:func:`run_junit`, from the typed certificate): one ``testsuite`` with one ``testcase`` per
+verdict — Theorem 1's margin, the sound interval bound, Monte Carlo's consistency with the bound,
+and the overall certification — each carrying its reason. A verdict that fails is a ``failure``,
+unless the controller is certified by the other verdict: then the case is ``skipped`` with the
+reason (it did not hold, and was not needed). ``verify --junit`` (:func:`verify_junit`): one case per
+check, and the re-derived verdict. A run that stopped on bad input or an internal error is a single
+``error`` case.
 """
 
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .document import Document
+    from .verify import Verification
 
 
 def _case(suite: ET.Element, classname: str, name: str, seconds: float, *, failure: str | None = None,
@@ -44,28 +52,49 @@ def _classname(model: str, spec: str) -> str:
     return f"nnsynth.{Path(model).stem}.{Path(spec).stem}"
 
 
-def run_junit(summary: dict) -> str:
-    """The verdicts of a finished run (its JSON summary, docs/cli.md)."""
-    cls = _classname(summary["model"], summary["spec"])
-    suite = ET.Element("testsuite", name=f"nnsynth {Path(summary['model']).name} {Path(summary['spec']).name}")
-    certified = bool(summary["certified"])
-    for name, section in (("margin (Theorem 1)", summary["margin"]), ("sound interval bound", summary["interval"])):
-        if section["verdict"]:
-            _case(suite, cls, name, section["seconds"], detail=section["reason"])
+def run_junit(document: "Document", model: str, spec: str, seconds: float) -> str:
+    """The verdicts of a finished run: its certificate's ``document``; ``seconds`` the whole run's."""
+    cls = _classname(model, spec)
+    suite = ET.Element("testsuite", name=f"nnsynth {Path(model).name} {Path(spec).name}")
+    certified = document.certified
+    for name, verdict, reason, took in (
+            ("margin (Theorem 1)", document.margin.verdict, document.margin.reason, document.margin.seconds),
+            ("sound interval bound", document.interval.verdict, document.interval.reason, document.interval.seconds)):
+        if verdict:
+            _case(suite, cls, name, took, detail=reason)
         elif certified:
-            _case(suite, cls, name, section["seconds"], skipped=f"did not hold, not needed: {section['reason']}")
+            _case(suite, cls, name, took, skipped=f"did not hold, not needed: {reason}")
         else:
-            _case(suite, cls, name, section["seconds"], failure=section["reason"])
-    mc = summary["monte_carlo"]
-    if mc["samples"]:
-        _case(suite, cls, "Monte Carlo consistency", mc["seconds"],
-              detail=f"{mc['successes']} of {mc['samples']} trajectories: [{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] "
-                     f"at {100 * mc['confidence']:.0f}%, not below the bound's {mc['v_lo_sample_mean']:.4f}")
+            _case(suite, cls, name, took, failure=reason)
+    mc = document.monte_carlo
+    if mc.samples:
+        _case(suite, cls, "Monte Carlo consistency", mc.seconds,
+              detail=f"{mc.successes} of {mc.samples} trajectories: [{mc.ci_low:.4f}, {mc.ci_high:.4f}] "
+                     f"at {100 * mc.confidence:.0f}%, not below the bound's {mc.v_lo_sample_mean:.4f}")
     if certified:
-        _case(suite, cls, "certified", summary.get("total_seconds", 0.0), detail=summary["reason"])
+        _case(suite, cls, "certified", seconds, detail=document.reason)
     else:
-        _case(suite, cls, "certified", summary.get("total_seconds", 0.0), failure=summary["reason"])
-    return _document(suite, summary.get("total_seconds"))
+        _case(suite, cls, "certified", seconds, failure=document.reason)
+    return _document(suite, seconds)
+
+
+def verify_junit(verification: "Verification", seconds: float) -> str:
+    """``verify --junit``: each check a case (a failed check a failure), then the re-derived verdict."""
+    path = verification.path
+    cls = f"nnsynth.verify.{path.parent.name or 'certificate'}"
+    suite = ET.Element("testsuite", name=f"nnsynth verify {path}")
+    for c in verification.checks:
+        if c.ok:
+            _case(suite, cls, c.name, 0.0, detail=c.detail)
+        else:
+            _case(suite, cls, c.name, 0.0, failure=c.detail)
+    if verification.ok:
+        verdict = next((c.detail for c in verification.checks if c.name == "verdict"), "")
+        if verification.certified:
+            _case(suite, cls, "certified", seconds, detail=verdict)
+        else:
+            _case(suite, cls, "certified", seconds, failure=verdict or "not certified")
+    return _document(suite, seconds)
 
 
 def error_junit(model: str, spec: str, message: str) -> str:

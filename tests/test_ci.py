@@ -67,6 +67,29 @@ def test_junit_of_a_certified_and_a_failed_run(tiny):
     assert "V_lo avg" in failed["sound interval bound"] and "< p = 0.99" in failed["sound interval bound"]
 
 
+def test_junit_of_verify(tiny):
+    """``verify --junit``: one case per check and the re-derived verdict; a tampered certificate's
+    failed checks are failures; one that cannot be read is an error case."""
+    assert main(["line.nnm", "reach.ltl", "--exhaustive", "--mc", "300", "--out", "c", "--no-report"],
+                out=io.StringIO(), err=io.StringIO()) == 0
+    assert main(["verify", "c/certificate.json", "--junit", "v.xml"], out=io.StringIO(), err=io.StringIO()) == 0
+    suite = _junit(tiny / "v.xml")
+    names = [c.get("name") for c in suite.findall("testcase")]
+    assert {"file model", "values", "margin", "interval", "monte_carlo", "verdict"} <= set(names)
+    assert names[-1] == "certified" and suite.get("failures") == "0"
+    data = json.loads((tiny / "c" / "certificate.json").read_text())
+    data["interval"]["v_lo_avg"] = 0.999
+    (tiny / "c" / "certificate.json").write_text(json.dumps(data))
+    assert main(["verify", "c/certificate.json", "--junit", "v.xml"], out=io.StringIO(), err=io.StringIO()) == 1
+    suite = _junit(tiny / "v.xml")
+    failed = [c.get("name") for c in suite.findall("testcase") if c.find("failure") is not None]
+    assert failed == ["interval"] and "certified" not in [c.get("name") for c in suite.findall("testcase")]
+    (tiny / "c" / "certificate.json").write_text("{")
+    assert main(["verify", "c/certificate.json", "--junit", "v.xml"], out=io.StringIO(), err=io.StringIO()) == 2
+    (case,) = _junit(tiny / "v.xml").findall("testcase")
+    assert "E501" in case.find("error").get("message")
+
+
 def test_junit_of_a_run_that_could_not_finish(tiny):
     (tiny / "broken.ltl").write_text("region goal = x in [3, 4]\nrequire F[0,3] gaol\nprobability >= 0.5\n")
     assert main(["line.nnm", "broken.ltl", "--junit", "err.xml"], out=io.StringIO(), err=io.StringIO()) == 2
