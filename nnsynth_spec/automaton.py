@@ -22,7 +22,6 @@ import itertools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, AbstractSet, Hashable, Iterable, Sequence
 
-import networkx as nx
 import numpy as np
 
 from . import formula as L
@@ -30,6 +29,8 @@ from .diagnostics import ResourceError
 from .limits import MAX_AUTOMATON_LETTERS, MAX_AUTOMATON_STATES, MAX_MINIMIZE_ENTRIES, MAX_RESIDUAL_NODES
 
 if TYPE_CHECKING:
+    import networkx as nx
+
     from .spec import Spec
 
 TRUE = L.Const(True)
@@ -515,7 +516,6 @@ class Automaton:
         self._bits = tuple(bits[r] for r in reps)
         self.accept_sink = self._sink(True)
         self.reject_sink = self._sink(False)
-        self.graph = self._graph()
 
     def _sink(self, accepting: bool) -> int | None:
         for s, row in enumerate(self.table):
@@ -560,7 +560,11 @@ class Automaton:
             raise ValueError("accepts: a trace has at least one position (x_0)")
         return bool(self.accepting[self.run(trace)[-1]])
 
-    def _graph(self) -> nx.DiGraph:
+    @functools.cached_property
+    def graph(self) -> "nx.DiGraph":
+        """The automaton as a networkx graph (built on first use: networkx loads only then)."""
+        import networkx as nx
+
         g = nx.DiGraph()
         for s, f in enumerate(self.formulas):
             kind = "accept" if s == self.accept_sink else "reject" if s == self.reject_sink else "live"

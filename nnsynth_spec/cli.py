@@ -35,6 +35,7 @@ from .diagnostics import (
     too_deep,
 )
 from .formula import to_source as format_formula
+from .limits import DEFAULT_MAX_CELLS
 from .model import Model, ProbabilityCutoff, RadiusCutoff, format_model, load_model
 from .product import Product
 from .spec import Spec, format_spec, load_spec
@@ -309,7 +310,7 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
 SUBCOMMANDS = ("parse", "automaton", "verify", "report", "export")
 OBJECTIVE_CHOICES = ("centre", "robust")  # engine.OBJECTIVES, without importing the engine at start-up
 DEFAULT_OBJECTIVE = "centre"
-AUTO_MAX_CELLS = 10_000  # refinement.DEFAULT_MAX_CELLS, without importing the engine at start-up
+AUTO_MAX_CELLS = DEFAULT_MAX_CELLS  # limits', without importing the engine at start-up
 
 
 def _run_parser() -> argparse.ArgumentParser:
@@ -501,18 +502,12 @@ def _junit_error(args: argparse.Namespace, message: str) -> None:
 
 
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
-    from .abstraction import refined
-    from .certificate import certify, write
-    from .console import render_run, render_summary
-    from .document import to_json
     from .files import atomic_write_text
-    from .limits import default_memory_budget, plan_run
-    from .refinement import adaptive_refine, auto_levels, refine_until_certified
+    from .limits import auto_levels, default_memory_budget, plan_run
 
     t_start = time.perf_counter()
     progress = reporter.progress
     with reporter.phase("parse"):
-        _check_device(args.device)
         model = load_model(args.model)
         spec = load_spec(args.spec, model)
         levels = (auto_levels(model, args.max_cells) if args.refine in ("auto", "adaptive")
@@ -531,6 +526,16 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         check_output_folder(folder, "--out")
         if args.junit:
             check_output_file(Path(args.junit), "--junit")
+    # the inputs are good: now the heavy modules (torch, the engine, matplotlib), not before, so that
+    # a mistake in them is reported at once
+    _preload(args, False)
+    _check_device(args.device)
+    from .abstraction import refined
+    from .certificate import certify, write
+    from .console import render_run, render_summary
+    from .document import to_json
+    from .refinement import adaptive_refine, refine_until_certified
+
     if model.error is not None:
         from .gp import fitted
 
@@ -763,6 +768,20 @@ def _preload(args: argparse.Namespace, use_subcommand: bool) -> None:
             from . import engine, synthesis  # noqa: F401
 
 
+def _read_first(args: argparse.Namespace) -> None:
+    """The cheap checks of a command's input files, before the heavy modules load: the certificate's
+    JSON (verify, report), the model's and spec's files (export). The command reads them again."""
+    from .diagnostics import Source
+
+    if args.command in ("verify", "report"):
+        from .bundle import read_document
+
+        read_document(args.certificate)
+    elif args.command == "export":
+        Source.read(args.model)
+        Source.read(args.spec)
+
+
 def _dispatch(args: argparse.Namespace, use_subcommand: bool, out: TextIO, err: TextIO) -> int:
     if not use_subcommand:
         return cmd_run(args, out, err)
@@ -790,7 +809,9 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
         with warnings.catch_warnings():
             if not debug:
                 warnings.simplefilter("ignore")
-            _preload(args, use_subcommand)
+            if use_subcommand:
+                _read_first(args)  # a missing or broken input is reported before torch loads
+                _preload(args, use_subcommand)  # the run loads its modules once its inputs are read
             return _dispatch(args, use_subcommand, out, err)
     except BaseException as exc:  # noqa: BLE001 - the one place that maps what went wrong to an exit code
         if isinstance(exc, SystemExit):

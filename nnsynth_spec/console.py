@@ -174,7 +174,7 @@ def render_run(s: dict) -> str:
     ]
     ref = s.get("refinement")
     if ref and (len(ref["tried"]) > 1 or ref["stopped_by"] != "--refine"):
-        steps = "; ".join(f"K={r['refine']} ({r['leaves']} leaves): {r['v_lo']:.4f}" if "leaves" in r else
+        steps = "; ".join(f"K={r['refine']} ({r['leaves']} leaves): {r['v_lo']:.4f}" if r.get("leaves") is not None else
                           f"K={r['refine']} ({r['cells']} cells): {r['v_lo']:.4f}" for r in ref["tried"])
         which = "V_lo min" if s["everywhere"] else "V_lo avg"
         lines.append(f"  refinement  {which} per grid {steps}; stopped: {ref['stopped_by']}")

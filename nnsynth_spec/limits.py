@@ -48,6 +48,7 @@ MAX_AUTOMATON_LETTERS = 1 << 16  # E604: transitions of its tables, 2^|regions r
 MAX_PRODUCT_STATES = 1_000_000  # E604: live (time step, automaton state) pairs of the product
 MAX_SAMPLES = 10**7  # E606: Monte Carlo trajectories (--mc, a certificate's, report --trajectories)
 MAX_REFINE = 64  # E607: the interval bound's split per dimension (--refine, a certificate's)
+DEFAULT_MAX_CELLS = 10_000  # --refine auto refines no further than this many cells (--max-cells)
 MAX_EXPORT_TRANSITIONS = 10**9  # E608: transitions of an exported product
 MAX_MINIMIZE_ENTRIES = 1 << 20  # states x letters compared by the automaton's minimisation
 MAX_PARTIAL_REGIONS = 16  # a cell partly inside more regions has more than 2^16 possible letters
@@ -239,6 +240,16 @@ def check_samples(samples: int, span: Span | None = None, option: str = "--mc", 
                             hint=hint or f"use {option} {MAX_SAMPLES} or fewer: 10000 give the success rate "
                                          "to about ±1.3% at 99%",
                             needed=samples, limit=MAX_SAMPLES, unit="trajectories", knob=option)
+
+
+def auto_levels(model: "Model", max_cells: int = DEFAULT_MAX_CELLS) -> list[int]:
+    """The refinements ``--refine auto`` tries in turn: 1, 2, 4, ... while the grid keeps within
+    ``max_cells`` cells (1 always)."""
+    n = len(model.states)
+    levels = [1]
+    while levels[-1] * 2 <= MAX_REFINE and model.n_cells * (levels[-1] * 2) ** n <= max_cells:
+        levels.append(levels[-1] * 2)
+    return levels
 
 
 def check_refine(model: "Model", refine: int, span: Span | None = None, option: str = "--refine",

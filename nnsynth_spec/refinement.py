@@ -23,23 +23,11 @@ from .bound import interval_bound
 from .diagnostics import ResourceError
 from .document import RefinementLevel
 from .guide import GuidedResult
-from .limits import MAX_REFINE, cells_span, plan_run
+from .limits import DEFAULT_MAX_CELLS, auto_levels, cells_span, plan_run
 from .model import Model
 from .product_abstraction import Leaves, build_abstraction
 from .spec import Spec
 from .synthesis import IntervalBound, Outcome, best_of, synthesize
-
-DEFAULT_MAX_CELLS = 10_000  # --refine auto refines no further than this many cells (--max-cells)
-
-
-def auto_levels(model: Model, max_cells: int = DEFAULT_MAX_CELLS) -> list[int]:
-    """The refinements ``--refine auto`` tries in turn: 1, 2, 4, ... while the grid keeps within
-    ``max_cells`` cells (1 always)."""
-    n = len(model.states)
-    levels = [1]
-    while levels[-1] * 2 <= MAX_REFINE and model.n_cells * (levels[-1] * 2) ** n <= max_cells:
-        levels.append(levels[-1] * 2)
-    return levels
 
 
 def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, mode: str = "guided",

@@ -254,3 +254,15 @@ def test_interrupted_run_leaves_no_certificate_that_looks_complete(tmp_path, mon
     code, _, err = run(str(model), str(spec), "--exhaustive", "--out", str(folder))
     assert code == 130 and "synthesis: interrupted" in err
     assert {p.name: p.stat().st_mtime_ns for p in folder.iterdir()} == before
+
+
+def test_the_summary_names_the_grids_the_refinement_tried(tmp_path, monkeypatch):
+    """Uniform levels are named by their cells, an adaptive run's by its leaves."""
+    monkeypatch.chdir(tmp_path)
+    model, spec = _tiny(tmp_path, spec_text=TINY_SPEC.replace("0.5", "0.999"))  # not met: every level tried
+    for refine, first in (("auto", "K=1 (4 cells)"), ("adaptive", "K=4 (4 leaves)")):
+        out = io.StringIO()
+        main([str(model), str(spec), "--exhaustive", "--mc", "0", "--no-report", "--refine", refine,
+              "--max-cells", "16"], out=out, err=io.StringIO())
+        line = next(x for x in out.getvalue().splitlines() if x.strip().startswith("refinement"))
+        assert first in line and "None" not in line, line

@@ -105,7 +105,7 @@ def test_adaptive_run_certifies_and_verifies(tmp_path, monkeypatch):
                  "--no-report", "--json", "--out", "c"], out=out, err=io.StringIO())
     s = json.loads(out.getvalue())
     tried = s["refinement"]["tried"]
-    assert code == 0 and s["certified"] and all("leaves" in r for r in tried)
+    assert code == 0 and s["certified"] and all(r["leaves"] is not None for r in tried)
     assert tried[0]["leaves"] == 4 and tried[-1]["leaves"] < s["cells"]  # fewer leaves than lattice cells
     result = verify(tmp_path / "c" / "certificate.json")
     assert result.ok and result.certified, [c.detail for c in result.failures]
