@@ -611,6 +611,18 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
 
 
+def _verify_junit_error(args: argparse.Namespace, d: Diagnostic) -> None:
+    """``verify --junit`` of a certificate verify cannot read: one error case."""
+    if args.junit:
+        from .files import atomic_write_text
+        from .junit import error_junit
+
+        try:
+            atomic_write_text(Path(args.junit), error_junit(str(args.certificate), "verify", d.render()))
+        except OSError:  # the --junit path itself is wrong: the run's error says what went wrong first
+            pass
+
+
 def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .bundle import default_roots
     from .verify import verify
@@ -621,12 +633,8 @@ def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     t0 = time.perf_counter()
     try:
         result = verify(args.certificate, roots=roots)
-    except Diagnostic as d:  # not a certificate verify can read: one error case
-        if args.junit:
-            from .files import atomic_write_text
-            from .junit import error_junit
-
-            atomic_write_text(Path(args.junit), error_junit(str(args.certificate), "verify", d.render()))
+    except Diagnostic as d:
+        _verify_junit_error(args, d)
         raise
     if args.junit:
         from .files import atomic_write_text
@@ -776,7 +784,12 @@ def _read_first(args: argparse.Namespace) -> None:
     if args.command in ("verify", "report"):
         from .bundle import read_document
 
-        read_document(args.certificate)
+        try:
+            read_document(args.certificate)
+        except Diagnostic as d:
+            if args.command == "verify":
+                _verify_junit_error(args, d)
+            raise
     elif args.command == "export":
         Source.read(args.model)
         Source.read(args.spec)
