@@ -52,11 +52,20 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message, hint=f"'{self.prog} --help' lists the options", usage=self.format_usage())
 
 
+USAGE = ("nnsynth-check MODEL SPEC [options]          synthesize, certify, write the certificate\n"
+         "       nnsynth-check {parse,automaton,verify,report,export} ...")
+EXIT_CODES = ("exit codes: 0 certified (verify: every check passed and certified) · 1 not certified, or a\n"
+              "check failed · 2 bad input, a wrong option or a limit · 3 internal error · 130 interrupted")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(
-        prog="nnsynth-check",
-        description="NN-guided controller synthesis for stochastic systems, with certificates.",
-        epilog="Run 'nnsynth-check COMMAND --help' for the options of a command.",
+        prog="nnsynth-check", usage=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="NN-guided controller synthesis for stochastic systems, with certificates.\n\n"
+                    "The main job: nnsynth-check MODEL SPEC synthesizes a controller for MODEL (.nnm) that "
+                    "maximises the\nprobability of SPEC (.ltl), certifies it and writes certificate.json, "
+                    "controller.npz and report.html\n('nnsynth-check MODEL SPEC --help' lists its options).",
+        epilog="Run 'nnsynth-check COMMAND --help' for the options of a command.\n" + EXIT_CODES,
     )
     p.add_argument("--version", action="version", version=f"nnsynth {__version__}")
     p.add_argument("--debug", action="store_true", help="show a traceback on internal errors")
@@ -315,8 +324,7 @@ AUTO_MAX_CELLS = DEFAULT_MAX_CELLS  # limits', without importing the engine at s
 
 def _run_parser() -> argparse.ArgumentParser:
     p = _Parser(
-        prog="nnsynth-check",
-        usage="nnsynth-check MODEL SPEC [options]\n       nnsynth-check {parse,automaton,verify,report,export} ...",
+        prog="nnsynth-check", usage=USAGE, epilog=EXIT_CODES,
         description="Synthesize a controller for MODEL (.nnm) that maximises the probability of SPEC "
                     "(.ltl), certify it and write certificate.json, controller.npz and report.html. "
                     "Subcommands: parse (validate a file), automaton (show the spec's automaton and "
@@ -325,7 +333,7 @@ def _run_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("model", metavar="MODEL", help="the model (.nnm)")
     p.add_argument("spec", metavar="SPEC", help="the specification (.ltl)")
-    p.add_argument("--exhaustive", action="store_true",
+    p.add_argument("-e", "--exhaustive", action="store_true",
                    help="search every input grid point (the AMYTISS-equivalent baseline) instead of the "
                         "NN-guided synthesis")
     p.add_argument("--objective", choices=OBJECTIVE_CHOICES, default=DEFAULT_OBJECTIVE,
@@ -345,9 +353,9 @@ def _run_parser() -> argparse.ArgumentParser:
     g.add_argument("--lift-epochs", type=_count, metavar="E", help="the most epochs of a Lift (it ends earlier "
                    "once the network reproduces 99%% of the controller; default 100)")
     c = p.add_argument_group("certificate (docs/certificate.md)")
-    c.add_argument("--out", metavar="DIR", help="where certificate.json and controller.npz go "
+    c.add_argument("-o", "--out", metavar="DIR", help="where certificate.json and controller.npz go "
                    "(default: nnsynth-out/<model>-<spec>/)")
-    c.add_argument("--refine", type=_refine, default="auto", metavar="K",
+    c.add_argument("-r", "--refine", type=_refine, default="auto", metavar="K",
                    help="synthesise and certify on the grid with each cell split K ways per dimension "
                         "(default auto: K = 1, 2, 4, ... until the threshold is certified or the grid "
                         "would pass --max-cells; adaptive: split only the cells where the bound falls "
@@ -366,7 +374,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
     p.add_argument("--max-memory", metavar="SIZE", type=parse_size,
                    help="memory budget, e.g. 8G or 512M (default: half of the available memory)")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="print only the verdict line (no progress, no summary; warnings stay on stderr)")
     p.add_argument("--version", action="version", version=f"nnsynth {__version__}")
     p.add_argument("--debug", action="store_true", help="show a traceback on internal errors")
     return p
@@ -532,7 +541,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     _check_device(args.device)
     from .abstraction import refined
     from .certificate import certify, write
-    from .console import render_run, render_summary
+    from .console import render_run, render_summary, verdict_line
     from .document import to_json
     from .refinement import adaptive_refine, refine_until_certified
 
@@ -605,6 +614,8 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     reporter.close()
     if args.json:
         out.write(json.dumps(summary, indent=2) + "\n")
+    elif args.quiet:
+        out.write(verdict_line(summary) + "\n")
     else:
         out.write(render_run(summary))
         render_summary(summary, out)

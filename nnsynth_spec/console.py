@@ -213,6 +213,12 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
     return rows
 
 
+def verdict_line(s: dict) -> str:
+    """The run in one line (``--quiet``): the verdict, what it rests on, where the certificate is."""
+    return (f"{'CERTIFIED' if s['certified'] else 'NOT CERTIFIED'} {Path(s['model']).name} / "
+            f"{Path(s['spec']).name}: {s['reason']} ({s['certificate']})")
+
+
 def render_summary(s: dict, out: TextIO) -> None:
     """The closing table: rich on a terminal, aligned text otherwise."""
     rows = summary_rows(s)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -266,3 +267,26 @@ def test_the_summary_names_the_grids_the_refinement_tried(tmp_path, monkeypatch)
               "--max-cells", "16"], out=out, err=io.StringIO())
         line = next(x for x in out.getvalue().splitlines() if x.strip().startswith("refinement"))
         assert first in line and "None" not in line, line
+
+
+def test_top_level_help_shows_the_main_usage_and_the_exit_codes():
+    out = io.StringIO()
+    assert main(["--help"], out=out, err=io.StringIO()) == 0
+    text = out.getvalue()
+    assert text.startswith("usage: nnsynth-check MODEL SPEC [options]")
+    assert "exit codes: 0 certified" in text and "3 internal error" in text and "130 interrupted" in text
+    run_help = io.StringIO()
+    assert main(["m.nnm", "s.ltl", "--help"], out=run_help, err=io.StringIO()) == 0
+    assert "-o DIR, --out DIR" in run_help.getvalue() and "-q, --quiet" in run_help.getvalue()
+
+
+def test_quiet_prints_only_the_verdict_line_and_short_flags_work(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    model, spec = _tiny(tmp_path)
+    out, err = io.StringIO(), io.StringIO()
+    code = main([str(model), str(spec), "-e", "-q", "-o", "here", "-r", "1", "--mc", "200"], out=out, err=err)
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("CERTIFIED " if code == 0 else "NOT CERTIFIED ")
+    assert "here/certificate.json" in lines[0] and err.getvalue() == ""
+    data = json.loads((tmp_path / "here" / "certificate.json").read_text())
+    assert data["synthesis"]["mode"] == "exhaustive" and data["interval"]["refine"] == 1
