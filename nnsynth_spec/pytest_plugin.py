@@ -1,10 +1,13 @@
 """A pytest plugin: ``pytest --nnsynth DIR`` turns controllers into ordinary test items.
 
-Under each DIR, every ``certificate.json`` (searched recursively) becomes an item that re-verifies it
+Under each DIR (searched recursively, through pytest's own collection: ``pytest_collect_file``),
+every ``certificate.json`` is a file with one item, ``verify``, that re-verifies it
 (:func:`nnsynth_spec.verify.verify`) and passes when every check holds and the controller is
-certified; and every entry of a manifest ``nnsynth.toml`` in DIR becomes an item that synthesizes and
-certifies a model/spec pair and passes when it is certified. A failure's message is the verdict's
-reason. Installed with nnsynth (the ``pytest11`` entry point); inert without ``--nnsynth``.
+certified; and every manifest ``nnsynth.toml`` is a file whose ``[[check]]`` entries are items
+``check[NAME]`` that synthesize and certify a model/spec pair and pass when it is certified. Node ids
+select them (``pytest --nnsynth certs certs/robot/certificate.json::verify``) and ``--collect-only``
+lists them. A failure's message is the verdict's reason. Installed with nnsynth (the ``pytest11``
+entry point); inert without ``--nnsynth``.
 
 The manifest (paths relative to it)::
 
@@ -25,6 +28,8 @@ from typing import Any
 import pytest
 
 MANIFEST = "nnsynth.toml"
+CERTIFICATE = "certificate.json"
+FOLDERS = pytest.StashKey[tuple]()  # the --nnsynth folders, resolved
 KEYS = {"model", "spec", "mode", "objective", "refine", "mc", "name"}
 
 
@@ -64,20 +69,46 @@ def _load_manifest(path: Path) -> list[dict[str, Any]]:
     return checks
 
 
-@pytest.hookimpl(tryfirst=True)
-def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+def pytest_configure(config: pytest.Config) -> None:
+    """The --nnsynth folders join the paths pytest collects from, unless the command line already
+    names a path inside one (``pytest --nnsynth certs certs/robot/certificate.json::verify``)."""
+    folders = []
     for given in config.getoption("nnsynth"):
         folder = Path(given)
         if not folder.is_dir():
             raise pytest.UsageError(f"--nnsynth {given}: not a folder")
-        for cert in sorted(folder.rglob("certificate.json")):
-            items.append(CertificateItem.from_parent(session, name=f"nnsynth::verify[{cert}]", cert=cert))
-        manifest = folder / MANIFEST
-        if manifest.is_file():
-            for i, check in enumerate(_load_manifest(manifest)):
-                label = check.get("name") or f"{Path(check['model']).stem}-{Path(check['spec']).stem}"
-                items.append(CheckItem.from_parent(session, name=f"nnsynth::check[{label}]", check=check,
-                                                   base=manifest.parent, index=i))
+        folders.append(folder.resolve())
+    config.stash[FOLDERS] = tuple(folders)
+    named = [Path(str(a).split("::")[0]).resolve() for a in config.args]
+    for given, folder in zip(config.getoption("nnsynth"), folders):
+        if not any(a == folder or folder in a.parents for a in named):
+            config.args.append(str(given))
+
+
+def pytest_collect_file(file_path: Path, parent: pytest.Collector) -> pytest.Collector | None:
+    """Under a --nnsynth folder: each certificate.json and each nnsynth.toml is a file of items
+    (node ids ``.../certificate.json::verify`` and ``.../nnsynth.toml::check[NAME]``)."""
+    folders = parent.config.stash.get(FOLDERS, ())
+    if not folders or file_path.name not in (CERTIFICATE, MANIFEST):
+        return None
+    resolved = file_path.resolve()
+    if not any(resolved.parent == f or f in resolved.parents for f in folders):
+        return None
+    if file_path.name == CERTIFICATE:
+        return CertificateFile.from_parent(parent, path=file_path)
+    return ManifestFile.from_parent(parent, path=file_path)
+
+
+class CertificateFile(pytest.File):
+    def collect(self):
+        yield CertificateItem.from_parent(self, name="verify", cert=self.path)
+
+
+class ManifestFile(pytest.File):
+    def collect(self):
+        for i, check in enumerate(_load_manifest(self.path)):
+            label = check.get("name") or f"{Path(check['model']).stem}-{Path(check['spec']).stem}"
+            yield CheckItem.from_parent(self, name=f"check[{label}]", check=check, base=self.path.parent, index=i)
 
 
 class _Item(pytest.Item):

@@ -159,6 +159,18 @@ def test_pytest_plugin_collects_certificates_and_manifest_checks(tiny, pytester)
     assert "line.nnm / ../hard.ltl: not certified: neither holds" in text or "hard.ltl: not certified" in text
     selected = pytester.runpytest("-p", "no:cacheprovider", "--nnsynth", str(tiny / "certs"), "-q", "-k", "reach")
     selected.assert_outcomes(passed=1)
+    # collected by pytest itself: --collect-only lists the items, and a node id selects one
+    listed = pytester.runpytest("-p", "no:cacheprovider", "--nnsynth", str(tiny / "certs"), "--collect-only", "-q")
+    ids = [line for line in listed.stdout.lines if "::" in line]
+    assert len(ids) == 5, listed.stdout.str()
+    assert sum(i.endswith("certificate.json::verify") for i in ids) == 3
+    assert any(i.endswith("nnsynth.toml::check[reach]") for i in ids)
+    one = pytester.runpytest("-p", "no:cacheprovider", "--nnsynth", str(tiny / "certs"), "-q",
+                             str(tiny / "certs" / "good" / "certificate.json") + "::verify")
+    one.assert_outcomes(passed=1)
+    check = pytester.runpytest("-p", "no:cacheprovider", "--nnsynth", str(tiny / "certs"), "-q",
+                               str(tiny / "certs" / "nnsynth.toml") + "::check[reach]")
+    check.assert_outcomes(passed=1)
 
 
 def test_pytest_plugin_rejects_a_bad_manifest(tiny, pytester):
