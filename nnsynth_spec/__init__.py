@@ -32,7 +32,8 @@ _WHERE = {
     "Problem": "engine", "SynthesisResult": "engine", "evaluate_policy": "engine",
     "GuidedResult": "guide", "synthesize": "synthesis", "Outcome": "synthesis", "Certificate": "certificate",
     "certify": "certificate", "Document": "document", "load_certificate": "bundle",
-    "LoadedCertificate": "bundle",
+    "LoadedCertificate": "bundle", "Controller": "controller", "Trajectories": "controller",
+    "simulate": "controller",
     "Verification": "verify", "verify": "verify", "parse_expression": "syntax", "parse_formula": "syntax",
 }
 

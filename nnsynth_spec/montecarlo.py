@@ -68,7 +68,7 @@ def clopper_pearson(successes: int, samples: int, confidence: float = CONFIDENCE
     return low, high
 
 
-def _masks(spec: Spec, x: np.ndarray) -> np.ndarray:
+def region_masks(spec: Spec, x: np.ndarray) -> np.ndarray:
     """Bitmask (bit i: region i) of the regions that contain each point."""
     out = np.zeros(x.shape[0], dtype=np.int64)
     for i, region in enumerate(spec.regions):
@@ -98,7 +98,7 @@ def initial_states(model: Model, spec: Spec, grid: UniformGrid, init_mask: np.nd
     for _ in range(1000):
         pick = cells[rng.integers(0, cells.size, size=samples)]
         x = lo[pick] + (hi[pick] - lo[pick]) * rng.random((samples, grid.dim))
-        x = x[_init_ok(spec, _masks(spec, x))]
+        x = x[_init_ok(spec, region_masks(spec, x))]
         out.append(x)
         have += x.shape[0]
         if have >= samples:
@@ -121,14 +121,22 @@ class Rollout:
     left_at: np.ndarray
     decided_before_leaving: np.ndarray
     start_cells: np.ndarray
+    inputs: np.ndarray | None = None  # (n, H, m) the inputs applied (NaN once outside), when recorded
+
+    def satisfied(self, automaton: Automaton) -> np.ndarray:
+        """Whether each trajectory satisfies the spec, by the automaton (Monte Carlo checks it against
+        the reference semantics): accepted at the end, or accepted for good before leaving the box."""
+        return np.where(self.left_at >= 0, self.decided_before_leaving, automaton.accepting[self.state].astype(bool))
 
 
 def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
-            controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int,
-            rng: np.random.Generator, progress: Progress | None = None, gp: GPError | None = None) -> Rollout:
-    """Trajectories of the continuous closed loop from uniform initial states of init. With a GP
-    error (``gp``, default the model's own) the step is the GP posterior model's:
-    ``f + μ_g + sqrt(σ² + σ_g²) ξ``."""
+            controller: Sequence[np.ndarray], init_mask: np.ndarray | None, *, samples: int,
+            rng: np.random.Generator, progress: Progress | None = None, gp: GPError | None = None,
+            x0: np.ndarray | None = None, record_inputs: bool = False) -> Rollout:
+    """Trajectories of the continuous closed loop from uniform initial states of init (or from the
+    given ``x0``, (samples, dims), inside the box). With a GP error (``gp``, default the model's own)
+    the step is the GP posterior model's: ``f + μ_g + sqrt(σ² + σ_g²) ξ``. Long: one loop over the
+    time steps; each groups the trajectories by their automaton state."""
     check_samples(samples)  # E606 before the paths exist
     progress = progress or (lambda what, done, total: None)
     gp = gp if gp is not None else gp_of_model(model)
@@ -139,13 +147,18 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
     axes = [model.input_points(j) for j in range(len(model.inputs))]
     actions = np.stack([g.reshape(-1) for g in np.meshgrid(*axes, indexing="ij")], axis=1)
 
-    x = initial_states(model, spec, grid, init_mask, samples, rng)
+    if x0 is None:
+        assert init_mask is not None
+        x = initial_states(model, spec, grid, init_mask, samples, rng)
+    else:
+        x = np.asarray(x0, dtype=np.float64).reshape(samples, grid.dim)
     n = x.shape[0]
+    inputs = np.full((n, H, len(model.inputs)), np.nan) if record_inputs else None
     path = np.empty((n, H + 1, grid.dim))
     path[:, 0] = x
     start_cells = grid.locate(x)
     masks = np.zeros((H + 1, n), dtype=np.int64)
-    masks[0] = _masks(spec, x)
+    masks[0] = region_masks(spec, x)
     state = _step_all(automaton, np.full(n, automaton.initial), masks[0])
     left_at = np.full(n, -1)
     decided_before_leaving = np.zeros(n, dtype=bool)
@@ -157,6 +170,8 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
             sel = inside & (state == s)
             act[sel] = np.asarray(controller[t])[r, cells[sel]]
         u = actions[act]
+        if inputs is not None:
+            inputs[inside, t] = u[inside]
         mean, sd = f(x, u), sigma
         if gp is not None:
             mu, var = gp.predict(torch.as_tensor(np.concatenate([x, u], axis=1), dtype=torch.float64))
@@ -167,10 +182,10 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
         left_at[out] = t + 1
         decided_before_leaving[out] = state[out] == automaton.accept_sink
         still = left_at < 0
-        masks[t + 1] = np.where(still, _masks(spec, x), 0)
+        masks[t + 1] = np.where(still, region_masks(spec, x), 0)
         state = np.where(still, _step_all(automaton, state, masks[t + 1]), state)
         progress("Monte Carlo step", t + 1, H)
-    return Rollout(path, masks, state, left_at, decided_before_leaving, start_cells)
+    return Rollout(path, masks, state, left_at, decided_before_leaving, start_cells, inputs)
 
 
 def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],

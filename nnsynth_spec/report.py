@@ -406,7 +406,7 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
     if trajectories > 0:
         ro = rollout(model, spec, automaton, layers, controller, arrays.init_mask.astype(bool),
                      samples=trajectories, rng=np.random.default_rng(seed))
-        success = _judge(spec, automaton, ro)
+        success = ro.satisfied(automaton)
         report.figures += _trajectory_figures(model, spec, grid, sl, ro, success)
     drawn = _automaton_figure(automaton)
     if drawn is not None:
@@ -415,12 +415,6 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
         report.warnings.append(f"the automaton has {len(automaton)} states; draw it with "
                                f"nnsynth-check automaton {files['spec'].path} --dot")
     return report
-
-
-def _judge(spec: Spec, automaton: Automaton, ro) -> np.ndarray:
-    """Success per trajectory by the automaton (the Monte Carlo checks it against the semantics)."""
-    accepted = automaton.accepting[ro.state].astype(bool)
-    return np.where(ro.left_at >= 0, ro.decided_before_leaving, accepted)
 
 
 # ---------------------------------------------------------------------------------------------
