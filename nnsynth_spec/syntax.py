@@ -499,8 +499,18 @@ class _Builder(Transformer):
         return (items[0], items[1], self._s(meta))
 
     @v_args(meta=True)
+    def bounds_upto(self, meta: Any, items: list) -> tuple[Number, Number, Span | None]:
+        """PRISM's ``F<=k``, ``U<=k``: the interval [0, k]."""
+        return (Number(0.0, self._s(meta)), items[0], self._s(meta))
+
+    @v_args(meta=True)
     def steps(self, meta: Any, items: list) -> tuple[Number, Span | None]:
         return (items[0], self._s(meta))
+
+    @v_args(meta=True)
+    def strong_next(self, meta: Any, items: list) -> tuple[Number, Span | None]:
+        """Spot's LTLf ``X[!] f``: the strong next, which is what nnsynth's ``X`` is."""
+        return (Number(1.0, self._s(meta)), self._s(meta))
 
     @staticmethod
     def _bool(cls: Callable[..., L.Formula]) -> Callable[..., L.Formula]:

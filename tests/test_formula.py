@@ -88,3 +88,24 @@ def test_required_horizon_is_the_depth_of_a_bounded_formula(f):
     depth = L.bounded_depth(f)
     if depth is not None:
         assert L.required_horizon(f) == depth
+
+
+@pytest.mark.parametrize("theirs, ours", [
+    ("a && b || !c", "a & b | !c"), ("a => b", "a -> b"), ("a <=> b", "a <-> b"), ("~a & ~(b)", "!a & !b"),
+    ("F<=5 a", "F[0,5] a"), ("G<=3 a", "G[0,3] a"), ("a U<=16 b", "a U[0,16] b"), ("a R<=2 b", "a R[0,2] b"),
+    ("a W<=2 b", "a W[0,2] b"), ("X[!] a", "X a"), ("X[!] X[!] a", "X[2] a"),
+    ("!obst U<=16 goal", "!obst U[0,16] goal"), ("G<=4 (a => X[!] b)", "G[0,4] (a -> X b)"),
+])
+def test_spot_and_prism_spellings_mean_the_same_formula(theirs, ours):
+    """Spot's && || => <=> ~ X[!] and PRISM's bounded F<=k, U<=k read as nnsynth's operators."""
+    assert parse_formula(theirs) == parse_formula(ours)
+
+
+def test_a_region_may_join_its_constraints_with_double_ampersands():
+    from nnsynth_spec import model_from_text, spec_from_text
+
+    model = model_from_text("model m\nstate x in [0, 4] step 1\nstate y in [0, 4] step 1\ninput u in [-1, 1] step 1\n"
+                            "dynamics { x' = x + u\n y' = y }\nnoise gaussian std 0.5\n")
+    a = spec_from_text("region g = x in [3, 4] && y in [0, 1]\nrequire F<=3 g\nprobability >= 0.5\n", model)
+    b = spec_from_text("region g = x in [3, 4] & y in [0, 1]\nrequire F[0,3] g\nprobability >= 0.5\n", model)
+    assert a.regions == b.regions and a.formula == b.formula
