@@ -848,6 +848,8 @@ def _token_hint(token: Token, value: str, expected: set[str], parser: Lark, kind
         return "powers are written '^', not '**'"
     if value in ("&", "|") and prev == value:
         return "write '&' and '|' (one character)"
+    if value == "<" and "'<='" in described:
+        return "a bound is F<=k (the steps 0 .. k) or F[a,b]; PRISM's strict F<k is F<=k-1"
     if value == "=" and PRIME in described:
         return "an equation's left side is a primed state name: x1' = ..."
     if kind == "model" and token.type != "$END" and token.start_pos == _first_token_pos(text) \
