@@ -53,7 +53,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 USAGE = ("nnsynth-check MODEL SPEC [options]          synthesize, certify, write the certificate\n"
-         "       nnsynth-check {parse,automaton,verify,report,export} ...")
+         "       nnsynth-check {parse,automaton,verify,report,export,examples} ...")
 EXIT_CODES = ("exit codes: 0 certified (verify: every check passed and certified) · 1 not certified, or a\n"
               "check failed · 2 bad input, a wrong option or a limit · 3 internal error · 130 interrupted")
 
@@ -106,6 +106,16 @@ def _parser() -> argparse.ArgumentParser:
                      help="a folder whose files the certificate may name, besides its own folder's tree and "
                           "the current directory's (repeatable)")
     ver.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
+
+    ex = sub.add_parser(
+        "examples", help="copy the shipped benchmark models and specs into a folder",
+        description="Copy the models shipped with nnsynth (each a folder with its .nnm, its .ltl specs and "
+                    "expert or GP data; docs/benchmarks.md) into DIR, to run and edit. Existing files are "
+                    "never overwritten.",
+    )
+    ex.add_argument("folder", metavar="DIR", nargs="?", default="nnsynth-examples",
+                    help="where the model folders go (default: nnsynth-examples)")
+    ex.add_argument("--debug", action="store_true", help=argparse.SUPPRESS)
 
     rep = sub.add_parser(
         "report", help="write a certificate's report: self-contained HTML, or Markdown for CI logs",
@@ -316,7 +326,7 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
     return "\n".join(head) + format_spec(spec)
 
 
-SUBCOMMANDS = ("parse", "automaton", "verify", "report", "export")
+SUBCOMMANDS = ("parse", "automaton", "verify", "report", "export", "examples")
 OBJECTIVE_CHOICES = ("centre", "robust")  # engine.OBJECTIVES, without importing the engine at start-up
 DEFAULT_OBJECTIVE = "centre"
 AUTO_MAX_CELLS = DEFAULT_MAX_CELLS  # limits', without importing the engine at start-up
@@ -787,6 +797,37 @@ def _preload(args: argparse.Namespace, use_subcommand: bool) -> None:
             from . import engine, synthesis  # noqa: F401
 
 
+def shipped_models() -> Path:
+    """The shipped model folders: inside the installed package (nnsynth_spec/models, a folder of
+    package data), or models/ of a source tree."""
+    package = Path(__file__).resolve().parent
+    here = package / "models"
+    return here if (here / "robot2d" / "robot2d.nnm").is_file() else package.parent / "models"
+
+
+def cmd_examples(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    import shutil
+
+    source = shipped_models()
+    folders = sorted(d for d in source.iterdir() if d.is_dir() and any(d.glob("*.nnm")))
+    target = Path(args.folder)
+    clash = [target / d.name for d in folders if (target / d.name).exists()]
+    if clash:
+        raise InputFileError(f"{clash[0]} already exists: examples never overwrite files", code="E012",
+                             hint="give another folder: nnsynth-check examples DIR")
+    check_output_folder(target, "examples DIR")
+    for d in folders:
+        (target / d.name).mkdir()
+        kept = sorted(f for f in d.iterdir() if f.suffix in (".nnm", ".ltl", ".csv"))
+        for f in kept:
+            shutil.copyfile(f, target / d.name / f.name)
+        out.write(f"{target / d.name}: {', '.join(f.name for f in kept)}\n")
+    first = target / "robot2d"
+    out.write(f"{len(folders)} models copied; try: nnsynth-check {first / 'robot2d.nnm'} "
+              f"{first / 'reach-avoid.ltl'}\n")
+    return EXIT_OK
+
+
 def _read_first(args: argparse.Namespace) -> None:
     """The cheap checks of a command's input files, before the heavy modules load: the certificate's
     JSON (verify, report), the model's and spec's files (export). The command reads them again."""
@@ -810,7 +851,7 @@ def _dispatch(args: argparse.Namespace, use_subcommand: bool, out: TextIO, err: 
     if not use_subcommand:
         return cmd_run(args, out, err)
     commands = {"parse": cmd_parse, "automaton": cmd_automaton, "verify": cmd_verify, "report": cmd_report,
-                "export": cmd_export}
+                "export": cmd_export, "examples": cmd_examples}
     return commands[args.command](args, out, err)
 
 

@@ -49,3 +49,31 @@ def test_wheel_installed_in_a_fresh_venv_parses_from_another_folder(tmp_path):
     proc = _run([str(venv / "bin" / "nnsynth-check"), "parse", str(MODELS / "robot2d" / "reach-avoid.ltl")],
                 cwd=elsewhere, env=env)
     assert "require !obst U[0,16] goal" in proc.stdout
+    # the shipped models come with the wheel: examples copies them out of the installed package
+    proc = _run([str(venv / "bin" / "nnsynth-check"), "examples", "ex"], cwd=elsewhere, env=env)
+    assert "7 models copied" in proc.stdout
+    copied = elsewhere / "ex" / "robot2d" / "expert.csv"
+    assert copied.read_bytes() == (MODELS / "robot2d" / "expert.csv").read_bytes()
+    proc = _run([str(venv / "bin" / "nnsynth-check"), "parse", "ex/room5d/room5d.nnm"], cwd=elsewhere, env=env)
+    assert "model room5d" in proc.stdout
+    # the metadata a package index shows
+    meta = _run([str(python), "-c", "import importlib.metadata as m; d = m.metadata('nnsynth'); "
+                 "print(d['License-Expression']); print(len(d.get_all('Classifier'))); "
+                 "print(sorted(p.name for p in m.files('nnsynth') if p.name == 'LICENSE'))"],
+                cwd=elsewhere, env=env).stdout.split("\n")
+    assert meta[0] == "MIT" and int(meta[1]) >= 10 and "LICENSE" in meta[2]
+
+
+def test_examples_never_overwrite(tmp_path):
+    import io
+
+    from nnsynth_spec.cli import main
+
+    out = io.StringIO()
+    assert main(["examples", str(tmp_path / "ex")], out=out, err=io.StringIO()) == 0
+    assert sorted(p.name for p in (tmp_path / "ex").iterdir()) == sorted(
+        p.name for p in MODELS.iterdir() if p.is_dir() and any(p.glob("*.nnm")))
+    (tmp_path / "ex" / "robot2d" / "robot2d.nnm").write_text("edited")
+    err = io.StringIO()
+    assert main(["examples", str(tmp_path / "ex")], out=io.StringIO(), err=err) == 2
+    assert "E012" in err.getvalue() and (tmp_path / "ex" / "robot2d" / "robot2d.nnm").read_text() == "edited"
