@@ -25,9 +25,7 @@ import numpy as np
 import torch
 from scipy.special import ndtri
 
-from .model import Model, ProbabilityCutoff
-
-TRIM_SIGMAS = 8.3  # Φ(-8.3) < 1e-16: wider windows only add mass below float64 resolution
+from .model import TRIM_SIGMAS, Model, ProbabilityCutoff  # noqa: F401 - TRIM_SIGMAS re-exported
 
 
 @dataclass(frozen=True)

@@ -276,8 +276,7 @@ def check_refine(model: "Model", refine: int, span: Span | None = None, option: 
 
 def _window_widths(model: "Model", counts: Sequence[int]) -> list[int]:
     """Cells a window spans per dimension (kernel.Window.width) for ``counts`` cells per state."""
-    from .kernel import TRIM_SIGMAS
-    from .model import ProbabilityCutoff
+    from .model import TRIM_SIGMAS, ProbabilityCutoff
 
     cut = model.truncation
     out = []

@@ -47,6 +47,7 @@ KEYWORDS = frozenset({
 RESERVED = KEYWORDS | frozenset(F.FUNCTIONS) | frozenset(F.INTERNAL_FUNCTIONS)
 
 DEFAULT_CUTOFF_PROBABILITY = 1e-9  # docs/semantics.md, "Truncation"
+TRIM_SIGMAS = 8.3  # Φ(-8.3) < 1e-16: wider kernel windows only add mass below float64 resolution
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,9 @@ import sys
 
 import pytest
 
-from .conftest import MODELS
+from .conftest import MODELS, ROOT
+
+DATA = ROOT / "tests" / "data"
 
 HEAVY = ("torch", "scipy", "matplotlib", "rich", "networkx")
 PROBE = """
@@ -35,6 +37,8 @@ def _probe(*argv: str) -> dict:
     (["parse", str(MODELS / "robot2d" / "reach-avoid.ltl"), "--model", str(MODELS / "robot2d" / "robot2d.nnm")], 0),
     (["no-such.nnm", "no-such.ltl"], 2),
     ([str(MODELS / "robot2d" / "robot2d.nnm"), "no-such.ltl"], 2),
+    ([str(DATA / "bad" / "m_double_star.nnm"), str(MODELS / "robot2d" / "reach-avoid.ltl")], 2),
+    ([str(DATA / "plant.nnm"), str(DATA / "bad" / "s_strict_bound.ltl")], 2),
     (["verify", "no-such/certificate.json"], 2), (["report", "no-such/certificate.json"], 2),
     (["export", "no-such.nnm", "no-such.ltl", "-o", "x.drn"], 2),
 ])
