@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import os
 import sys
@@ -22,6 +21,7 @@ from typing import TYPE_CHECKING, NoReturn, Sequence, TextIO
 from . import __version__
 from .abstraction import Labelling, UniformGrid, label_cells
 from .automaton import Automaton, to_automaton
+from .contract import JSON_SCHEMA_VERSION, RUN_SCHEMA, VERIFY_SCHEMA, diagnostic_json, write_json
 from .diagnostics import (
     EXIT_BAD_INPUT,
     EXIT_NOT_CERTIFIED,
@@ -606,7 +606,8 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
             roots = [Path(os.path.realpath(f)).parent for f in inputs]  # the run's own files
             atomic_write_text(report_path, to_html(build(cert_path, trajectories=30, seed=args.mc_seed, roots=roots)))
     d = cert.document
-    summary = {"model": str(args.model), "spec": str(args.spec), **result.summary(),
+    summary = {"schema": RUN_SCHEMA, "schema_version": JSON_SCHEMA_VERSION,
+               "model": str(args.model), "spec": str(args.spec), **result.summary(),
                "refinement": to_json(d.synthesis.refinement), "refine": K, "cells": int(model_k.n_cells),
                # V of the abstraction, also where the robust objective maximised V_lo instead
                "v_avg": d.v_avg, "v_min": d.v_min, "v_max": d.v_max,
@@ -616,14 +617,14 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
                "report": None if args.no_report else str(report_path), "junit": args.junit,
                "v_lo_avg": d.interval.v_lo_avg, "v_lo_min": d.interval.v_lo_min,
                "interval": to_json(d.interval), "margin": to_json(d.margin), "monte_carlo": to_json(d.monte_carlo),
-               "phase_seconds": dict(reporter.times), "total_seconds": time.perf_counter() - t_start}
+               "phase_seconds": dict(reporter.seconds_by_key), "total_seconds": time.perf_counter() - t_start}
     if args.junit:
         from .junit import run_junit
 
         atomic_write_text(Path(args.junit), run_junit(d, args.model, args.spec, summary["total_seconds"]))
     reporter.close()
     if args.json:
-        out.write(json.dumps(summary, indent=2) + "\n")
+        write_json(summary, out)
     elif args.quiet:
         out.write(verdict_line(summary) + "\n")
     else:
@@ -663,9 +664,9 @@ def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
 
         atomic_write_text(Path(args.junit), verify_junit(result, time.perf_counter() - t0))
     if args.json:
-        out.write(json.dumps({"certificate": str(result.path), "ok": result.ok, "certified": result.certified,
-                              "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in result.checks]},
-                             indent=2) + "\n")
+        write_json({"schema": VERIFY_SCHEMA, "schema_version": JSON_SCHEMA_VERSION, "certificate": str(result.path),
+                    "ok": result.ok, "certified": result.certified,
+                    "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in result.checks]}, out)
     else:
         out.write(f"{result.path}: {len(result.checks)} checks\n")
         for c in result.checks:
@@ -881,7 +882,13 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
     except BaseException as exc:  # noqa: BLE001 - the one place that maps what went wrong to an exit code
         if isinstance(exc, SystemExit):
             raise
-        return _report_failure(exc, err, debug)
+        code = _report_failure(exc, err, debug)
+        if "--json" in argv:  # the failure as JSON on stdout too, for the job that reads it
+            try:
+                write_json(diagnostic_json(exc), out)
+            except Exception:  # noqa: BLE001 - stderr already says what went wrong
+                pass
+        return code
 
 
 def _report_failure(exc: BaseException, err: TextIO, debug: bool) -> int:

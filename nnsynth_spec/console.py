@@ -13,6 +13,21 @@ if TYPE_CHECKING:
     from rich.progress import TaskID
 
 
+# The stable keys of the run's phases in the JSON summary (docs/cli.md): a phase's label may name its
+# grid ("synthesis (grid refined 2x: 512 cells)"); its key does not, and repeated phases add up.
+PHASE_KEYS = (("parse", "parse"), ("GP error fit", "gp_error_fit"), ("abstraction", "abstraction"),
+              ("lattice", "abstraction"), ("synthesis", "synthesis"), ("interval bound", "interval_bound"),
+              ("certificate", "certificate"), ("writing", "writing"), ("report", "report"))
+
+
+def phase_key(name: str) -> str:
+    """The JSON key of the phase labelled ``name``."""
+    for prefix, key in PHASE_KEYS:
+        if name.startswith(prefix):
+            return key
+    return "_".join("".join(c if c.isalnum() else " " for c in name.split(" (")[0].lower()).split())
+
+
 class Reporter:
     """Phases of a run and their progress, on ``stream`` (standard error)."""
 
@@ -21,6 +36,7 @@ class Reporter:
             raise ValueError(f"Reporter: mode is rich, plain or quiet, not {mode!r}")
         self.stream, self.mode = stream, mode
         self.times: dict[str, float] = {}
+        self.seconds_by_key: dict[str, float] = {}  # per phase_key, for the JSON summary
         self.started = time.perf_counter()
         self._phase: str | None = None
         self._tasks: dict[str, TaskID] = {}
@@ -73,7 +89,10 @@ class Reporter:
             self._line(f"[{self._clock()}] {name}: interrupted")
             raise
         finally:
-            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+            took = time.perf_counter() - t0
+            self.times[name] = self.times.get(name, 0.0) + took
+            key = phase_key(name)
+            self.seconds_by_key[key] = self.seconds_by_key.get(key, 0.0) + took
             if self._progress is not None:
                 for task in self._tasks.values():
                     self._progress.remove_task(task)
@@ -167,10 +186,10 @@ def render_run(s: dict) -> str:
     lines += [
         (f"  margin      ς = λ·H·A·L_τ = {m['lambda']:.4g}·{m['horizon']}·{m['measure']:.4g}·{m['l_tau']:.4g} = "
          f"{m['value']:.4g}" + (" (L_f declared)" if m["lipschitz_declared"] is not None else "")
-         + f": {_mark(m['verdict'])}" if m["value"] is not None else "  margin      ς unavailable: fails"),
+         + f": {_mark(m['holds'])}" if m["value"] is not None else "  margin      ς unavailable: fails"),
         f"              {m['reason']}",
         f"  bound       sound interval bound: V_lo avg {iv['v_lo_avg']:.6f}, min {iv['v_lo_min']:.6f}"
-        + f": {_mark(iv['verdict'])}",
+        + f": {_mark(iv['holds'])}",
     ]
     ref = s.get("refinement")
     if ref and (len(ref["tried"]) > 1 or ref["stopped_by"] != "--refine"):
@@ -197,9 +216,9 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
          # every grid the refinement tried: each phase is named with its grid
          _seconds(sum(v for k, v in t.items() if k.startswith("synthesis")) if t else s["seconds"])),
         ("ς (Theorem 1)", "unavailable" if m["value"] is None else f"{m['value']:.4g}",
-         _mark(m["verdict"]) + (" (vacuous)" if m["vacuous"] else ""),
+         _mark(m["holds"]) + (" (vacuous)" if m["vacuous"] else ""),
          _seconds(m["seconds"])),
-        ("V_lo avg (sound bound)", f"{iv['v_lo_avg']:.6f}", _mark(iv["verdict"]), _seconds(iv["seconds"])),
+        ("V_lo avg (sound bound)", f"{iv['v_lo_avg']:.6f}", _mark(iv["holds"]), _seconds(iv["seconds"])),
     ]
     if mc["samples"]:
         rows.append(("Monte Carlo 99%", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}]", "consistent",

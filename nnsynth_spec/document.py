@@ -183,8 +183,8 @@ class MarginSection:
     estimated: bool
     compared: Literal["V_avg", "V_min"]
     needed_lambda: float | None
-    needed_cells: float | None
-    verdict: bool
+    needed_cells: int | None = field(metadata=rule(lo=1))  # cells of a grid with the needed λ
+    holds: bool  # the verdict: V >= p + ς, with a sound ς
     reason: str
     seconds: float = field(metadata=rule(lo=0))
 
@@ -199,7 +199,7 @@ class IntervalSection:
     plain_avg: float
     compared: Literal["V_lo avg", "V_lo min"]
     relative_to: str
-    verdict: bool
+    holds: bool  # the verdict: V_lo avg (min) >= p
     reason: str
     seconds: float = field(metadata=rule(lo=0))
 
@@ -410,6 +410,33 @@ def _checked(v: Any, path: str, meta: Mapping[str, Any], problems: list[tuple[st
         problems.append((path, problem))
         return _BAD
     return v
+
+
+def json_schema(tp: Any, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON Schema of a section (or a field's type), from the same annotations and rules the
+    codec reads: what ``from_json`` accepts, for tools that validate without nnsynth."""
+    meta = meta or {}
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return {"anyOf": [json_schema(inner[0], meta), {"type": "null"}]}
+    if origin is Literal:
+        return {"enum": list(args)}
+    if origin is tuple:
+        return {"type": "array", "items": json_schema(args[0], meta)}
+    if origin is dict:
+        return {"type": "object", "additionalProperties": json_schema(args[1])}
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        hints = _hints(tp)
+        props = {_key(f): json_schema(hints[f.name], f.metadata) for f in dataclasses.fields(tp)}
+        return {"type": "object", "properties": props, "required": sorted(props), "additionalProperties": False}
+    out: dict[str, Any] = {bool: {"type": "boolean"}, int: {"type": "integer"}, float: {"type": "number"},
+                           str: {"type": "string"}}[tp].copy()
+    if tp in (int, float):
+        out.update({k: meta[m] for k, m in (("minimum", "lo"), ("maximum", "hi")) if m in meta})
+    if tp is str and "pattern" in meta:
+        out["pattern"] = f"^(?:{meta['pattern']})$"
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

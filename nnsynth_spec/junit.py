@@ -58,8 +58,8 @@ def run_junit(document: "Document", model: str, spec: str, seconds: float) -> st
     suite = ET.Element("testsuite", name=f"nnsynth {Path(model).name} {Path(spec).name}")
     certified = document.certified
     for name, verdict, reason, took in (
-            ("margin (Theorem 1)", document.margin.verdict, document.margin.reason, document.margin.seconds),
-            ("sound interval bound", document.interval.verdict, document.interval.reason, document.interval.seconds)):
+            ("margin (Theorem 1)", document.margin.holds, document.margin.reason, document.margin.seconds),
+            ("sound interval bound", document.interval.holds, document.interval.reason, document.interval.seconds)):
         if verdict:
             _case(suite, cls, name, took, detail=reason)
         elif certified:

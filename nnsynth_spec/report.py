@@ -333,9 +333,9 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
         ("verdict", f"{doc.verdict}: {doc.reason}"),
         ("V_avg (abstraction)", f"{doc.v_avg:.6f} (min {doc.v_min:.6f}, max {doc.v_max:.6f})"),
         ("margin ς (Theorem 1)", ("" if m.value is None else f"{m.value:.4g}: ")
-         + f"{'holds' if m.verdict else 'fails'} — {m.reason}"),
+         + f"{'holds' if m.holds else 'fails'} — {m.reason}"),
         ("V_lo (sound bound)", f"avg {iv.v_lo_avg:.6f}, min {iv.v_lo_min:.6f}: "
-                               f"{'holds' if iv.verdict else 'fails'} — {iv.reason}"),
+                               f"{'holds' if iv.holds else 'fails'} — {iv.reason}"),
     ]
     if mc.samples:
         summary.append(("Monte Carlo", f"{mc.successes} of {mc.samples} trajectories: "
@@ -373,14 +373,14 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
             ("ς = λ·H·𝒜·L_τ", _fmt_value(m.value) + (" — vacuous (≥ 1)" if m.vacuous else "")),
             ("needed λ", _fmt_value(m.needed_lambda, ".3g")
              + (f" (about {m.needed_cells:.3g} cells)" if m.needed_cells else "")),
-            ("verdict", ("holds: " if m.verdict else "fails: ") + m.reason)]),
+            ("verdict", ("holds: " if m.holds else "fails: ") + m.reason)]),
         ("Sound interval bound", [
             ("grid", f"the synthesis grid: the model's, each cell split {iv.refine} ways per dimension"
                      if iv.refine > 1 else "the synthesis grid: the model's"),
             ("V_lo avg / min over init", f"{iv.v_lo_avg:.6f} / {iv.v_lo_min:.6f}"),
             ("Σ P_lo·V cross-check", f"{iv.plain_avg:.6f} (never above V_lo)"),
             ("seconds", f"{iv.seconds:.2f}"),
-            ("verdict", ("holds: " if iv.verdict else "fails: ") + iv.reason)]),
+            ("verdict", ("holds: " if iv.holds else "fails: ") + iv.reason)]),
     ]
     if mc.samples:
         sections.append(("Monte Carlo", [("samples, seed", f"{mc.samples}, {mc.seed}"),

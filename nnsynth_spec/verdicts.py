@@ -56,8 +56,8 @@ def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: boo
         lipschitz_f=mg.lipschitz_f, lipschitz_source=source, lipschitz_declared=mg.lipschitz_declared,
         lipschitz_derived=mg.lipschitz_derived, lipschitz_unavailable=mg.unavailable, sound=mg.sound,
         l_tau=mg.l_tau, value=mg.value, vacuous=mg.vacuous, estimated=mg.estimated, compared=which,
-        needed_lambda=lam, needed_cells=None if math.isinf(cells) else cells, verdict=bool(holds), reason=reason,
-        seconds=seconds)
+        needed_lambda=lam, needed_cells=None if not math.isfinite(cells) else math.ceil(cells), holds=bool(holds),
+        reason=reason, seconds=seconds)
 
 
 def monte_carlo_section(mc: Any, samples: int, seed: int, p: float) -> MonteCarloSection:
@@ -81,14 +81,14 @@ def interval_section(v_lo: np.ndarray, plain: np.ndarray, init_mask: np.ndarray,
         f" (on the grid refined {refine} ways per dimension)" if refine > 1 else "")
     return IntervalSection(refine=refine, v_lo_avg=avg, v_lo_min=low, plain_avg=float(plain[init_mask].mean()),
                            compared="V_lo min" if everywhere else "V_lo avg",
-                           relative_to="the GP posterior model" if gp else "the model", verdict=bool(holds),
+                           relative_to="the GP posterior model" if gp else "the model", holds=bool(holds),
                            reason=reason, seconds=seconds)
 
 
 def overall(margin_s: MarginSection, interval_s: IntervalSection) -> tuple[bool, str]:
-    if interval_s.verdict:
+    if interval_s.holds:
         return True, "the sound interval bound: " + interval_s.reason
-    if margin_s.verdict:
+    if margin_s.holds:
         return True, "Theorem 1's margin: " + margin_s.reason
     return False, f"neither holds: interval bound {interval_s.reason}; margin {margin_s.reason}"
 

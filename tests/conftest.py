@@ -10,6 +10,10 @@ from hypothesis import HealthCheck, settings
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = ROOT / "models"
+
+# every JSON document the CLI prints during the tests (in-process and in subprocesses, which inherit
+# it) is validated against the shipped JSON Schema first (nnsynth_spec/contract.py)
+os.environ["NNSYNTH_CHECK_JSON"] = "1"
 DATA = Path(__file__).resolve().parent / "data"
 
 settings.register_profile("default", deadline=None, max_examples=200,

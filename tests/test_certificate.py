@@ -49,8 +49,8 @@ def test_schema_has_the_documented_keys(written):
     assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 4
     assert {"v_avg", "margin", "interval", "monte_carlo", "verdict", "files", "tool", "system",
             "synthesis", "threshold"} <= set(data)
-    assert {"lambda", "horizon", "measure", "lipschitz_f", "l_tau", "value", "verdict"} <= set(data["margin"])
-    assert {"v_lo_avg", "v_lo_min", "verdict", "refine"} <= set(data["interval"])
+    assert {"lambda", "horizon", "measure", "lipschitz_f", "l_tau", "value", "holds"} <= set(data["margin"])
+    assert {"v_lo_avg", "v_lo_min", "holds", "refine"} <= set(data["interval"])
     assert {"samples", "successes", "ci_low", "ci_high", "seed"} <= set(data["monte_carlo"])
     assert set(data["files"]) == {"model", "spec", "controller"}
     assert all(len(f["sha256"]) == 64 for f in data["files"].values())
@@ -66,10 +66,10 @@ def test_verdicts_follow_their_inputs(written):
     p = d.threshold.probability
     m = d.margin
     assert m.value == pytest.approx(m.cell_diameter * m.horizon * m.measure * m.l_tau, rel=1e-12)
-    assert m.verdict is (d.v_avg >= p + m.value)
-    assert d.interval.verdict is (d.interval.v_lo_avg >= p)
+    assert m.holds is (d.v_avg >= p + m.value)
+    assert d.interval.holds is (d.interval.v_lo_avg >= p)
     assert d.interval.v_lo_avg <= d.v_avg
-    assert d.certified is (m.verdict or d.interval.verdict)
+    assert d.certified is (m.holds or d.interval.holds)
     mc = d.monte_carlo
     assert mc.ci_low <= mc.successes / mc.samples <= mc.ci_high
     assert mc.ci_high >= mc.v_lo_sample_mean
@@ -200,11 +200,11 @@ def test_robot_margin_parts_and_needed_grid():
     lam_needed = 0.08 / (16 * 400 * mg.l_tau)
     assert s.needed_lambda == pytest.approx(lam_needed, rel=1e-12)
     assert s.needed_cells == pytest.approx(1600 * (math.sqrt(0.5) / lam_needed) ** 2, rel=1e-9)
-    assert not s.verdict and s.vacuous and "vacuous" in s.reason
+    assert not s.holds and s.vacuous and "vacuous" in s.reason
     # a declared L_f below the sound bound is refuted: ς uses the bound, and the verdict cannot change
     refuted = margin_section(margin(model, spec.horizon, 1e-7), 0.98, 0.9, model, False, 0.0)
     assert refuted.lipschitz_declared == 1e-7 and refuted.lipschitz_f == mg.lipschitz_f
-    assert not refuted.verdict and "below the sound bound" in refuted.reason
+    assert not refuted.holds and "below the sound bound" in refuted.reason
     assert refuted.lipschitz_source.startswith("derived")
     # a larger one is a Lipschitz constant too: used, and still sound
     larger = margin_section(margin(model, spec.horizon, 10 * mg.lipschitz_f), 0.98, 0.9, model, False, 0.0)

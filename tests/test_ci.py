@@ -106,7 +106,7 @@ def test_json_summary_keys(tiny):
                 "interval", "monte_carlo", "phase_seconds", "total_seconds", "report", "junit"):
         assert key in s, key
     assert s["report"] is None and not (tiny / "nnsynth-out" / "line-reach" / "report.html").exists()
-    assert set(s["phase_seconds"]) >= {"parse", "synthesis", "interval bound", "certificate (margin, Monte Carlo)"}
+    assert set(s["phase_seconds"]) >= {"parse", "synthesis", "interval_bound", "certificate"}  # stable snake_case keys
 
 
 def _env() -> dict:

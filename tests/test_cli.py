@@ -145,7 +145,7 @@ def test_run_exhaustive_json(tmp_path):
     assert s["meets_threshold"] is True
     written = tmp_path / "nnsynth-out" / "line-reach" / "certificate.json"
     assert s["certificate"] == str(Path("nnsynth-out") / "line-reach" / "certificate.json") and written.is_file()
-    assert s["certified"] is (s["interval"]["verdict"] or s["margin"]["verdict"])
+    assert s["certified"] is (s["interval"]["holds"] or s["margin"]["holds"])
 
 
 def test_run_table_and_exit_1_below_threshold(tmp_path):

@@ -117,4 +117,6 @@ def test_one_reader_of_certificates():
     report, export and the API all open them there."""
     readers = sorted(p.name for p in PACKAGE.glob("*.py")
                      if re.search(r"np\.load\(|json\.loads?\(", p.read_text(encoding="utf-8")))
-    assert readers == ["bundle.py"]
+    assert readers == ["bundle.py", "contract.py"]  # contract.py reads its own JSON Schema, no certificate
+    assert "certificate" not in re.findall(r"json\.loads?\(([^)]*)\)",
+                                           (PACKAGE / "contract.py").read_text(encoding="utf-8"))[0]

@@ -82,13 +82,13 @@ def test_a_margin_that_cannot_be_computed_is_unavailable_and_the_run_goes_on(tmp
     code, out, err, _ = _run(["tank.nnm", "ok.ltl", "--exhaustive", "--mc", "200", "--json", "--no-report"])
     assert code in (0, 1), err
     m = json.loads(out)["margin"]
-    assert m["value"] is None and m["lipschitz_f"] is None and not m["verdict"] and not m["sound"]
+    assert m["value"] is None and m["lipschitz_f"] is None and not m["holds"] and not m["sound"]
     assert "unavailable" in m["reason"] and "h1" in m["lipschitz_unavailable"]
     # a declared L_f gives ς for information, but cannot carry the verdict: nothing can check it
     code, out, err, _ = _run(["tank.nnm", "ok.ltl", "--exhaustive", "--mc", "200", "--json", "--no-report",
                               "--lipschitz", "1e-12"])
     m = json.loads(out)["margin"]
-    assert m["value"] is not None and m["value"] < 1e-6 and not m["verdict"] and not m["sound"]
+    assert m["value"] is not None and m["value"] < 1e-6 and not m["holds"] and not m["sound"]
     assert "for information only" in m["reason"]
     assert main(["verify", "nnsynth-out/tank-ok/certificate.json"], out=io.StringIO(), err=io.StringIO()) == code
     # the guided loop too (it used to compute the margin without the declared value, and crash)

@@ -172,7 +172,7 @@ def test_the_forged_verdict_of_the_fuzzing_campaign_is_refused(tmp_path, monkeyp
     assert code == 1 and not summary["certified"]
     m = summary["margin"]
     assert m["lipschitz_declared"] == 1e-30 and m["lipschitz_f"] == m["lipschitz_derived"] > 1e-30
-    assert not m["verdict"] and "below the sound bound" in m["reason"]
+    assert not m["holds"] and "below the sound bound" in m["reason"]
     assert main(["verify", "o/" + CERTIFICATE_FILE], out=io.StringIO(), err=io.StringIO()) == 1
 
 
@@ -193,8 +193,8 @@ def test_a_consistently_forged_certificate_is_rejected(tmp_path, monkeypatch):
     sp.write_text(SPEC.format(p=round(v_avg - 1e-3, 6)))
     spec = load_spec(sp, model)
     forged = certify(Outcome(model, spec, synthesize(model, spec)), samples=200, seed=0)
-    assert not forged.document.interval.verdict
-    assert forged.certified and forged.document.margin.verdict  # the lie, told consistently
+    assert not forged.document.interval.holds
+    assert forged.certified and forged.document.margin.holds  # the lie, told consistently
     path = write(forged, tmp_path / "out", mp, sp)
     monkeypatch.setattr(margin_module, "lipschitz_bound", real)
     result = verify(path)
@@ -210,7 +210,7 @@ def test_an_edited_declared_lipschitz_is_rejected(certificates, monkeypatch):
     try:
         data = json.loads(original)
         data["margin"].update(lipschitz_declared=1e-30, lipschitz_f=1e-30, lipschitz_source="declared",
-                              verdict=True)
+                              holds=True)
         data["certified"], data["verdict"] = True, "certified"
         path.write_text(json.dumps(data))
         result = verify(path)
