@@ -554,6 +554,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     from .console import render_run, render_summary, verdict_line
     from .document import to_json
     from .refinement import adaptive_refine, refine_until_certified
+    from .verdicts import monte_carlo_alarms
 
     if model.error is not None:
         from .gp import fitted
@@ -617,6 +618,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
                "report": None if args.no_report else str(report_path), "junit": args.junit,
                "v_lo_avg": d.interval.v_lo_avg, "v_lo_min": d.interval.v_lo_min,
                "interval": to_json(d.interval), "margin": to_json(d.margin), "monte_carlo": to_json(d.monte_carlo),
+               "alarms": [{"kind": k, "message": m} for k, m in monte_carlo_alarms(d)],
                "phase_seconds": dict(reporter.seconds_by_key), "total_seconds": time.perf_counter() - t_start}
     if args.junit:
         from .junit import run_junit

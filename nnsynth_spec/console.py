@@ -204,6 +204,8 @@ def render_run(s: dict) -> str:
         lines.append(f"  simulation  {mc['successes']} of {mc['samples']} closed-loop trajectories satisfy the spec: "
                      f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% Clopper-Pearson), "
                      "consistent with V_lo")
+    for alarm in s.get("alarms", []):
+        lines.append(f"  ALARM       {alarm['message']}")
     return "\n".join(lines) + "\n"
 
 
@@ -211,8 +213,10 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
     """(quantity, value, verdict, time) rows of the closing table."""
     m, iv, mc = s["margin"], s["interval"], s["monte_carlo"]
     t = s.get("phase_seconds", {})
+    alarms = {a["kind"] for a in s.get("alarms", [])}
     rows = [
-        ("V_avg (abstraction)", f"{s['v_avg']:.6f}", "meets p" if s["meets_threshold"] else "below p",
+        ("V_avg (abstraction)", f"{s['v_avg']:.6f}", ("meets p" if s["meets_threshold"] else "below p")
+         + (" — OVERCLAIMS" if "overclaims" in alarms else ""),
          # every grid the refinement tried: each phase is named with its grid
          _seconds(sum(v for k, v in t.items() if k.startswith("synthesis")) if t else s["seconds"])),
         ("ς (Theorem 1)", "unavailable" if m["value"] is None else f"{m['value']:.4g}",
@@ -221,8 +225,9 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
         ("V_lo avg (sound bound)", f"{iv['v_lo_avg']:.6f}", _mark(iv["holds"]), _seconds(iv["seconds"])),
     ]
     if mc["samples"]:
-        rows.append(("Monte Carlo 99%", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}]", "consistent",
-                     _seconds(mc["seconds"])))
+        rows.append(("Monte Carlo 99%", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}]",
+                     "BELOW V_lo" if "unsound" in alarms else "below V_avg" if "overclaims" in alarms
+                     else "consistent", _seconds(mc["seconds"])))
     rows.append(("verdict", s["verdict"].upper(), "", _seconds(s.get("total_seconds", 0.0))))
     rows.append(("certificate", s["certificate"], "", ""))
     if s.get("report"):

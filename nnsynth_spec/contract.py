@@ -59,6 +59,7 @@ def _run() -> dict[str, Any]:
         "margin": json_schema(MarginSection), "monte_carlo": json_schema(MonteCarloSection),
         "phase_seconds": {"type": "object", "propertyNames": {"pattern": "^[a-z][a-z0-9_]*$"},
                           "additionalProperties": _NUM},
+        "alarms": {"type": "array", "items": _obj({"kind": {"enum": ["unsound", "overclaims"]}, "message": _STR})},
         "total_seconds": _NUM,
     }
     guided = {

@@ -68,9 +68,24 @@ def run_junit(document: "Document", model: str, spec: str, seconds: float) -> st
             _case(suite, cls, name, took, failure=reason)
     mc = document.monte_carlo
     if mc.samples:
-        _case(suite, cls, "Monte Carlo consistency", mc.seconds,
-              detail=f"{mc.successes} of {mc.samples} trajectories: [{mc.ci_low:.4f}, {mc.ci_high:.4f}] "
-                     f"at {100 * mc.confidence:.0f}%, not below the bound's {mc.v_lo_sample_mean:.4f}")
+        from .verdicts import monte_carlo_alarms
+
+        alarms = dict(monte_carlo_alarms(document))
+        seen = (f"{mc.successes} of {mc.samples} trajectories: [{mc.ci_low:.4f}, {mc.ci_high:.4f}] "
+                f"at {100 * mc.confidence:.0f}%")
+        if "unsound" in alarms:
+            _case(suite, cls, "Monte Carlo consistency", mc.seconds, failure=alarms["unsound"], detail=seen)
+        else:
+            _case(suite, cls, "Monte Carlo consistency", mc.seconds,
+                  detail=f"{seen}, not below the bound's {mc.v_lo_sample_mean:.4f}")
+        # the abstraction's V against the continuous loop: a failure when nothing else certifies
+        if "overclaims" not in alarms:
+            _case(suite, cls, "V_avg against Monte Carlo", 0.0, detail=f"{seen}, not below V_avg {document.v_avg:.4f}")
+        elif certified:
+            _case(suite, cls, "V_avg against Monte Carlo", 0.0,
+                  skipped=f"{alarms['overclaims']}; not needed: the certificate rests on the sound bound")
+        else:
+            _case(suite, cls, "V_avg against Monte Carlo", 0.0, failure=alarms["overclaims"])
     if certified:
         _case(suite, cls, "certified", seconds, detail=document.reason)
     else:

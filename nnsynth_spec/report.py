@@ -28,6 +28,7 @@ from .formula import to_source as format_formula
 from .model import Model
 from .montecarlo import rollout
 from .spec import Spec
+from .verdicts import monte_carlo_alarms
 
 MAX_DRAWN_STATES = 30
 # region outlines: none of them green or red, which mark satisfying and failing trajectories
@@ -54,6 +55,7 @@ class Report:
     sections: list[tuple[str, list[tuple[str, str]]]]  # (heading, key/value rows)
     figures: list[Figure] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    alarms: list[str] = field(default_factory=list)  # shown as a red banner at the top
 
 
 def _png(fig) -> bytes:
@@ -392,7 +394,8 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
     sections.append(("Provenance", [("tool", f"{doc.tool.name} {doc.tool.version}"),
                                     ("created", doc.created), ("certificate", str(path))]))
     report = Report(f"{model.name} / {Path(files['spec'].path).name}", doc.verdict, doc.certified,
-                    summary, sections, warnings=warnings)
+                    summary, sections, warnings=warnings,
+                    alarms=[message for _, message in monte_carlo_alarms(doc)])
     if not figures:
         return report
     import matplotlib
@@ -432,6 +435,7 @@ td,th{border:1px solid #d0d7de;padding:.35em .6em;vertical-align:top;text-align:
 th{background:#f6f8fa;width:24%}figure{margin:1.4em 0}figure img{max-width:100%;border:1px solid #d0d7de}
 figcaption{font-size:.9em;color:#57606a}\
 .warn{background:#fff8c5;border:1px solid #d4a72c;padding:.5em .8em;border-radius:4px}
+.alarm{background:#cf222e;color:#fff;font-weight:600;padding:.7em 1em;border-radius:4px}
 code{font-family:ui-monospace,monospace}
 """
 
@@ -456,6 +460,8 @@ def to_html(report: Report) -> str:
            f"<title>nnsynth report: {e(report.title)}</title>", f"<style>{_CSS}</style></head><body>",
            f"<h1>{e(report.title)}</h1>",
            f'<p><span class="badge {"ok" if report.certified else "no"}">{e(report.verdict.upper())}</span></p>']
+    for a in report.alarms:
+        out.append(f'<p class="alarm">{e(a)}</p>')
     for w in report.warnings:
         out.append(f'<p class="warn">{e(w)}</p>')
     out.append("<h2>Verdicts</h2><table>")
@@ -480,6 +486,7 @@ def to_markdown(report: Report) -> str:
         return text.replace("|", "\\|").replace("\n", " ")
 
     out = [f"# {report.title}: **{report.verdict.upper()}**", ""]
+    out += [f"> **ALARM**: {a}" for a in report.alarms]
     out += [f"> warning: {w}" for w in report.warnings]
     out += ["", "| quantity | value |", "|---|---|"]
     out += [f"| {cell(k)} | {cell(v)} |" for k, v in report.summary]

@@ -11,7 +11,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .document import IntervalSection, MarginSection, ModelError, MonteCarloSection, System, from_json
+from .document import Document, IntervalSection, MarginSection, ModelError, MonteCarloSection, System, from_json
 from .margin import Margin
 from .model import Model
 from .montecarlo import CONFIDENCE as MC_CONFIDENCE
@@ -105,3 +105,24 @@ def system_section(model: Model, spec: Spec, layers: Any, init_mask: np.ndarray)
 
 def model_error_section(gp: Any) -> ModelError | None:
     return None if gp is None else from_json(gp.summary(), ModelError)
+
+
+def monte_carlo_alarms(doc: Document) -> list[tuple[str, str]]:
+    """What the Monte Carlo run of the continuous closed loop says against the numbers of the
+    abstraction, as (kind, message): ``unsound`` when its interval lies below V_lo over the sampled
+    cells (the sound bound is wrong: a bug, which nnsynth refuses to certify), ``overclaims`` when it
+    lies below V_avg (the abstraction's value does not describe the continuous system: trust V_lo)."""
+    mc = doc.monte_carlo
+    out: list[tuple[str, str]] = []
+    if not mc.samples or mc.ci_high is None:
+        return out
+    ci = f"[{mc.ci_low:.4f}, {mc.ci_high:.4f}]"
+    if mc.v_lo_sample_mean is not None and mc.ci_high < mc.v_lo_sample_mean:
+        out.append(("unsound", f"the Monte Carlo interval {ci} lies below the sound bound's V_lo "
+                               f"{mc.v_lo_sample_mean:.4f} over the same initial cells: a soundness alarm"))
+    if mc.ci_high < doc.v_avg:
+        out.append(("overclaims", f"the Monte Carlo interval {ci} of the continuous closed loop lies below the "
+                                  f"abstraction's V_avg {doc.v_avg:.4f}: the abstraction overclaims for the "
+                                  f"continuous system; V_lo ({doc.interval.v_lo_avg:.4f} avg) is what holds "
+                                  "(docs/objectives.md)"))
+    return out
