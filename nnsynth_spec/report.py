@@ -176,7 +176,25 @@ def _region_masks(spec: Spec, model: Model, grid: UniformGrid, sl: Slice, resolu
     return X, Y, [(r.name, r.contains(pts)) for r in spec.regions]
 
 
-def _heatmaps(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, v: np.ndarray, v_lo: np.ndarray) -> Figure:
+_LABEL_BOX = {"boxstyle": "round,pad=0.15", "facecolor": "white", "edgecolor": "none", "alpha": 0.85}
+
+
+def _draw_regions(ax, X, Y, regions, *, fill: bool = False) -> None:
+    """Region outlines (and fills) with labels in a white box: readable on every colour of a map."""
+    for k, (name, mask) in enumerate(regions):
+        if not mask.any() or mask.all():
+            continue
+        if fill:
+            ax.contourf(X, Y, mask.astype(float), levels=[0.5, 1.5], colors=[_region_colour(k)], alpha=0.2, zorder=1)
+        ax.contour(X, Y, mask.astype(float), levels=[0.5], colors=[_region_colour(k)], linewidths=1.8, zorder=4)
+        yx = np.argwhere(mask)[len(np.argwhere(mask)) // 2]
+        ax.text(X[tuple(yx)], Y[tuple(yx)], name, color="black", fontsize=8, ha="center", va="center",
+                bbox=_LABEL_BOX, zorder=5)
+
+
+def _heatmaps(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, v: np.ndarray, v_lo: np.ndarray,
+              p: float) -> Figure:
+    """V, V_lo and V - V_lo on the shown slice, with the level set at p of the first two."""
     import matplotlib.pyplot as plt
 
     where = sl.text(model, grid)
@@ -186,6 +204,7 @@ def _heatmaps(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, v: np.ndar
         fig, ax = plt.subplots(figsize=(7, 3.2))
         ax.stairs(_sliced(v, grid, sl), e, label="V (abstraction, from the cell centre)")
         ax.stairs(_sliced(v_lo, grid, sl), e, label="V_lo (sound bound)")
+        ax.axhline(p, color="tab:red", ls="--", lw=1, label=f"p = {p:g}")
         ax.set_xlabel(model.states[i].name)
         ax.set_ylabel("probability")
         ax.set_ylim(-0.02, 1.02)
@@ -194,26 +213,90 @@ def _heatmaps(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, v: np.ndar
                       _png(fig))
     i, j = sl.dims
     ex, ey = grid.edges(i), grid.edges(j)
+    cx, cy = (ex[:-1] + ex[1:]) / 2, (ey[:-1] + ey[1:]) / 2
     X, Y, regions = _region_masks(spec, model, grid, sl)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), constrained_layout=True)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6), constrained_layout=True)
     for ax, values, title in ((axes[0], v, "V: from the cell centre (abstraction)"),
                               (axes[1], v_lo, "V_lo: sound bound, every point of the cell")):
-        mesh = ax.pcolormesh(ex, ey, _sliced(values, grid, sl).T, vmin=0, vmax=1, cmap="viridis", shading="flat")
-        for k, (name, mask) in enumerate(regions):
-            if mask.any() and not mask.all():
-                ax.contour(X, Y, mask.astype(float), levels=[0.5], colors=[_region_colour(k)], linewidths=1.5)
-                yx = np.argwhere(mask)[len(np.argwhere(mask)) // 2]
-                ax.text(X[tuple(yx)], Y[tuple(yx)], name, color="white", fontsize=8, ha="center", va="center")
-        ax.set_title(title, fontsize=10)
+        plane = _sliced(values, grid, sl).T
+        mesh = ax.pcolormesh(ex, ey, plane, vmin=0, vmax=1, cmap="viridis", shading="flat")
+        if plane.min() < p <= plane.max() and min(plane.shape) > 1:
+            ax.contour(cx, cy, plane, levels=[p], colors="white", linewidths=1.2, linestyles="--", zorder=3)
+        _draw_regions(ax, X, Y, regions)
+        ax.set_title(title + f" (dashed: = p {p:g})", fontsize=10)
+    fig.colorbar(mesh, ax=axes[:2], shrink=0.85, label="probability of satisfying the spec")
+    gap = np.clip(_sliced(v - v_lo, grid, sl).T, 0, 1)
+    mesh_gap = axes[2].pcolormesh(ex, ey, gap, vmin=0, vmax=max(float(gap.max()), 1e-9), cmap="magma",
+                                  shading="flat")
+    _draw_regions(axes[2], X, Y, regions)
+    axes[2].set_title("V - V_lo: where the abstraction overclaims", fontsize=10)
+    fig.colorbar(mesh_gap, ax=axes[2], shrink=0.85, label="V - V_lo")
+    for ax in axes:
         ax.set_xlabel(model.states[i].name)
         ax.set_ylabel(model.states[j].name)
-        ax.set_aspect("auto")
-    fig.colorbar(mesh, ax=axes, shrink=0.85, label="probability of satisfying the spec")
+    if where:
+        fig.suptitle(where, fontsize=10)
     return Figure("Value functions", "Per cell of the synthesis grid" + (f", {where}" if where else "")
-                  + "; region outlines in colour.", _png(fig))
+                  + "; region outlines in colour, the level set V = p dashed.", _png(fig))
 
 
-def _trajectory_figures(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, ro,
+def _action_maps(model: Model, spec: Spec, automaton: Automaton, grid: UniformGrid, sl: Slice,
+                 controller: Sequence[np.ndarray], layers: Sequence[Sequence[int]]) -> Figure | None:
+    """The controller's input at t = 0, per input dimension, in the input's units: in each cell, for
+    the automaton state after reading the cell centre's label (grey: already decided there)."""
+    import matplotlib.pyplot as plt
+
+    from .montecarlo import region_masks
+
+    if len(sl.dims) != 2 or not layers or not len(layers[0]):
+        return None
+    centres = grid.centres()
+    q0 = automaton.step_masks(automaton.initial, region_masks(spec, centres))
+    index = np.full(grid.n_cells, -1, dtype=np.int64)
+    for row, q in enumerate(layers[0]):
+        sel = q0 == q
+        index[sel] = np.asarray(controller[0])[row, np.flatnonzero(sel)]
+    decided = index < 0
+    per_input = np.unravel_index(np.where(decided, 0, index), model.input_counts)
+    i, j = sl.dims
+    ex, ey = grid.edges(i), grid.edges(j)
+    X, Y, regions = _region_masks(spec, model, grid, sl)
+    m = len(model.inputs)
+    fig, axes = plt.subplots(1, m, figsize=(5.2 * m, 4.4), squeeze=False, constrained_layout=True)
+    for d, u in enumerate(model.inputs):
+        ax = axes[0][d]
+        values = np.where(decided, np.nan, model.input_points(d)[per_input[d]])
+        cmap = plt.get_cmap("coolwarm").with_extremes(bad="lightgrey")
+        mesh = ax.pcolormesh(ex, ey, _sliced(values, grid, sl).T, vmin=u.lo, vmax=u.hi, cmap=cmap, shading="flat")
+        _draw_regions(ax, X, Y, regions)
+        fig.colorbar(mesh, ax=ax, shrink=0.85, label=f"{u.name} in [{u.lo:g}, {u.hi:g}]")
+        ax.set_title(f"input {u.name} at t = 0", fontsize=10)
+        ax.set_xlabel(model.states[i].name)
+        ax.set_ylabel(model.states[j].name)
+    where = sl.text(model, grid)
+    return Figure("The controller's actions", "The input the controller applies at t = 0 in each cell of the "
+                  "synthesis grid (for the automaton state after reading the cell centre); grey: the "
+                  "specification is decided there already" + (f"; {where}" if where else ""), _png(fig))
+
+
+def decided_at(automaton: Automaton, masks: np.ndarray) -> np.ndarray:
+    """Per trajectory (masks: (H + 1, n) region bitmasks), the first step at which the automaton is
+    in a sink — accepted or rejected for good — or -1: where a drawn trajectory may stop."""
+    sinks = [s for s in (automaton.accept_sink, automaton.reject_sink) if s is not None]
+    n = masks.shape[1]
+    out = np.full(n, -1)
+    state = np.full(n, automaton.initial)
+    for t in range(masks.shape[0]):
+        nxt = state.copy()
+        for q in np.unique(state).tolist():
+            sel = state == q
+            nxt[sel] = automaton.step_masks(int(q), masks[t][sel])
+        state = nxt
+        out[(out < 0) & np.isin(state, sinks)] = t
+    return out
+
+
+def _trajectory_figures(model: Model, spec: Spec, automaton: Automaton, grid: UniformGrid, sl: Slice, ro,
                         success: np.ndarray) -> list[Figure]:
     import matplotlib.pyplot as plt
 
@@ -221,30 +304,29 @@ def _trajectory_figures(model: Model, spec: Spec, grid: UniformGrid, sl: Slice, 
     H = spec.horizon
     n = ro.x.shape[0]
     colour = np.where(success, "tab:green", "tab:red")
+    decided = decided_at(automaton, ro.masks)
 
     def span(k: int) -> int:
-        return ro.left_at[k] + 1 if ro.left_at[k] >= 0 else H + 1
+        """Points drawn: up to where the spec was decided, or the box was left, or the horizon."""
+        end = ro.left_at[k] + 1 if ro.left_at[k] >= 0 else H + 1
+        return min(end, decided[k] + 1) if decided[k] >= 0 else end
 
     if len(sl.dims) == 2:
         i, j = sl.dims
         X, Y, regions = _region_masks(spec, model, grid, sl)
         fig, ax = plt.subplots(figsize=(6, 5.4))
-        for k, (name, mask) in enumerate(regions):
-            if mask.any() and not mask.all():
-                ax.contourf(X, Y, mask.astype(float), levels=[0.5, 1.5], colors=[_region_colour(k)], alpha=0.25)
-                ax.contour(X, Y, mask.astype(float), levels=[0.5], colors=[_region_colour(k)], linewidths=1)
-                yx = np.argwhere(mask)[len(np.argwhere(mask)) // 2]
-                ax.text(X[tuple(yx)], Y[tuple(yx)], name, fontsize=9, ha="center", va="center")
         for k in range(n):
             m = span(k)
-            ax.plot(ro.x[k, :m, i], ro.x[k, :m, j], "-", color=colour[k], lw=1, alpha=0.8)
-            ax.plot(ro.x[k, 0, i], ro.x[k, 0, j], "o", color=colour[k], ms=3)
+            ax.plot(ro.x[k, :m, i], ro.x[k, :m, j], "-", color=colour[k], lw=1, alpha=0.8, zorder=2)
+            ax.plot(ro.x[k, 0, i], ro.x[k, 0, j], "o", color=colour[k], ms=3, zorder=2)
+        _draw_regions(ax, X, Y, regions, fill=True)  # on top of the paths
         ax.set_xlim(model.states[i].lo, model.states[i].hi)
         ax.set_ylim(model.states[j].lo, model.states[j].hi)
         ax.set_xlabel(model.states[i].name)
         ax.set_ylabel(model.states[j].name)
         figs.append(Figure("Closed-loop trajectories", f"{n} trajectories of the continuous closed loop from "
-                           "uniform initial states of init (dots): green satisfy the spec, red do not"
+                           "uniform initial states of init (dots), each drawn until the spec is decided or it "
+                           "leaves the box: green satisfy the spec, red do not"
                            + (f"; projected onto {model.states[i].name}, {model.states[j].name}"
                               if grid.dim > 2 else ""),
                            _png(fig)))
@@ -283,6 +365,41 @@ def _history(rounds: Sequence[float], p: float, objective: str = "centre") -> Fi
     return Figure(f"{name} over the rounds", "The NNSynth loop: each round's Project-by-Synth value", _png(fig))
 
 
+def layered_layout(automaton: Automaton) -> dict[int, tuple[float, float]]:
+    """Positions of the automaton's states: a column per breadth-first depth from the initial state,
+    the states of a column spread evenly; the accepting sink top right, the rejecting sink bottom
+    right, in a column of their own. No two states share a position."""
+    g = automaton.graph
+    sinks = [s for s in (automaton.accept_sink, automaton.reject_sink) if s is not None]
+    depth = {automaton.initial: 0}
+    frontier = [automaton.initial]
+    while frontier:
+        nxt = []
+        for s in frontier:
+            for t in sorted(g.successors(s)):
+                if t not in depth and t not in sinks:
+                    depth[t] = depth[s] + 1
+                    nxt.append(t)
+        frontier = nxt
+    last = max(depth.values(), default=0) + 1
+    for s in sorted(g.nodes):
+        if s not in depth and s not in sinks:
+            depth[s] = last  # unreachable from the initial state (never after minimisation)
+    columns: dict[int, list[int]] = {}
+    for s, d in depth.items():
+        columns.setdefault(d, []).append(s)
+    pos: dict[int, tuple[float, float]] = {}
+    for d, states in columns.items():
+        states.sort()
+        for k, s in enumerate(states):
+            pos[s] = (float(d), 0.0 if len(states) == 1 else 0.8 - 1.6 * k / (len(states) - 1))
+    sink_column = float(max(columns, default=0) + 1)
+    for sink, y in ((automaton.accept_sink, 1.0), (automaton.reject_sink, -1.0)):
+        if sink is not None and sink in g.nodes:
+            pos[sink] = (sink_column, y)
+    return pos
+
+
 def _automaton_figure(automaton: Automaton) -> Figure | None:
     import matplotlib.pyplot as plt
     import networkx as nx
@@ -290,10 +407,7 @@ def _automaton_figure(automaton: Automaton) -> Figure | None:
     g = automaton.graph
     if g.number_of_nodes() > MAX_DRAWN_STATES:
         return None
-    try:
-        pos = nx.kamada_kawai_layout(g)
-    except Exception:  # noqa: BLE001 - scipy-less layouts may fail on odd graphs; any layout will do
-        pos = nx.circular_layout(g)
+    pos = layered_layout(automaton)
     fig, ax = plt.subplots(figsize=(8, 5.5))
     accepting = [s for s in g.nodes if automaton.accepting[s]]
     nx.draw_networkx_nodes(g, pos, ax=ax, node_color="white", edgecolors="black", node_size=520)
@@ -306,7 +420,12 @@ def _automaton_figure(automaton: Automaton) -> Figure | None:
     labels = {(s, t): automaton.guard_text(s, t)[:28] for s, t in g.edges if s != t}
     nx.draw_networkx_edge_labels(g, pos, edge_labels=labels, ax=ax, font_size=6)
     x0, y0 = pos[automaton.initial]
-    ax.annotate("start", xy=(x0, y0), xytext=(x0 - 0.25, y0 + 0.15), arrowprops={"arrowstyle": "->"}, fontsize=8)
+    ax.annotate("start", xy=(x0, y0), xytext=(x0 - 0.35, y0 + 0.2), arrowprops={"arrowstyle": "->"}, fontsize=8)
+    for sink, name, up in ((automaton.accept_sink, "accepts for good", 0.22),
+                           (automaton.reject_sink, "rejects for good", -0.25)):
+        if sink is not None and sink in pos:
+            ax.annotate(name, xy=pos[sink], xytext=(pos[sink][0], pos[sink][1] + up), ha="center", fontsize=8)
+    ax.margins(0.18)
     ax.axis("off")
     caption = ("States (double ring: accepts at the end of the trace); edges labelled by their guards, "
                "self-loops left out. " + "; ".join(f"{s}: {automaton.text(s)}" for s in g.nodes)[:600])
@@ -402,7 +521,10 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
 
     matplotlib.use("Agg")
     sl = choose_slice(model, slice_dims, at)
-    report.figures.append(_heatmaps(model, spec, grid, sl, arrays.v_init, arrays.v_lo))
+    report.figures.append(_heatmaps(model, spec, grid, sl, arrays.v_init, arrays.v_lo, p))
+    actions = _action_maps(model, spec, automaton, grid, sl, controller, layers)
+    if actions is not None:
+        report.figures.append(actions)
     rounds = list(doc.synthesis.rounds)
     if len(rounds) >= 1:
         report.figures.append(_history(rounds, p, doc.synthesis.objective))
@@ -410,7 +532,7 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
         ro = rollout(model, spec, automaton, layers, controller, arrays.init_mask.astype(bool),
                      samples=trajectories, rng=np.random.default_rng(seed))
         success = ro.satisfied(automaton)
-        report.figures += _trajectory_figures(model, spec, grid, sl, ro, success)
+        report.figures += _trajectory_figures(model, spec, automaton, grid, sl, ro, success)
     drawn = _automaton_figure(automaton)
     if drawn is not None:
         report.figures.append(drawn)

@@ -53,8 +53,8 @@ def test_junit_of_a_certified_and_a_failed_run(tiny):
                 out=out, err=io.StringIO()) == 0
     suite = _junit(tiny / "ok.xml")
     names = [c.get("name") for c in suite.findall("testcase")]
-    assert names == ["margin (Theorem 1)", "sound interval bound", "Monte Carlo consistency", "V_avg against Monte Carlo",
-                     "certified"]
+    assert names == ["margin (Theorem 1)", "sound interval bound", "Monte Carlo consistency",
+                     "V_avg against Monte Carlo", "certified"]
     margin = suite.find("testcase[@name='margin (Theorem 1)']")
     assert margin.find("skipped") is not None and "not needed" in margin.find("skipped").get("message")
     assert suite.find("testcase[@name='certified']").find("failure") is None

@@ -39,7 +39,7 @@ def test_html_is_self_contained_with_every_section(cert_path):
     images = _images(page)
     titles = [f.title for f in report.figures]
     # an exhaustive run has no rounds, so no V_avg history
-    assert titles == ["Value functions", "Closed-loop trajectories", "States over time",
+    assert titles == ["Value functions", "The controller's actions", "Closed-loop trajectories", "States over time",
                       "The specification's automaton"]
     assert len(images) == len(titles) and all(img[:8] == b"\x89PNG\r\n\x1a\n" and len(img) > 5000 for img in images)
     assert "http://" not in page and "https://" not in page  # nothing fetched from elsewhere
@@ -56,7 +56,9 @@ def test_cli_report_writes_html_and_markdown(cert_path, tmp_path):
     out, err = io.StringIO(), io.StringIO()
     target = tmp_path / "r.html"
     assert main(["report", str(cert_path), "-o", str(target), "--trajectories", "5"], out=out, err=err) == 0
-    assert target.is_file() and len(_images(target.read_text())) == 4
+    page = target.read_text()
+    assert target.is_file() and len(_images(page)) == 5  # values, actions, trajectories, states, automaton
+    assert "The controller&#x27;s actions" in page or "The controller's actions" in page
     md = io.StringIO()
     assert main(["report", str(cert_path), "--markdown"], out=md, err=err) == 0
     assert "**" in md.getvalue()
@@ -98,3 +100,29 @@ def test_report_renders_in_headless_chromium(cert_path, tmp_path):
 
     pixels = matplotlib.image.imread(str(shot))
     assert pixels.shape[0] >= 4000 * 0.9 and float(np.std(pixels[..., :3])) > 0.05  # not a blank page
+
+
+@pytest.mark.parametrize("formula", ["!obst U[0,16] goal", "G[0,8] safe", "F[0,3] a & F[0,5] b",
+                                     "(a U[0,4] b) | G[0,6] !c", "X[3] a"])
+def test_the_automaton_layout_never_stacks_two_states(formula):
+    from nnsynth_spec.automaton import Automaton
+    from nnsynth_spec.report import layered_layout
+    from nnsynth_spec.syntax import parse_formula
+
+    automaton = Automaton(parse_formula(formula))
+    pos = layered_layout(automaton)
+    assert set(pos) == set(automaton.graph.nodes)
+    assert len(set(pos.values())) == len(pos)  # no two states at one place
+    if automaton.accept_sink is not None and automaton.reject_sink is not None:
+        (xa, ya), (xr, yr) = pos[automaton.accept_sink], pos[automaton.reject_sink]
+        assert xa == xr and ya > yr  # the sinks apart: accepting above, rejecting below
+
+
+def test_a_drawn_trajectory_stops_where_the_spec_is_decided():
+    from nnsynth_spec.automaton import Automaton
+    from nnsynth_spec.report import decided_at
+    from nnsynth_spec.syntax import parse_formula
+
+    automaton = Automaton(parse_formula("F[0,3] goal"), ["goal"])
+    masks = np.array([[0, 0, 0], [0, 1, 0], [1, 0, 0], [0, 0, 0]])  # (t, trajectory): bit 0 = goal
+    assert decided_at(automaton, masks).tolist() == [2, 1, 3]  # reached at t = 2, t = 1; never: the end
