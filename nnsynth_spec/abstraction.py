@@ -225,6 +225,27 @@ def _interiors_meet(region: Region, lo: np.ndarray, hi: np.ndarray) -> np.ndarra
     return out
 
 
+def _whole_cell_hint(region: Region, grid: UniformGrid) -> str:
+    """What grid would hold a whole cell of ``region``: per axis-aligned side, cells at most half as
+    wide as the region (then one fits wherever the edges fall)."""
+    lo, hi = np.array(grid.lo, dtype=np.float64), np.array(grid.hi, dtype=np.float64)
+    for h in region.halfspaces:
+        nonzero = [i for i, a in enumerate(h.coefficients) if a != 0]
+        if len(nonzero) != 1:
+            return "refine the grid (--refine auto or a smaller step) or enlarge the region"
+        i = nonzero[0]
+        where = h.bound / h.coefficients[i]
+        if h.coefficients[i] > 0:
+            hi[i] = min(hi[i], where)
+        else:
+            lo[i] = max(lo[i], where)
+    width = (np.array(grid.hi) - np.array(grid.lo)) / np.array(grid.counts)
+    extent = np.maximum(hi - lo, 1e-300)
+    factor = int(max(1, math.ceil(float(np.max(2 * width / extent)))))
+    return (f"cells at most half as wide as the region hold one whole: --refine {factor} (or a step that "
+            f"small), or align the region's bounds with cell edges")
+
+
 def label_cells(grid: UniformGrid, spec: Spec) -> Labelling:
     """Label every cell of ``grid`` for every region of ``spec``; warn about unaligned regions."""
     if len(spec.regions) > MAX_REGIONS:
@@ -239,7 +260,13 @@ def label_cells(grid: UniformGrid, spec: Spec) -> Labelling:
         inside_bits |= inside.astype(np.int64) << b
         partial_bits |= partial.astype(np.int64) << b
         n_partial = int(partial.sum())
-        if n_partial:
+        if n_partial and not inside.any():
+            warnings.append(DiagnosticWarning(
+                f"region '{region.name}' contains no whole cell of the grid: its {n_partial} partial cells are "
+                "treated adversarially, so a formula that must reach it never counts it as reached (V is 0 "
+                "where it needs it)", region.span, code="W305",
+                hint=_whole_cell_hint(region, grid)))
+        elif n_partial:
             warnings.append(DiagnosticWarning(
                 f"region '{region.name}' is not aligned with the grid: {n_partial} of {grid.n_cells} cells "
                 "are partly inside; they are treated adversarially", region.span, code="W303",

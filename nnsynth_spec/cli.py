@@ -210,6 +210,11 @@ def emit(diagnostic: Diagnostic, err: TextIO) -> None:
         console.print(styled)
 
 
+def _plural(n: int, noun: str) -> str:
+    """'1 state', '2 states'."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
 def _print_warnings(items: Sequence[Diagnostic], err: TextIO) -> None:
     for w in items:
         emit(w, err)
@@ -236,7 +241,8 @@ def cmd_parse(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     if _is_spec(path):
         spec, model, model_path = _spec_and_model(path, args.model)
         check_sizes(model, spec)  # the documented caps (E601-E603): a file no run could take is refused
-        _print_warnings(model.warnings + spec.warnings, err)
+        # and how the regions meet the grid (W303-W305): what a run would warn about
+        _print_warnings(model.warnings + spec.warnings + label_cells(UniformGrid.of(model), spec).warnings, err)
         out.write(render_spec(spec, model, path, model_path))
     else:
         if args.model is not None:
@@ -273,7 +279,7 @@ def render_automaton(spec: Spec, automaton: Automaton, product: Product, labelli
                      path: Path, model: Model) -> str:
     live = sum(not automaton.is_sink(s) for s in range(len(automaton)))
     lines = [f"# {path}: automaton of  {format_formula(spec.formula)}",
-             f"# {len(automaton)} states ({live} live, accepting sink {_sink(automaton.accept_sink)}, "
+             f"# {_plural(len(automaton), 'state')} ({live} live, accepting sink {_sink(automaton.accept_sink)}, "
              f"rejecting sink {_sink(automaton.reject_sink)}); letters are sets of regions "
              f"({', '.join(spec.region_names)})", "",
              "state  accepts-at-end  residual"]
@@ -760,7 +766,7 @@ def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     ex = build(model, spec, candidates, controller, layers)
     paths = write(ex, Path(args.output), args.format,
                   comment=f"nnsynth {__version__}: {args.model} x {args.spec}, {actions} actions")
-    out.write(f"{', '.join(str(p) for p in paths)}: {ex.kind.upper()} with {ex.n_states} states, "
+    out.write(f"{', '.join(str(p) for p in paths)}: {ex.kind.upper()} with {_plural(ex.n_states, 'state')}, "
               f"{ex.n_choices} choices, {ex.n_transitions} transitions ({time.perf_counter() - t0:.2f} s)\n")
     out.write(f"check: {ex.property}   (from each state labelled init: the value of its cell)\n")
     return EXIT_OK

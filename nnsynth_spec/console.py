@@ -155,7 +155,7 @@ def render_run(s: dict) -> str:
         f"{s['model']} / {s['spec']}: {s['mode']} synthesis, {objective} objective "
         + ("(maximises V, the abstraction's value)" if objective == "centre" else
            "(maximises V_lo, the sound bound)"),
-        f"  grid        {s['cells']} cells x {s['actions']} inputs ({s['actions_per_cell']} searched per cell), "
+        f"  grid        {s['cells']} cells x {s['actions']} inputs ({_searched(s)}), "
         f"horizon {s['horizon']}" + (f"; the model's grid refined {refine}x per dimension" if refine > 1 else ""),
         f"  product     live automaton states per layer: {layers}",
         f"  values      V_avg {s['v_avg']:.6f}   V_min {s['v_min']:.6f}   V_max {s['v_max']:.6f}   "
@@ -235,6 +235,14 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
     if s.get("junit"):
         rows.append(("JUnit", s["junit"], "", ""))
     return rows
+
+
+def _searched(s: dict) -> str:
+    """How many inputs a cell's search took: never more than there are (a guided window may repeat one)."""
+    per_cell, actions = s["actions_per_cell"], s["actions"]
+    if per_cell <= actions:
+        return f"{per_cell} searched per cell"
+    return f"all {actions} searched per cell: the windows' {per_cell} candidates repeat some"
 
 
 def verdict_line(s: dict) -> str:

@@ -70,8 +70,13 @@ def _letter_masks(ab: ProductAbstraction) -> np.ndarray:
     lab = ab.labelling
     if np.any(lab.partial != 0):
         cells = np.flatnonzero(lab.partial != 0)
+        first = int(cells[0])
+        lo, hi = ab.grid.bounds()
+        box = " x ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo[first], hi[first]))
+        names = [ab.labelling.regions[b] for b in range(len(ab.labelling.regions)) if int(lab.partial[first]) >> b & 1]
         raise InputFileError(
-            f"{cells.size} cells lie partly inside a region (the first: cell {int(cells[0])}); the product "
+            f"{cells.size} cells lie partly inside a region (the first: the cell {box}, partly in "
+            f"{', '.join(names)}); the product "
             "of such a grid is a game, not an MDP, and cannot be exported", code="E007",
             hint="align the regions with the grid (W303 names the unaligned ones)")
     return np.asarray(lab.inside, dtype=np.int64)

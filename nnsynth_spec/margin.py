@@ -80,8 +80,9 @@ class Margin:
         return self.value is not None and self.value >= 1.0
 
     def needed_diameter(self, v_avg: float, p: float) -> float | None:
-        """The λ that would make the margin rule hold with this V_avg: (V_avg - p) / (H 𝒜 L_τ)."""
-        if self.l_tau is None:
+        """The λ that would make the margin rule hold with this V_avg: (V_avg - p) / (H 𝒜 L_τ); None
+        when no λ can (V_avg does not exceed p, or L_τ is unknown)."""
+        if self.l_tau is None or not v_avg > p:
             return None
         scale = self.horizon * self.measure * self.l_tau
         if scale <= 0 or not math.isfinite(scale):

@@ -492,7 +492,8 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
             ("L_f", _lipschitz_text(m)),
             ("L_τ", _fmt_value(m.l_tau)),
             ("ς = λ·H·𝒜·L_τ", _fmt_value(m.value) + (" — vacuous (≥ 1)" if m.vacuous else "")),
-            ("needed λ", _fmt_value(m.needed_lambda, ".3g")
+            ("needed λ", ("none: V does not exceed p, so no grid makes the margin hold"
+                          if m.needed_lambda is None and m.l_tau is not None else _fmt_value(m.needed_lambda, ".3g"))
              + (f" (about {m.needed_cells:.3g} cells)" if m.needed_cells else "")),
             ("verdict", ("holds: " if m.holds else "fails: ") + m.reason)]),
         ("Sound interval bound", [
@@ -537,7 +538,8 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
     if drawn is not None:
         report.figures.append(drawn)
     else:
-        report.warnings.append(f"the automaton has {len(automaton)} states; draw it with "
+        report.warnings.append(f"the automaton has {len(automaton)} states (more than {MAX_DRAWN_STATES}); "
+                               "draw it with "
                                f"nnsynth-check automaton {files['spec'].path} --dot")
     return report
 

@@ -850,6 +850,23 @@ def _token_hint(token: Token, value: str, expected: set[str], parser: Lark, kind
         return "write '&' and '|' (one character)"
     if value == "<" and "'<='" in described:
         return "a bound is F<=k (the steps 0 .. k) or F[a,b]; PRISM's strict F<k is F<=k-1"
+    line = text[text.rfind("\n", 0, token.start_pos) + 1:token.start_pos]
+    words = line.split()
+    if kind == "model" and words[:1] == ["noise"] and value in "+-*/^(" and len(words) >= 4:
+        return ("noise is Gaussian with one constant standard deviation per state, a number or a list [s1, s2]: "
+                "state-dependent noise is not supported")
+    if kind == "model" and token.type == "NAME" and "a number" in described and words[:1] in (
+            ["noise"], ["cutoff"], ["state"], ["input"]):
+        return (f"write the number: ranges, steps, noise and cutoffs take numbers, not names ('{value}' is "
+                "not read there, even when it is a constant)")
+    if kind != "model" and value == "in":
+        return ("a formula names regions: declare the set as one (region start = x in [0, 3]) and write its name, "
+                "e.g. init start")
+    temporal = {"eventually": "F", "finally": "F", "always": "G", "globally": "G", "next": "X", "until": "U",
+                "release": "R"}
+    if kind != "model" and words and words[-1] in temporal:
+        return (f"temporal operators are letters: write {temporal[words[-1]]} for '{words[-1]}' "
+                "(F eventually, G always, X next, U until, R release, W weak until)")
     if value == "=" and PRIME in described:
         return "an equation's left side is a primed state name: x1' = ..."
     if kind == "model" and token.type != "$END" and token.start_pos == _first_token_pos(text) \

@@ -84,6 +84,7 @@ def test_partial_labels_are_refused():
     with pytest.raises(Diagnostic) as info:
         build(model, spec)
     assert info.value.code == "E007" and "game" in info.value.message
+    assert "the first: the cell [" in info.value.message and "partly in " in info.value.message  # where, not an index
 
 
 def test_cli_export_of_a_certificate(tmp_path):
