@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -36,3 +37,15 @@ def robot():
 
 
 pytest_plugins = ["pytester"]  # tests/test_ci.py runs pytest with the nnsynth plugin
+
+
+@contextlib.contextmanager
+def inside(folder: Path):
+    """The current directory set to ``folder`` for a module-scoped fixture (monkeypatch.chdir is
+    function-scoped); restored after."""
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        yield folder
+    finally:
+        os.chdir(cwd)

@@ -16,20 +16,14 @@ from nnsynth_spec.junit import run_junit
 from nnsynth_spec.report import Report, to_html, to_markdown
 from nnsynth_spec.verdicts import monte_carlo_alarms
 
+from .conftest import inside
 from .test_certificate import toy_certificate
 
 
 @pytest.fixture(scope="module")
 def document(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("alarms")
-    import os
-
-    cwd = os.getcwd()
-    os.chdir(folder)
-    try:
+    with inside(tmp_path_factory.mktemp("alarms")) as folder:
         return toy_certificate(folder, refine=1, samples=300, seed=2)[1].document
-    finally:
-        os.chdir(cwd)
 
 
 def _with(doc, *, ci_high, v_avg=None, v_lo=None):

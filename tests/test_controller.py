@@ -14,20 +14,15 @@ from nnsynth_spec import Controller, load_certificate, simulate
 from nnsynth_spec.abstraction import UniformGrid
 from nnsynth_spec.cli import main
 
-from .conftest import MODELS, ROOT
+from .conftest import MODELS, ROOT, inside
 from .test_certificate import toy_certificate
 
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("ctrl")
-    cwd = os.getcwd()
-    os.chdir(folder)
-    try:
+    with inside(tmp_path_factory.mktemp("ctrl")) as folder:
         path = toy_certificate(folder, refine=2, samples=200, seed=1)[0]
         yield Controller.of(load_certificate(path))
-    finally:
-        os.chdir(cwd)
 
 
 def test_the_action_at_each_cell_centre_is_the_stored_one(toy):
