@@ -358,9 +358,13 @@ class CentreStage:
     """The values W (S, n_1, ..., n_n) of one time step, prepared for gathering input-dependent
     windows: state-only dimensions contracted per cell, then the last input dimension unfolded."""
 
-    def __init__(self, problem: Problem, values: torch.Tensor, chunk_elems: int) -> None:
+    def __init__(self, problem: Problem, values: torch.Tensor, chunk_elems: int, *, lazy: bool = False) -> None:
         p, win = problem, problem.window
         S = values.shape[0]
+        self.W = values  # the landing values themselves (the contraction path reads them)
+        self.S = S
+        if lazy:  # the engine contracts W itself (nnsynth_spec.contraction): nothing to prepare
+            return
         counts = [int(c) for c in win.counts]
         u, x = p.u_dims, p.x_dims
         grid = values.reshape([S] + counts)
@@ -846,9 +850,11 @@ class Recursion:
         self.max_dropped = max(self.max_dropped, float((inside - kept).max()))
         self.max_outside = max(self.max_outside, float((1 - inside).max()))
 
+    contract = False  # the engine sets it when its centre steps are contractions (no gathers to prepare)
+
     def stage(self, values: torch.Tensor, operator: str) -> "CentreStage | IntervalStage":
         if operator == "centre":
-            return CentreStage(self.p, values, self.chunk_elems)
+            return CentreStage(self.p, values, self.chunk_elems, lazy=self.contract)
         return IntervalStage(self.p, values, operator)
 
     def backward(self, step: Callable[[int, "CentreStage | IntervalStage"], tuple[torch.Tensor, torch.Tensor]],

@@ -50,7 +50,7 @@ def _run() -> dict[str, Any]:
         "horizon": _INT, "init_cells": _INT, "live_states_per_layer": {"type": "array", "items": _INT},
         "v_avg": _NUM, "v_min": _NUM, "v_max": _NUM, "max_dropped_mass": _NUM, "max_outside_mass": _NUM,
         "seconds": _NUM, "timings": {"type": "object", "additionalProperties": _NUM},
-        "memory_estimate_bytes": _INT, "device": _STR,
+        "memory_estimate_bytes": _INT, "device": _STR, "kernel_path": {"enum": ["gather", "contraction"]},
         "refinement": json_schema(Refinement), "refine": _INT,
         "threshold": _NUM, "everywhere": _BOOL, "meets_threshold": _BOOL,
         "verdict": {"enum": ["certified", "not certified"]}, "certified": _BOOL, "reason": _STR,

@@ -91,6 +91,7 @@ class SynthesisResult:
     candidates: np.ndarray | None = None  # a local run's (H, cells, K) searched actions
     objective: str = "centre"
     weights: np.ndarray | None = None  # init grid cells per source on a non-uniform grid (V_avg's weights)
+    kernel_path: str = "gather"  # how the centre expectations were computed: pair gathers or a contraction
 
     @property
     def v_avg(self) -> float:
@@ -118,7 +119,7 @@ class SynthesisResult:
             "v_avg": self.v_avg, "v_min": self.v_min, "v_max": self.v_max,
             "max_dropped_mass": self.max_dropped_mass, "max_outside_mass": self.max_outside_mass,
             "seconds": self.seconds, "timings": self.timings, "memory_estimate_bytes": self.memory_estimate,
-            "device": self.device,
+            "device": self.device, "kernel_path": self.kernel_path,
         }
 
 
@@ -182,6 +183,12 @@ class _Run(Recursion):
         # the pruned robust maximisation reads the centre kernel of every pair too (its upper bound)
         reads_centre = objective == "centre" or self.prune
         use_cache = reads_centre and fits and (candidates is None or p.dim_tables is None)
+        # an exhaustive centre step as one contraction over all pairs, where it costs fewer
+        # multiply-adds than the gathers read elements and fits the budget (docs/engine.md)
+        self.contract = (objective == "centre" and candidates is None and preferred is None
+                         and self._contraction_fits())
+        if self.contract:
+            use_cache = False
         room = 0
         if objective == "robust" and self.prune:
             # the memo's slot table over every pair, and its kernels, beside the rest (else no cache first)
@@ -226,6 +233,7 @@ class _Run(Recursion):
             memory_estimate=self._estimate(distinct, distinct if use_cache else 0),
             device=str(p.device), objective=objective,
             weights=None if p.abstraction.leaves is None else p.weights,
+            kernel_path="contraction" if self.contract else "gather",
         )
 
     def _pair_values(self, stage: Stage, lo: int, hi: int, acts: torch.Tensor, pair_cells: torch.Tensor,
@@ -257,9 +265,49 @@ class _Run(Recursion):
             self._note_mass(pair_cells, inside_u, kept_u)
         return stage.values(p, pair_cells, ik)
 
+    def _contraction_fits(self) -> bool:
+        """The contraction path: it applies, costs fewer multiply-adds than the pair gathers read
+        elements, and its largest intermediate (three float64 tensors of it, per automaton state)
+        fits beside the rest."""
+        from .contraction import contraction_cost, largest_intermediate
+
+        cost = contraction_cost(self.p)
+        if cost is None or cost[0] > cost[1]:
+            return False
+        room = self.budget - self.resident - self.p.n_cells * self.p.n_actions * 8 * 2
+        return 3 * 8 * largest_intermediate(self.p) <= room
+
+    def _maximise_contracted(self, stage: Stage, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The exhaustive centre step by contraction: every pair's expectation for one automaton
+        state at a time, then the first maximum over the actions (the lowest index among ties)."""
+        from .contraction import expected_values
+
+        p = self.p
+        assert isinstance(stage, CentreStage)
+        N, A, S = p.n_cells, p.n_actions, stage.S
+        best = torch.empty((S, N), dtype=torch.float64, device=p.device)
+        arg = torch.empty((S, N), dtype=torch.int64, device=p.device)
+        first_live = max(t for t in range(p.spec.horizon) if p.product.layers[t])
+        if t == first_live:  # the masses the truncation drops and the box loses, of every pair once
+            cells_per_chunk = max(1, self._pair_chunk("centre") // A)
+            for lo in range(0, N, cells_per_chunk):
+                cells = torch.arange(lo, min(N, lo + cells_per_chunk), device=p.device).repeat_interleave(A)
+                acts = torch.arange(A, device=p.device).repeat(cells.numel() // A)
+                _, inside_u, kept_u = self._centre_kernels(cells * A + acts, False)
+                self._note_mass(cells, inside_u, kept_u)
+        t0 = time.perf_counter()
+        for s in range(S):
+            values = expected_values(p, stage.W[s:s + 1], max_elements=1 << 62)
+            assert values is not None, "the contraction path was chosen for a problem it applies to"
+            best[s], arg[s] = values[0].max(dim=1)  # the first maximum: the lowest index among ties
+        self.timings["contraction"] = self.timings.get("contraction", 0.0) + time.perf_counter() - t0
+        return best, arg
+
     def _maximise(self, stage: Stage, candidates: torch.Tensor | None, t: int, K: int,
                   preferred: torch.Tensor | None = None,
                   objective: str = "centre") -> tuple[torch.Tensor, torch.Tensor]:
+        if self.contract:
+            return self._maximise_contracted(stage, t)
         if objective == "robust" and self.prune:
             assert isinstance(stage, IntervalStage), "the robust objective's stages are interval stages"
             return self._maximise_pruned(stage, candidates, t, K, preferred)
