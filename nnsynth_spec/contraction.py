@@ -32,9 +32,12 @@ MAX_ELEMENTS = 1 << 27  # the largest intermediate tensor (float64: 1 GiB)
 
 def dimension_tables(problem: Problem) -> list[DimensionTable] | None:
     """Every dimension's kernel over what its dynamics read (state-only dimensions too); None for
-    a GP error (per-pair σ) or leaves spanning several cells."""
+    a GP error (per-pair σ) or leaves spanning several cells. Built once per problem."""
     if problem.dim_tables is None:
         return None
+    cached = getattr(problem, "_contraction_tables", None)
+    if cached is not None:
+        return list(cached)
     from . import expr as E
 
     by_dim = {t.dim: t for t in problem.dim_tables}
@@ -49,11 +52,22 @@ def dimension_tables(problem: Problem) -> list[DimensionTable] | None:
         idims = tuple(k for k, n in enumerate(inputs) if n in read)
         shape = [int(problem.window.counts[j]) for j in sdims] + [problem.input_counts[k] for k in idims]
         out.append(DimensionTable.build(problem, problem.model, i, sdims, idims, shape))
+    problem._contraction_tables = tuple(out)  # type: ignore[attr-defined]
     return out
 
 
 def dense_kernel(table: DimensionTable, problem: Problem) -> torch.Tensor:
-    """P_i as a dense tensor: (the read states' cells..., the read inputs' points..., next cell)."""
+    """P_i as a dense tensor: (the read states' cells..., the read inputs' points..., next cell);
+    built once per problem and dimension."""
+    cache = getattr(problem, "_dense_kernels", None)
+    if cache is None:
+        cache = problem._dense_kernels = {}  # type: ignore[attr-defined]
+    if table.dim not in cache:
+        cache[table.dim] = _dense(table, problem)
+    return cache[table.dim]
+
+
+def _dense(table: DimensionTable, problem: Problem) -> torch.Tensor:
     n = int(problem.window.counts[table.dim])
     keys, width = table.prob.shape
     dense = torch.zeros((keys, n), dtype=torch.float64, device=problem.device)
@@ -67,10 +81,11 @@ def dense_kernel(table: DimensionTable, problem: Problem) -> torch.Tensor:
     return dense.reshape(shape + [n])
 
 
-def _plan(problem: Problem, tables: list[DimensionTable], S: int) -> tuple[list[tuple[str, str, str]], dict[str, int],
-                                                                        list[str], list[str], int, int]:
+def _plan(problem: Problem, tables: list[DimensionTable], S: int, first: int | None = None
+          ) -> tuple[list[tuple[str, str, str]], dict[str, int], list[str], list[str], int, int]:
     """The chain of pairwise contractions (einsum equations), the index sizes, the output's cell and
-    action labels, the multiply-adds of the chain and its largest intermediate."""
+    action labels, the multiply-adds of the chain and its largest intermediate; ``first``: the
+    points of the first input taken at once (all by default)."""
     n, m = len(problem.model.states), len(problem.model.inputs)
     letters = iter(string.ascii_letters)
     batch = next(letters)
@@ -79,6 +94,8 @@ def _plan(problem: Problem, tables: list[DimensionTable], S: int) -> tuple[list[
     nxt = [next(letters) for _ in range(n)]
     counts = [int(c) for c in problem.window.counts]
     sizes = {batch: S, **dict(zip(cell, counts)), **dict(zip(action, problem.input_counts)), **dict(zip(nxt, counts))}
+    if first is not None and action:
+        sizes[action[0]] = first
     labels = [batch, *nxt]
     chain, flops, largest = [], 0, 0
     for table in tables:
@@ -102,25 +119,33 @@ def contraction_cost(problem: Problem) -> tuple[int, int] | None:
     return flops, problem.n_cells * problem.n_actions * window
 
 
-def largest_intermediate(problem: Problem) -> int:
-    """Elements of the largest tensor of the chain, for one automaton state (0 where it does not apply)."""
+def largest_intermediate(problem: Problem, first: int | None = None) -> int:
+    """Elements of the largest tensor of the chain, for one automaton state and ``first`` points of
+    the first input at once (0 where it does not apply)."""
     tables = dimension_tables(problem)
-    return 0 if tables is None else _plan(problem, tables, 1)[5]
+    return 0 if tables is None else _plan(problem, tables, 1, first)[5]
 
 
-def expected_values(problem: Problem, values: torch.Tensor, max_elements: int = MAX_ELEMENTS) -> torch.Tensor | None:
-    """(S, N, A) the centre expectation of the landing values ``values`` (S, N) for every pair, or
-    None where the contraction does not apply (see the module docstring)."""
+def expected_values(problem: Problem, values: torch.Tensor, max_elements: int = MAX_ELEMENTS,
+                    first: tuple[int, int] | None = None) -> torch.Tensor | None:
+    """(S, N, A') the centre expectation of the landing values ``values`` (S, N) for every pair, or
+    None where the contraction does not apply (see the module docstring). ``first`` = (lo, hi):
+    only the actions whose first input lies in lo .. hi - 1 (A' of them, in C order)."""
     tables = dimension_tables(problem)
     if tables is None:
         return None
-    chain, sizes, cell, action, _, largest = _plan(problem, tables, values.shape[0])
+    lo, hi = first if first is not None else (0, problem.input_counts[0] if problem.input_counts else 1)
+    chain, sizes, cell, action, _, largest = _plan(problem, tables, values.shape[0], hi - lo)
     if largest > max_elements:
         return None
     counts = [int(c) for c in problem.window.counts]
     tensor = values.reshape([values.shape[0]] + counts)
     for (left, right, out), table in zip(chain, tables):
-        tensor = torch.einsum(f"{left},{right}->{out}", tensor, dense_kernel(table, problem))
+        kernel = dense_kernel(table, problem)
+        if 0 in table.input_dims and first is not None:  # the chunk of the first input
+            axis = len(table.state_dims) + table.input_dims.index(0)
+            kernel = kernel.narrow(axis, lo, hi - lo)
+        tensor = torch.einsum(f"{left},{right}->{out}", tensor, kernel)
     labels = list(chain[-1][2]) if chain else []
     # a state or input no dynamics read: every value is the same along it
     for x in [*cell, *action]:
@@ -129,4 +154,5 @@ def expected_values(problem: Problem, values: torch.Tensor, max_elements: int = 
             labels.append(x)
     order = [labels[0], *cell, *action]
     tensor = tensor.permute([labels.index(x) for x in order])
-    return tensor.expand([sizes[x] for x in order]).reshape(values.shape[0], math.prod(counts), problem.n_actions)
+    shape = [sizes[x] for x in order]
+    return tensor.expand(shape).reshape(values.shape[0], math.prod(counts), math.prod(shape[1 + len(cell):]))

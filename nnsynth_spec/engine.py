@@ -127,11 +127,15 @@ class SynthesisResult:
 # The DP
 
 
+CONTRACTION_BYTES = 512 << 20  # the most the contraction path's intermediates hold
+
+
 class _Run(Recursion):
     def __init__(self, problem: Problem, max_memory: int | None, progress: Progress | None) -> None:
         super().__init__(problem, max_memory, progress)
         self.use_cache = False
         self.prune = True  # the robust maximisation by branch and bound (False: every pair exactly)
+        self._first_chunk = 0  # the contraction path: points of the first input per contraction
         self.pruned_evaluated = 0  # pairs the pruned maximisation evaluated exactly, of
         self.pruned_total = 0
 
@@ -269,13 +273,33 @@ class _Run(Recursion):
         """The contraction path: it applies, costs fewer multiply-adds than the pair gathers read
         elements, and its largest intermediate (three float64 tensors of it, per automaton state)
         fits beside the rest."""
-        from .contraction import contraction_cost, largest_intermediate
+        from .contraction import contraction_cost
 
         cost = contraction_cost(self.p)
         if cost is None or cost[0] > cost[1]:
             return False
-        room = self.budget - self.resident - self.p.n_cells * self.p.n_actions * 8 * 2
-        return 3 * 8 * largest_intermediate(self.p) <= room
+        self._first_chunk = self._contraction_chunk()
+        return self._first_chunk > 0
+
+    def _contraction_chunk(self) -> int:
+        """The most points of the first input one contraction takes (0: not even one fits)."""
+        from .contraction import largest_intermediate
+
+        p = self.p
+        # beside the step's best and arg rows, and never more than CONTRACTION_BYTES: past that the
+        # contraction runs no faster (measured on traffic5d) and only holds more memory
+        room = min(self.budget - self.resident - p.n_cells * 8 * 4, CONTRACTION_BYTES)
+        total = p.input_counts[0] if p.input_counts else 1
+        if 3 * 8 * largest_intermediate(p, 1) > room:
+            return 0
+        lo, hi = 1, total  # the largest chunk whose intermediates fit: the sizes grow with it
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if 3 * 8 * largest_intermediate(p, mid) <= room:
+                lo = mid
+            else:
+                hi = mid - 1
+        return lo
 
     def _maximise_contracted(self, stage: Stage, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The exhaustive centre step by contraction: every pair's expectation for one automaton
@@ -296,10 +320,18 @@ class _Run(Recursion):
                 _, inside_u, kept_u = self._centre_kernels(cells * A + acts, False)
                 self._note_mass(cells, inside_u, kept_u)
         t0 = time.perf_counter()
+        total = p.input_counts[0] if p.input_counts else 1
+        rest = A // total  # actions per point of the first input (C order: the first input varies slowest)
         for s in range(S):
-            values = expected_values(p, stage.W[s:s + 1], max_elements=1 << 62)
-            assert values is not None, "the contraction path was chosen for a problem it applies to"
-            best[s], arg[s] = values[0].max(dim=1)  # the first maximum: the lowest index among ties
+            best[s] = -math.inf
+            for lo in range(0, total, self._first_chunk):
+                hi = min(total, lo + self._first_chunk)
+                values = expected_values(p, stage.W[s:s + 1], max_elements=1 << 62, first=(lo, hi))
+                assert values is not None, "the contraction path was chosen for a problem it applies to"
+                m, i = values[0].max(dim=1)  # the first maximum within the chunk
+                better = m > best[s]  # strictly: an earlier chunk's (lower) index keeps a tie
+                best[s] = torch.where(better, m, best[s])
+                arg[s] = torch.where(better, lo * rest + i, arg[s])
         self.timings["contraction"] = self.timings.get("contraction", 0.0) + time.perf_counter() - t0
         return best, arg
 

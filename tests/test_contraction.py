@@ -90,3 +90,23 @@ def test_the_engine_keeps_the_gathers_where_the_contraction_costs_more():
 
     model = load_model(MODELS / "double-integrator" / "double-integrator.nnm")  # 1.85x the gathers' reads
     assert synthesize(model, load_spec(MODELS / "double-integrator" / "reach-avoid.ltl", model)).kernel_path == "gather"
+
+
+def test_chunks_of_the_first_input_are_slices_of_the_whole(monkeypatch):
+    """A contraction over some points of the first input is that slice of the whole (C order), and
+    the DP run chunk by chunk keeps the values and the lowest-index tie rule."""
+    from nnsynth_spec.engine import _Run, synthesize
+
+    model = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    spec = load_spec(MODELS / "robot2d" / "reach-avoid.ltl", model)
+    p = Problem(model, spec, "cpu")
+    values = torch.rand((2, p.n_cells), dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    whole = expected_values(p, values).reshape(2, p.n_cells, 21, 21)
+    part = expected_values(p, values, first=(5, 9)).reshape(2, p.n_cells, 4, 21)
+    assert torch.equal(part, whole[:, :, 5:9, :])
+    one_go = synthesize(model, spec)
+    monkeypatch.setattr(_Run, "_contraction_chunk", lambda self: 4)  # 21 points in chunks of 4
+    chunked = synthesize(model, spec)
+    assert chunked.kernel_path == "contraction"
+    assert all(torch.equal(torch.as_tensor(a), torch.as_tensor(b)) for a, b in zip(chunked.values, one_go.values))
+    assert all((a == b).all() for a, b in zip(chunked.controller, one_go.controller))
