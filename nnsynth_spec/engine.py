@@ -234,7 +234,7 @@ class _Run(Recursion):
             init_mask=p.init_mask, values=values, controller=controller,
             layers=p.product.layers, max_dropped_mass=self.max_dropped, max_outside_mass=self.max_outside,
             seconds=seconds, timings=dict(self.timings),
-            memory_estimate=self._estimate(distinct, distinct if use_cache else 0),
+            memory_estimate=self._estimate(distinct, distinct if use_cache else 0) + self._contraction_bytes(),
             device=str(p.device), objective=objective,
             weights=None if p.abstraction.leaves is None else p.weights,
             kernel_path="contraction" if self.contract else "gather",
@@ -280,6 +280,14 @@ class _Run(Recursion):
             return False
         self._first_chunk = self._contraction_chunk()
         return self._first_chunk > 0
+
+    def _contraction_bytes(self) -> int:
+        """What the contraction path's intermediates hold at most (0 on the gather path)."""
+        if not self.contract:
+            return 0
+        from .contraction import largest_intermediate
+
+        return 3 * 8 * largest_intermediate(self.p, self._first_chunk)
 
     def _contraction_chunk(self) -> int:
         """The most points of the first input one contraction takes (0: not even one fits)."""
