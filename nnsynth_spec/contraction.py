@@ -6,9 +6,9 @@ For a separable kernel the expectation of the landing values W over the next cel
 
 where ``P_i`` is dimension i's kernel over the states and inputs its dynamics read (the engine's
 :class:`~nnsynth_spec.bellman.DimensionTable`: exact truncated normal-CDF windows), written out as
-a dense matrix over the next coordinate. Contracting W with one ``P_i`` after another — the inputs
-and states that several dimensions read stay batch indices — gives all N x A values with a few
-batched matrix products instead of one gather per pair (the robot: two 40 x 40 products per input).
+a dense matrix over the next coordinate. The whole product is one einsum, contracted along the path
+opt_einsum finds cheapest — the inputs and states that several dimensions read stay batch indices —
+and gives all N x A values with a few batched matrix products instead of one gather per pair.
 
 :func:`expected_values` is that contraction; it returns None where it does not apply (a GP error's
 per-pair variance, non-uniform leaves, or an intermediate larger than the budget), and is checked
@@ -81,11 +81,12 @@ def _dense(table: DimensionTable, problem: Problem) -> torch.Tensor:
     return dense.reshape(shape + [n])
 
 
-def _plan(problem: Problem, tables: list[DimensionTable], S: int, first: int | None = None
-          ) -> tuple[list[tuple[str, str, str]], dict[str, int], list[str], list[str], int, int]:
-    """The chain of pairwise contractions (einsum equations), the index sizes, the output's cell and
-    action labels, the multiply-adds of the chain and its largest intermediate; ``first``: the
-    points of the first input taken at once (all by default)."""
+def _equation(problem: Problem, tables: list[DimensionTable], first: tuple[int, int] | None,
+              shapes_only: bool = False
+              ) -> tuple[str, list[torch.Tensor | tuple[int, ...]], dict[str, int], list[str], list[str], str]:
+    """The whole contraction as one einsum equation: W's labels, then each kernel's; the operands'
+    shapes (W's) and kernels (sliced to ``first`` of the first input; with ``shapes_only`` their
+    shapes, nothing built); the index sizes; the cell and action labels; the output's labels."""
     n, m = len(problem.model.states), len(problem.model.inputs)
     letters = iter(string.ascii_letters)
     batch = next(letters)
@@ -93,60 +94,96 @@ def _plan(problem: Problem, tables: list[DimensionTable], S: int, first: int | N
     action = [next(letters) for _ in range(m)]
     nxt = [next(letters) for _ in range(n)]
     counts = [int(c) for c in problem.window.counts]
-    sizes = {batch: S, **dict(zip(cell, counts)), **dict(zip(action, problem.input_counts)), **dict(zip(nxt, counts))}
-    if first is not None and action:
-        sizes[action[0]] = first
-    labels = [batch, *nxt]
-    chain, flops, largest = [], 0, 0
+    sizes = {batch: 1, **dict(zip(cell, counts)), **dict(zip(action, problem.input_counts)), **dict(zip(nxt, counts))}
+    lo, hi = first if first is not None else (0, problem.input_counts[0] if m else 1)
+    if m:
+        sizes[action[0]] = hi - lo
+    terms = ["".join([batch, *nxt])]
+    operands: list[torch.Tensor | tuple[int, ...]] = [tuple([1] + counts)]
+    read: list[str] = []
     for table in tables:
-        p_labels = [cell[j] for j in table.state_dims] + [action[k] for k in table.input_dims] + [nxt[table.dim]]
-        out = [x for x in labels if x != nxt[table.dim]] + [x for x in p_labels[:-1] if x not in labels]
-        flops += math.prod(sizes[x] for x in dict.fromkeys(labels + p_labels))
-        largest = max(largest, math.prod(sizes[x] for x in out))
-        chain.append(("".join(labels), "".join(p_labels), "".join(out)))
-        labels = out
-    return chain, sizes, cell, action, flops, largest
+        labels = [cell[j] for j in table.state_dims] + [action[k] for k in table.input_dims]
+        terms.append("".join(labels + [nxt[table.dim]]))
+        if shapes_only:
+            operands.append(tuple(sizes[x] for x in labels + [nxt[table.dim]]))
+        else:
+            kernel = dense_kernel(table, problem)
+            if 0 in table.input_dims and (lo, hi) != (0, problem.input_counts[0]):
+                kernel = kernel.narrow(len(table.state_dims) + table.input_dims.index(0), lo, hi - lo)
+            operands.append(kernel)
+        read += [x for x in labels if x not in read]
+    out = "".join([batch] + [x for x in [*cell, *action] if x in read])
+    return ",".join(terms) + "->" + out, operands, sizes, cell, action, out
 
 
-def contraction_cost(problem: Problem) -> tuple[int, int] | None:
-    """(multiply-adds of the contraction, elements the pair gathers read) for one automaton state
-    of one time step; None where the contraction does not apply."""
+def _path(problem: Problem, first: int | None = None) -> tuple[int, int] | None:
+    """(multiply-adds, largest intermediate in elements) of the contraction of one automaton state
+    along opt_einsum's path, ``first`` points of the first input at once; None where it does not apply."""
+    import opt_einsum
+
     tables = dimension_tables(problem)
     if tables is None:
         return None
-    flops = _plan(problem, tables, 1)[4]
+    m = len(problem.model.inputs)
+    chunk = None if first is None or not m else (0, first)
+    equation, operands, _, _, _, _ = _equation(problem, tables, chunk, shapes_only=True)
+    shapes = [tuple(op.shape) if isinstance(op, torch.Tensor) else op for op in operands]
+    _, info = opt_einsum.contract_path(equation, *shapes, shapes=True, optimize="auto")
+    return int(info.opt_cost) // 2, int(info.largest_intermediate)
+
+
+def contraction_cost(problem: Problem) -> tuple[int, int] | None:
+    """(multiply-adds of the contraction along opt_einsum's path, elements the pair gathers read)
+    for one automaton state of one time step; None where the contraction does not apply."""
+    path = _path(problem)
+    if path is None:
+        return None
     window = math.prod(int(problem.window.width[i]) for i in range(len(problem.model.states)))
-    return flops, problem.n_cells * problem.n_actions * window
+    return path[0], problem.n_cells * problem.n_actions * window
+
+
+def kernel_elements(problem: Problem) -> int:
+    """Elements of the dense kernels the contraction holds (0 where it does not apply)."""
+    tables = dimension_tables(problem)
+    if tables is None:
+        return 0
+    return sum(int(t.prob.shape[0]) * int(problem.window.counts[t.dim]) for t in tables)
 
 
 def largest_intermediate(problem: Problem, first: int | None = None) -> int:
-    """Elements of the largest tensor of the chain, for one automaton state and ``first`` points of
-    the first input at once (0 where it does not apply)."""
-    tables = dimension_tables(problem)
-    return 0 if tables is None else _plan(problem, tables, 1, first)[5]
+    """Elements of the largest tensor of the contraction (its output included), for one automaton
+    state and ``first`` points of the first input at once (0 where it does not apply)."""
+    path = _path(problem, first)
+    if path is None:
+        return 0
+    m = len(problem.model.inputs)
+    points = first if first is not None and m else (problem.input_counts[0] if m else 1)
+    output = problem.n_cells * (problem.n_actions // (problem.input_counts[0] if m else 1)) * points
+    return max(path[1], output)
 
 
 def expected_values(problem: Problem, values: torch.Tensor, max_elements: int = MAX_ELEMENTS,
                     first: tuple[int, int] | None = None) -> torch.Tensor | None:
     """(S, N, A') the centre expectation of the landing values ``values`` (S, N) for every pair, or
     None where the contraction does not apply (see the module docstring). ``first`` = (lo, hi):
-    only the actions whose first input lies in lo .. hi - 1 (A' of them, in C order)."""
+    only the actions whose first input lies in lo .. hi - 1 (A' of them, in C order). One einsum
+    along opt_einsum's path (the order that costs least), one automaton state at a time."""
+    import opt_einsum
+
     tables = dimension_tables(problem)
     if tables is None:
         return None
-    lo, hi = first if first is not None else (0, problem.input_counts[0] if problem.input_counts else 1)
-    chain, sizes, cell, action, _, largest = _plan(problem, tables, values.shape[0], hi - lo)
-    if largest > max_elements:
+    equation, operands, sizes, cell, action, out = _equation(problem, tables, first)
+    points = (first[1] - first[0]) if first is not None else None
+    if largest_intermediate(problem, points) > max_elements:
         return None
     counts = [int(c) for c in problem.window.counts]
-    tensor = values.reshape([values.shape[0]] + counts)
-    for (left, right, out), table in zip(chain, tables):
-        kernel = dense_kernel(table, problem)
-        if 0 in table.input_dims and first is not None:  # the chunk of the first input
-            axis = len(table.state_dims) + table.input_dims.index(0)
-            kernel = kernel.narrow(axis, lo, hi - lo)
-        tensor = torch.einsum(f"{left},{right}->{out}", tensor, kernel)
-    labels = list(chain[-1][2]) if chain else []
+    rows = []
+    for s in range(values.shape[0]):
+        grid = values[s:s + 1].reshape([1] + counts)
+        rows.append(opt_einsum.contract(equation, grid, *operands[1:], optimize="auto", backend="torch"))
+    tensor = torch.cat(rows, dim=0)
+    labels = list(out)
     # a state or input no dynamics read: every value is the same along it
     for x in [*cell, *action]:
         if x not in labels:
@@ -154,5 +191,5 @@ def expected_values(problem: Problem, values: torch.Tensor, max_elements: int = 
             labels.append(x)
     order = [labels[0], *cell, *action]
     tensor = tensor.permute([labels.index(x) for x in order])
-    shape = [sizes[x] for x in order]
+    shape = [values.shape[0]] + [sizes[x] for x in order[1:]]
     return tensor.expand(shape).reshape(values.shape[0], math.prod(counts), math.prod(shape[1 + len(cell):]))

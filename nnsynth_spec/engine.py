@@ -273,11 +273,11 @@ class _Run(Recursion):
         """The contraction path: it applies, costs fewer multiply-adds than the pair gathers read
         elements, and its largest intermediate (three float64 tensors of it, per automaton state)
         fits beside the rest."""
-        from .contraction import contraction_cost
+        from .contraction import contraction_cost, kernel_elements
 
         cost = contraction_cost(self.p)
-        if cost is None or cost[0] > cost[1]:
-            return False
+        if cost is None or cost[0] > cost[1] or 8 * kernel_elements(self.p) > CONTRACTION_BYTES:
+            return False  # dearer than the gathers, or dense kernels too large (a banded window on a long axis)
         self._first_chunk = self._contraction_chunk()
         return self._first_chunk > 0
 
@@ -285,9 +285,9 @@ class _Run(Recursion):
         """What the contraction path's intermediates hold at most (0 on the gather path)."""
         if not self.contract:
             return 0
-        from .contraction import largest_intermediate
+        from .contraction import kernel_elements, largest_intermediate
 
-        return 3 * 8 * largest_intermediate(self.p, self._first_chunk)
+        return 3 * 8 * largest_intermediate(self.p, self._first_chunk) + 8 * kernel_elements(self.p)
 
     def _contraction_chunk(self) -> int:
         """The most points of the first input one contraction takes (0: not even one fits)."""
