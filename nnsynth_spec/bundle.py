@@ -217,11 +217,6 @@ class Bundle:
     changed: Mapping[str, str]
     missing: tuple[str, ...]
 
-    @property
-    def intact(self) -> bool:
-        """Every file resolved is the one the certificate was written with."""
-        return not self.changed and not self.missing
-
     def key_span(self, key: str) -> Span | None:
         return key_span(self.source, key)
 

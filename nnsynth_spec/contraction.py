@@ -154,12 +154,14 @@ def largest_intermediate(problem: Problem, first: int | None = None) -> int:
     """Elements of the largest tensor of the contraction (its output included), for one automaton
     state and ``first`` points of the first input at once (0 where it does not apply)."""
     path = _path(problem, first)
-    if path is None:
-        return 0
+    return 0 if path is None else max(path[1], _output_elements(problem, first))
+
+
+def _output_elements(problem: Problem, first: int | None) -> int:
+    """Elements of the output for one automaton state, ``first`` points of the first input at once."""
     m = len(problem.model.inputs)
     points = first if first is not None and m else (problem.input_counts[0] if m else 1)
-    output = problem.n_cells * (problem.n_actions // (problem.input_counts[0] if m else 1)) * points
-    return max(path[1], output)
+    return problem.n_cells * (problem.n_actions // (problem.input_counts[0] if m else 1)) * points
 
 
 def expected_values(problem: Problem, values: torch.Tensor, max_elements: int = MAX_ELEMENTS,
@@ -175,13 +177,15 @@ def expected_values(problem: Problem, values: torch.Tensor, max_elements: int = 
         return None
     equation, operands, sizes, cell, action, out = _equation(problem, tables, first)
     points = (first[1] - first[0]) if first is not None else None
-    if largest_intermediate(problem, points) > max_elements:
+    shapes = [tuple(op.shape) if isinstance(op, torch.Tensor) else op for op in operands]
+    path, info = opt_einsum.contract_path(equation, *shapes, shapes=True, optimize="auto")  # once per call
+    if max(int(info.largest_intermediate), _output_elements(problem, points)) > max_elements:
         return None
     counts = [int(c) for c in problem.window.counts]
     rows = []
     for s in range(values.shape[0]):
         grid = values[s:s + 1].reshape([1] + counts)
-        rows.append(opt_einsum.contract(equation, grid, *operands[1:], optimize="auto", backend="torch"))
+        rows.append(opt_einsum.contract(equation, grid, *operands[1:], optimize=path, backend="torch"))
     tensor = torch.cat(rows, dim=0)
     labels = list(out)
     # a state or input no dynamics read: every value is the same along it
