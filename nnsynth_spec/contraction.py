@@ -164,6 +164,33 @@ def _output_elements(problem: Problem, first: int | None) -> int:
     return problem.n_cells * (problem.n_actions // (problem.input_counts[0] if m else 1)) * points
 
 
+def pair_masses(problem: Problem, first: tuple[int, int] | None = None) -> tuple[float, float]:
+    """(largest dropped mass, largest mass outside the box) over every (cell, action) pair whose
+    first input lies in ``first`` = (lo, hi): what the gathers' ``_note_mass`` reports, from the
+    per-dimension masses broadcast over the grid in one pass instead of one gather per pair. The
+    products are taken in the gathers' order (the input dimensions', then the cell's), so the
+    figures are theirs bit for bit."""
+    assert problem.dim_tables is not None, "pair_masses needs the per-dimension tables"
+    n, m = len(problem.model.states), len(problem.model.inputs)
+    counts = [int(c) for c in problem.window.counts]
+    lo, hi = first if first is not None else (0, problem.input_counts[0] if m else 1)
+    inside_u: torch.Tensor | None = None
+    kept_u: torch.Tensor | None = None
+    for table in problem.dim_tables:
+        shape = [counts[j] if j in table.state_dims else 1 for j in range(n)] + \
+            [problem.input_counts[k] if k in table.input_dims else 1 for k in range(m)]
+        a, b = table.inside.reshape(shape), table.kept.reshape(shape)
+        if 0 in table.input_dims:
+            a, b = a.narrow(n, lo, hi - lo), b.narrow(n, lo, hi - lo)
+        inside_u = a if inside_u is None else inside_u * a
+        kept_u = b if kept_u is None else kept_u * b
+    _, in_x, kept_x = problem.x_kernel()
+    grid = counts + [1] * m
+    inside = in_x.reshape(grid) if inside_u is None else in_x.reshape(grid) * inside_u
+    kept = kept_x.reshape(grid) if kept_u is None else kept_x.reshape(grid) * kept_u
+    return float((inside - kept).max()), float((1 - inside).max())
+
+
 def expected_values(problem: Problem, values: torch.Tensor, max_elements: int = MAX_ELEMENTS,
                     first: tuple[int, int] | None = None) -> torch.Tensor | None:
     """(S, N, A') the centre expectation of the landing values ``values`` (S, N) for every pair, or

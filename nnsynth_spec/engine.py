@@ -312,7 +312,7 @@ class _Run(Recursion):
     def _maximise_contracted(self, stage: Stage, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The exhaustive centre step by contraction: every pair's expectation for one automaton
         state at a time, then the first maximum over the actions (the lowest index among ties)."""
-        from .contraction import expected_values
+        from .contraction import expected_values, pair_masses
 
         p = self.p
         assert isinstance(stage, CentreStage)
@@ -320,15 +320,15 @@ class _Run(Recursion):
         best = torch.empty((S, N), dtype=torch.float64, device=p.device)
         arg = torch.empty((S, N), dtype=torch.int64, device=p.device)
         first_live = max(t for t in range(p.spec.horizon) if p.product.layers[t])
-        if t == first_live:  # the masses the truncation drops and the box loses, of every pair once
-            cells_per_chunk = max(1, self._pair_chunk("centre") // A)
-            for lo in range(0, N, cells_per_chunk):
-                cells = torch.arange(lo, min(N, lo + cells_per_chunk), device=p.device).repeat_interleave(A)
-                acts = torch.arange(A, device=p.device).repeat(cells.numel() // A)
-                _, inside_u, kept_u = self._centre_kernels(cells * A + acts, False)
-                self._note_mass(cells, inside_u, kept_u)
-        t0 = time.perf_counter()
         total = p.input_counts[0] if p.input_counts else 1
+        if t == first_live:  # the masses the truncation drops and the box loses, of every pair once
+            t0 = time.perf_counter()
+            for lo in range(0, total, self._first_chunk):
+                dropped, outside = pair_masses(p, (lo, min(total, lo + self._first_chunk)))
+                self.max_dropped = max(self.max_dropped, dropped)
+                self.max_outside = max(self.max_outside, outside)
+            self.timings["kernel"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
         rest = A // total  # actions per point of the first input (C order: the first input varies slowest)
         for s in range(S):
             best[s] = -math.inf

@@ -8,7 +8,7 @@ import torch
 
 from nnsynth_spec import load_model, load_spec, model_from_text, spec_from_text
 from nnsynth_spec.bellman import CentreStage, Problem
-from nnsynth_spec.contraction import expected_values
+from nnsynth_spec.contraction import expected_values, pair_masses
 
 from .conftest import MODELS
 
@@ -47,6 +47,23 @@ def test_the_contraction_equals_the_pair_gathers(name, model, spec):
     contracted = expected_values(p, values)
     assert contracted is not None and contracted.shape == (3, p.n_cells, p.n_actions)
     assert float((contracted - _gathered(p, values)).abs().max()) <= 1e-12
+
+
+@pytest.mark.parametrize("name, model, spec", list(_problems()), ids=lambda v: v if isinstance(v, str) else "")
+def test_the_masses_broadcast_over_the_grid_are_the_gathered_masses(name, model, spec):
+    """pair_masses, whole or in chunks of the first input, reports the largest dropped and outside
+    mass of the pair-by-pair kernels, bit for bit."""
+    p = Problem(model, spec, "cpu")
+    N, A = p.n_cells, p.n_actions
+    cells, actions = torch.arange(N).repeat_interleave(A), torch.arange(A).repeat(N)
+    _, inside_u, kept_u = p.u_kernel(cells, actions)
+    _, in_x, kept_x = p.x_kernel()
+    inside, kept = in_x[cells] * inside_u, kept_x[cells] * kept_u
+    gathered = (float((inside - kept).max()), float((1 - inside).max()))
+    assert pair_masses(p) == gathered
+    first = p.input_counts[0]
+    parts = [pair_masses(p, (lo, min(first, lo + 2))) for lo in range(0, first, 2)]
+    assert (max(d for d, _ in parts), max(o for _, o in parts)) == gathered
 
 
 def test_the_contraction_refuses_what_it_cannot_express():
