@@ -285,9 +285,12 @@ class _Run(Recursion):
         """What the contraction path's intermediates hold at most (0 on the gather path)."""
         if not self.contract:
             return 0
-        from .contraction import kernel_elements, largest_intermediate
+        from .contraction import kernel_elements, largest_intermediate, mass_chunk
 
-        return 3 * 8 * largest_intermediate(self.p, self._first_chunk) + 8 * kernel_elements(self.p)
+        p = self.p
+        masses = 3 * 8 * mass_chunk(p, CONTRACTION_BYTES) * (p.n_cells * p.n_actions // max(1, p.input_counts[0]
+                                                                                          if p.input_counts else 1))
+        return max(3 * 8 * largest_intermediate(p, self._first_chunk), masses) + 8 * kernel_elements(p)
 
     def _contraction_chunk(self) -> int:
         """The most points of the first input one contraction takes (0: not even one fits)."""
@@ -312,7 +315,7 @@ class _Run(Recursion):
     def _maximise_contracted(self, stage: Stage, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The exhaustive centre step by contraction: every pair's expectation for one automaton
         state at a time, then the first maximum over the actions (the lowest index among ties)."""
-        from .contraction import expected_values, pair_masses
+        from .contraction import expected_values, mass_chunk, maximise, pair_masses
 
         p = self.p
         assert isinstance(stage, CentreStage)
@@ -323,24 +326,30 @@ class _Run(Recursion):
         total = p.input_counts[0] if p.input_counts else 1
         if t == first_live:  # the masses the truncation drops and the box loses, of every pair once
             t0 = time.perf_counter()
-            for lo in range(0, total, self._first_chunk):
-                dropped, outside = pair_masses(p, (lo, min(total, lo + self._first_chunk)))
+            step = mass_chunk(p, CONTRACTION_BYTES)
+            for lo in range(0, total, step):
+                dropped, outside = pair_masses(p, (lo, min(total, lo + step)))
                 self.max_dropped = max(self.max_dropped, dropped)
                 self.max_outside = max(self.max_outside, outside)
             self.timings["kernel"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
         rest = A // total  # actions per point of the first input (C order: the first input varies slowest)
         for s in range(S):
             best[s] = -math.inf
             for lo in range(0, total, self._first_chunk):
                 hi = min(total, lo + self._first_chunk)
-                values = expected_values(p, stage.W[s:s + 1], max_elements=1 << 62, first=(lo, hi))
-                assert values is not None, "the contraction path was chosen for a problem it applies to"
-                m, i = values[0].max(dim=1)  # the first maximum within the chunk
+                fused = maximise(p, stage.W[s], (lo, hi), self.timings)  # the first maximum within the chunk
+                if fused is None:  # no layout keeps a cell's actions together: the values whole
+                    t1 = time.perf_counter()
+                    values = expected_values(p, stage.W[s:s + 1], max_elements=1 << 62, first=(lo, hi))
+                    assert values is not None, "the contraction path was chosen for a problem it applies to"
+                    self.timings["contraction"] = self.timings.get("contraction", 0.0) + time.perf_counter() - t1
+                    fused = values[0].max(dim=1)
+                t1 = time.perf_counter()
+                m, i = fused
                 better = m > best[s]  # strictly: an earlier chunk's (lower) index keeps a tie
                 best[s] = torch.where(better, m, best[s])
                 arg[s] = torch.where(better, lo * rest + i, arg[s])
-        self.timings["contraction"] = self.timings.get("contraction", 0.0) + time.perf_counter() - t0
+                self.timings["maximum"] = self.timings.get("maximum", 0.0) + time.perf_counter() - t1
         return best, arg
 
     def _maximise(self, stage: Stage, candidates: torch.Tensor | None, t: int, K: int,

@@ -8,7 +8,7 @@ import torch
 
 from nnsynth_spec import load_model, load_spec, model_from_text, spec_from_text
 from nnsynth_spec.bellman import CentreStage, Problem
-from nnsynth_spec.contraction import expected_values, pair_masses
+from nnsynth_spec.contraction import expected_values, maximise, pair_masses
 
 from .conftest import MODELS
 
@@ -127,3 +127,37 @@ def test_chunks_of_the_first_input_are_slices_of_the_whole(monkeypatch):
     assert chunked.kernel_path == "contraction"
     assert all(torch.equal(torch.as_tensor(a), torch.as_tensor(b)) for a, b in zip(chunked.values, one_go.values))
     assert all((a == b).all() for a, b in zip(chunked.controller, one_go.controller))
+
+
+@pytest.mark.parametrize("name, model, spec", list(_problems()), ids=lambda v: v if isinstance(v, str) else "")
+def test_the_fused_maximum_is_the_maximum_of_the_whole_contraction(name, model, spec):
+    """maximise's last product, piece by piece and reduced at once, gives the maximum of
+    expected_values over the actions and the lowest index reaching it, whole and per chunk of the
+    first input; with pieces of a few elements too (many pieces, a cell's actions across rows)."""
+    p = Problem(model, spec, "cpu")
+    values = torch.rand((p.n_cells,), dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    whole = expected_values(p, values[None])[0]
+    m, i = whole.max(dim=1)
+    fused = maximise(p, values)
+    assert fused is not None, "every test model has a layout"
+    assert float((fused[0] - m).abs().max()) <= 1e-12
+    assert torch.equal(whole.gather(1, fused[1][:, None])[:, 0], fused[0]) or \
+        float((whole.gather(1, fused[1][:, None])[:, 0] - m).abs().max()) <= 1e-12
+    assert torch.equal(fused[1], i)  # random values: no ties
+    first = p.input_counts[0]
+    part = maximise(p, values, (1, min(first, 3)))
+    mp, ip = whole.reshape(p.n_cells, first, -1)[:, 1:min(first, 3)].reshape(p.n_cells, -1).max(dim=1)
+    assert float((part[0] - mp).abs().max()) <= 1e-12 and torch.equal(part[1], ip)
+
+
+def test_ties_take_the_lowest_action_index(monkeypatch):
+    """Values equal over every action (a value function constant in the landing cell): the fused
+    maximum takes action 0 in every cell, in pieces that split a cell's actions across rows."""
+    import nnsynth_spec.contraction as contraction
+
+    for name, model, spec in list(_problems()):
+        p = Problem(model, spec, "cpu")
+        for elements in (1 << 18, 7):
+            monkeypatch.setattr(contraction, "FUSED_ELEMENTS", elements)
+            best, arg = maximise(p, torch.zeros(p.n_cells, dtype=torch.float64))
+            assert int(arg.max()) == 0, (name, elements)

@@ -10,7 +10,7 @@ import torch
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from nnsynth_spec.expr import BinOp, Call, Name, Neg, Num, names, simplify, substitute, to_source
+from nnsynth_spec.expr import BinOp, Call, Name, Neg, Num, names, simplify, substitute, to_source, walk
 from nnsynth_spec.functions import derivative
 from nnsynth_spec.numeric import to_numpy, to_torch
 from nnsynth_spec.syntax import parse_expression
@@ -88,7 +88,13 @@ def test_derivative_matches_torch_autograd(e, point):
     for name, g in zip(VARS, grads):
         expected = 0.0 if g is None else g.item()
         assume(math.isfinite(expected) and abs(expected) < 1e8)
-        got = float(to_numpy(derivative(e, name), VARS)(*values))
+        d = derivative(e, name)
+        got = float(to_numpy(d, VARS)(*values))
         # 0/0 where a singular function (sqrt at 0) meets a constant argument: not a smooth point
         assume(math.isfinite(got))
-        assert got == pytest.approx(expected, rel=1e-8, abs=1e-8), (to_source(e), name)
+        # the symbolic derivative is not simplified: near a pole its terms are huge and cancel
+        # (d/dx x*(9/x) = 9/x - 9/x at x = 1e-7), so rounding is relative to its largest term
+        terms: list[float] = []
+        walk(d, lambda sub: terms.append(abs(float(to_numpy(sub, VARS)(*values)))))
+        scale = max([t for t in terms if math.isfinite(t)] + [0.0])
+        assert got == pytest.approx(expected, rel=1e-8, abs=1e-8 + 1e-13 * scale), (to_source(e), name)
