@@ -3,7 +3,7 @@
 Deterministic: fixed initial states or a seeded generator, and seeded noise. Writes
 ``models/<system>/expert.csv`` with the columns ``traj,t,<states>,<inputs>`` (the guide block's
 ``expert`` file). Counts: the paper's 121 trajectories for the robot and 935 for the room; 500 for
-the traffic network (the paper gives none).
+the traffic network (the paper gives none); 200 for the thruster (ours).
 
 - robot2d: head for the goal centre (6, 6) at the largest step the inputs allow (|step| <= 2), through
   a corner of the obstacle inflated by 1 when the straight line would cross it; initial states on an
@@ -16,6 +16,10 @@ the traffic network (the paper gives none).
 - traffic5d: the entry flows that bring cells 1 and 3 back to 5 vehicles in one step, clipped to the
   input range; 500 initial states uniform in [0, 10]^5 (seed 500); the model's noise (std 0.7, seed 2);
   7 steps, a trajectory ending when it leaves the state space.
+- thruster3d: solve g M u = (target - p) and scale u into [-1, 1]^3, the target the goal centre (4, 4, 4),
+  or, when the straight line would cross the obstacle inflated by 1, the nearer of three corners
+  around it; 200 initial states uniform outside the goal and the obstacle (seed 200); the model's
+  noise (std 0.25, seed 3); 10 steps, a trajectory ending in the goal or outside the state space.
 
     python benchmarks/make_experts.py
 """
@@ -116,7 +120,44 @@ def traffic() -> None:
     write("traffic5d", ["x1", "x2", "x3", "x4", "x5", "u1", "u2"], rows)
 
 
+def thruster() -> None:
+    g = 1.5
+    M = np.array([[0.8, -0.4, -0.4], [0.2, 0.7, -0.6], [0.5, 0.5, 0.5]])
+    inverse = np.linalg.inv(g * M)
+    goal = np.array([4.0, 4.0, 4.0])
+
+    def crosses_obstacle(a: np.ndarray, b: np.ndarray) -> bool:
+        s = np.linspace(0, 1, 41)[:, None]
+        return bool(np.any(np.all(np.abs(a + s * (b - a)) <= 2.5, axis=1)))
+
+    def action(x: np.ndarray) -> np.ndarray:
+        target = goal
+        if crosses_obstacle(x, goal):  # round the obstacle (inflated by 1) by the nearer of two corners
+            corners = [np.array([-3.0, 3.0, 3.0]), np.array([3.0, -3.0, 3.0]), np.array([3.0, 3.0, -3.0])]
+            target = min(corners, key=lambda c: np.linalg.norm(c - x) + np.linalg.norm(goal - c))
+        u = inverse @ (target - x)
+        return u / max(1.0, float(np.abs(u).max()))  # the largest step the inputs allow, towards it
+
+    rng = np.random.default_rng(200)
+    starts = []
+    while len(starts) < 200:  # outside the goal and the obstacle
+        x = rng.uniform(-5, 5, size=3)
+        if not (np.all((x >= 3) & (x <= 5)) or np.all(np.abs(x) <= 1.5)):
+            starts.append(x)
+    noise = np.random.default_rng(3)
+    rows = []
+    for k, x in enumerate(starts):
+        for t in range(10):
+            u = action(x)
+            rows.append([k, t, *x, *u])
+            x = x + g * M @ u + 0.25 * noise.standard_normal(3)
+            if np.any(np.abs(x) > 5) or np.all((x >= 3) & (x <= 5)):
+                break
+    write("thruster3d", ["p1", "p2", "p3", "u1", "u2", "u3"], rows)
+
+
 if __name__ == "__main__":
     robot()
     room()
     traffic()
+    thruster()

@@ -15,6 +15,7 @@ BENCHMARKS = {
     "robot2d": ("models/robot2d/robot2d.nnm", "models/robot2d/reach-avoid.ltl"),
     "room5d": ("models/room5d/room5d.nnm", "models/room5d/safety.ltl"),
     "traffic5d": ("models/traffic5d/traffic5d.nnm", "models/traffic5d/safety.ltl"),
+    "thruster3d": ("models/thruster3d/thruster3d.nnm", "models/thruster3d/reach-avoid.ltl"),
     "double-integrator": ("models/double-integrator/double-integrator.nnm", "models/double-integrator/reach-avoid.ltl"),
 }
 

@@ -29,6 +29,7 @@ from .diagnostics import (
     Diagnostic,
     InputFileError,
     InternalError,
+    ResourceError,
     UsageError,
     exit_code,
     split_lines,
@@ -333,6 +334,7 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
 
 
 SUBCOMMANDS = ("parse", "automaton", "verify", "report", "export", "examples")
+MODE_CHOICES = ("auto", "guided", "exhaustive")
 OBJECTIVE_CHOICES = ("centre", "robust")  # engine.OBJECTIVES, without importing the engine at start-up
 DEFAULT_OBJECTIVE = "centre"
 AUTO_MAX_CELLS = DEFAULT_MAX_CELLS  # limits', without importing the engine at start-up
@@ -349,9 +351,11 @@ def _run_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("model", metavar="MODEL", help="the model (.nnm)")
     p.add_argument("spec", metavar="SPEC", help="the specification (.ltl)")
-    p.add_argument("-e", "--exhaustive", action="store_true",
-                   help="search every input grid point (the AMYTISS-equivalent baseline) instead of the "
-                        "NN-guided synthesis")
+    p.add_argument("--mode", choices=MODE_CHOICES, default=None,
+                   help="auto (the default): whichever of the two is estimated cheaper, saying which and why "
+                        "(docs/engine.md); guided: the paper's NN-guided synthesis; exhaustive: every input "
+                        "grid point (the AMYTISS-equivalent baseline)")
+    p.add_argument("-e", "--exhaustive", action="store_true", help="the same as --mode exhaustive")
     p.add_argument("--objective", choices=OBJECTIVE_CHOICES, default=DEFAULT_OBJECTIVE,
                    help="what the synthesis maximises: centre, the abstraction's value V (the paper's "
                         "method), or robust, the sound bound V_lo the certificate rests on "
@@ -532,15 +536,28 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
 
     t_start = time.perf_counter()
     progress = reporter.progress
+    if args.exhaustive and args.mode not in (None, "exhaustive"):
+        raise UsageError(f"--exhaustive contradicts --mode {args.mode}",
+                         hint="give one of them: --exhaustive is --mode exhaustive")
+    mode = "exhaustive" if args.exhaustive else (args.mode or "auto")
     with reporter.phase("parse"):
         model = load_model(args.model)
         spec = load_spec(args.spec, model)
         levels = (auto_levels(model, args.max_cells) if args.refine in ("auto", "adaptive")
                   else [int(args.refine)])
         budget = args.max_memory if args.max_memory is not None else default_memory_budget()
-        # every size against its cap and the memory budget, before anything large exists (E601-E607)
-        plan_run(model, spec, budget, exhaustive=args.exhaustive, local_actions=args.local_actions,
-                 hidden=args.hidden, refine=levels[0], samples=args.mc)
+        # every size against its cap and the memory budget, before anything large exists (E601-E607);
+        # auto plans the exhaustive DP first and falls back to the guided loop where it does not fit
+        exhaustive_fits = None
+        if mode == "auto":
+            try:
+                plan_run(model, spec, budget, exhaustive=True, refine=levels[0], samples=args.mc)
+                exhaustive_fits = True
+            except ResourceError:
+                exhaustive_fits = False
+        if not exhaustive_fits:
+            plan_run(model, spec, budget, exhaustive=mode == "exhaustive", local_actions=args.local_actions,
+                     hidden=args.hidden, refine=levels[0], samples=args.mc)
         _print_warnings(model.warnings + spec.warnings, err)
         expert = Path(args.expert) if args.expert else None
         if expert is not None and not expert.is_file():
@@ -568,13 +585,15 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         with reporter.phase("GP error fit"):
             model = fitted(model)  # once: every grid of the run below carries it
     p = spec.threshold.p
-    if args.exhaustive:
-        mode, options = "exhaustive", {}
+    if mode == "exhaustive":
+        options: dict = {}
     else:
-        mode, options = "guided", dict(local_actions=args.local_actions, iterations=args.iterations,
-                                       epochs=args.epochs, hidden=args.hidden, batch_size=args.batch_size,
-                                       lift_epochs=args.lift_epochs, learning_rate=args.learning_rate,
-                                       seed=args.seed, expert=expert, lipschitz_f=args.lipschitz)
+        options = dict(local_actions=args.local_actions, iterations=args.iterations,
+                       epochs=args.epochs, hidden=args.hidden, batch_size=args.batch_size,
+                       lift_epochs=args.lift_epochs, learning_rate=args.learning_rate,
+                       seed=args.seed, expert=expert, lipschitz_f=args.lipschitz)
+        if mode == "auto":
+            options["exhaustive_fits"] = exhaustive_fits
     first = [True]
 
     def warn_labels(problem) -> None:
@@ -585,7 +604,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     if args.refine == "adaptive":
         # the finest lattice must fit the budget as a uniform grid would (its labels, tables, bound)
         fine_model, fine_spec = refined(model, spec, levels[-1])
-        plan_run(fine_model, fine_spec, budget, exhaustive=args.exhaustive, local_actions=args.local_actions,
+        plan_run(fine_model, fine_spec, budget, exhaustive=mode == "exhaustive", local_actions=args.local_actions,
                  hidden=args.hidden, samples=args.mc)
         chosen = adaptive_refine(model, spec, max_cells=args.max_cells, mode=mode, objective=args.objective,
                                  device=args.device, max_memory=args.max_memory, progress=progress,
@@ -594,7 +613,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         chosen = refine_until_certified(
             model, spec, levels, mode=mode, objective=args.objective, device=args.device,
             max_memory=args.max_memory, budget=budget,
-            plan={"exhaustive": args.exhaustive, "local_actions": args.local_actions, "hidden": args.hidden,
+            plan={"exhaustive": mode == "exhaustive", "local_actions": args.local_actions, "hidden": args.hidden,
                   "samples": args.mc},
             progress=progress, phase=reporter.phase, on_problem=warn_labels, **options)
     result, K, model_k = chosen.result, chosen.refine, chosen.model

@@ -163,14 +163,20 @@ def render_run(s: dict) -> str:
         f"  truncation  largest dropped mass {s['max_dropped_mass']:.3g} (counted as failure)",
         f"  threshold   probability >= {s['threshold']:g}: the abstraction's {which} {verdict} it "
         "(a value of the abstraction, not a certificate)",
-        f"  time        {s['seconds']:.2f} s synthesis on {s['device']}",
+        f"  time        {s['seconds']:.2f} s synthesis on {s['device']}"
+        + (f" ({s['kernel_path']} path)" if s["mode"] == "exhaustive" else ""),
     ]
+    if "mode_choice" in s:
+        c = s["mode_choice"]
+        lines.insert(1, f"  mode        --mode auto chose {c['chosen']}: {c['reason']}")
     if s["mode"] == "guided":
         history = ", ".join(f"{r['v_avg']:.4f}" for r in s["rounds"])
         per_round = "V_lo avg" if objective == "robust" else "V_avg"
         agreement = [r["lift_agreement"] for r in s["rounds"] if r["lift_agreement"] is not None]
+        ph = s["guided_phases"]
         lines[-1] = (f"  time        {s['seconds']:.2f} s end to end on {s['device']} "
-                     f"({s['training_seconds']:.2f} s training, {s['synthesis_seconds']:.2f} s synthesis)")
+                     f"(imitation {ph['imitation']:.2f} s, lift {ph['lift']:.2f} s, projection "
+                     f"{ph['projection']:.2f} s, local DP {ph['synthesis']:.2f} s, other {ph['other']:.2f} s)")
         lines += [f"  rounds      {per_round} per round {history}; best round {s['best_round']}; "
                   f"stopped by {s['stopped_by']}"]
         if agreement:

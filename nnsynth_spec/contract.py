@@ -41,6 +41,9 @@ def _obj(properties: dict[str, Any], required: list[str] | None = None) -> dict[
             "additionalProperties": False}
 
 
+_PHASES = _obj({"imitation": _NUM, "lift": _NUM, "projection": _NUM, "synthesis": _NUM})
+
+
 def _run() -> dict[str, Any]:
     """The run's summary: the engine's result, the guided loop's history (guided runs only), the
     certificate's sections and verdict, the paths written, the phases' seconds."""
@@ -61,19 +64,22 @@ def _run() -> dict[str, Any]:
                           "additionalProperties": _NUM},
         "alarms": {"type": "array", "items": _obj({"kind": {"enum": ["unsound", "overclaims"]}, "message": _STR})},
         "total_seconds": _NUM,
+        "mode_choice": _obj({"requested": {"const": "auto"}, "chosen": {"enum": ["exhaustive", "guided"]},
+                             "reason": _STR, "exhaustive_seconds": _null(_NUM), "guided_seconds": _null(_NUM)}),
     }
     guided = {
         "synthesis_seconds": _NUM, "training_seconds": _NUM,
         "rounds": {"type": "array", "items": _obj({"round": _INT, "v_avg": _NUM, "seconds": _NUM,
                                                    "training_seconds": _NUM, "lift_agreement": _null(_NUM),
-                                                   "lift_coverage": _null(_NUM)})},
+                                                   "lift_coverage": _null(_NUM), "phases": _PHASES})},
+        "guided_phases": _obj({**_PHASES["properties"], "other": _NUM}),
         "best_round": _INT, "stopped_by": _STR, "bootstrap": _null(_STR), "lift_target": _NUM,
         "lift_target_met": _BOOL,
         "settings": _obj({"local_actions": _INT, "iterations": _INT, "epochs": _INT, "batch_size": _INT,
                           "learning_rate": _NUM, "seed": _INT, "hidden": {"type": "array", "items": _INT},
                           "lift_epochs": _INT, "expert": _null(_STR)}),
     }
-    return _obj({**common, **guided}, required=list(common))
+    return _obj({**common, **guided}, required=[k for k in common if k != "mode_choice"])
 
 
 def _verify() -> dict[str, Any]:

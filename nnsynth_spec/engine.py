@@ -92,6 +92,7 @@ class SynthesisResult:
     objective: str = "centre"
     weights: np.ndarray | None = None  # init grid cells per source on a non-uniform grid (V_avg's weights)
     kernel_path: str = "gather"  # how the centre expectations were computed: pair gathers or a contraction
+    choice: Any = None  # --mode auto: the choice.Choice that picked this run
 
     @property
     def v_avg(self) -> float:
@@ -120,6 +121,7 @@ class SynthesisResult:
             "max_dropped_mass": self.max_dropped_mass, "max_outside_mass": self.max_outside_mass,
             "seconds": self.seconds, "timings": self.timings, "memory_estimate_bytes": self.memory_estimate,
             "device": self.device, "kernel_path": self.kernel_path,
+            **({} if self.choice is None else {"mode_choice": self.choice.summary()}),
         }
 
 

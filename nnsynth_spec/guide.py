@@ -195,8 +195,16 @@ class Round:
     v_avg: float
     seconds: float
     lift_agreement: float | None  # share of (cell, t, state) where the snapped NN equals Ψ_{k-1}
-    training_seconds: float
+    training_seconds: float  # imitation + lift
     lift_coverage: float | None = None  # share where Ψ_{k-1} lies in the round's candidate window
+    imitation_seconds: float = 0.0  # Update: training on the expert data (round 0: the first imitation)
+    lift_seconds: float = 0.0  # Lift: training on Ψ_{k-1} (round 0: the bootstrap's, without expert data)
+    projection_seconds: float = 0.0  # Project: the network's proposals and their windows
+    synthesis_seconds: float = 0.0  # the local DP (seconds = projection + synthesis)
+
+    def phases(self) -> dict[str, float]:
+        return {"imitation": self.imitation_seconds, "lift": self.lift_seconds,
+                "projection": self.projection_seconds, "synthesis": self.synthesis_seconds}
 
 
 @dataclass
@@ -211,10 +219,18 @@ class GuidedResult:
     bootstrap: str | None
     seconds: float
     settings: dict = field(default_factory=dict)
+    choice: Any = None  # --mode auto: the choice.Choice that picked this run
 
     @property
     def v_avg(self) -> float:
         return self.result.v_avg
+
+    def phases(self) -> dict[str, float]:
+        """Seconds per phase of the whole loop: imitation, lift, projection, synthesis (the local
+        DPs) and the rest (the problem's build, the bootstrap's solve, the margin)."""
+        out = {k: sum(r.phases()[k] for r in self.rounds) for k in ("imitation", "lift", "projection", "synthesis")}
+        out["other"] = max(0.0, self.seconds - sum(out.values()))
+        return out
 
     def summary(self) -> dict:
         """The engine's summary of the best round, with the loop's history (docs/cli.md)."""
@@ -224,8 +240,9 @@ class GuidedResult:
             "training_seconds": sum(r.training_seconds for r in self.rounds),
             "rounds": [{"round": r.index, "v_avg": r.v_avg, "seconds": r.seconds,
                         "training_seconds": r.training_seconds, "lift_agreement": r.lift_agreement,
-                        "lift_coverage": r.lift_coverage}
+                        "lift_coverage": r.lift_coverage, "phases": r.phases()}
                        for r in self.rounds],
+            "guided_phases": self.phases(),
             "best_round": self.best_round, "stopped_by": self.stopped_by, "bootstrap": self.bootstrap,
             "lift_target": LIFT_TARGET,
             "lift_target_met": all(r.lift_agreement is None or r.lift_agreement >= LIFT_TARGET for r in self.rounds),
@@ -236,6 +253,7 @@ class GuidedResult:
                        "unavailable": self.margin.unavailable,
                        "l_tau": self.margin.l_tau, "value": self.margin.value, "vacuous": self.margin.vacuous},
             "settings": self.settings,
+            **({} if self.choice is None else {"mode_choice": self.choice.summary()}),
         })
         return out
 
@@ -346,9 +364,11 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
 
     bootstrap = None
     t0 = time.perf_counter()
+    imitation_s = lift_s = 0.0
     if expert_path is not None:
         data = load_expert(Path(expert_path), model)
         imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd, progress=progress)
+        imitation_s = time.perf_counter() - t0
     else:
         data = None
         factor = _bootstrap_factor(model)
@@ -356,7 +376,9 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         coarse_problem = Problem(coarse_model, coarse_spec, device)
         coarse = synthesize(coarse_model, coarse_spec, "exhaustive", device=device, max_memory=max_memory,
                             problem=coarse_problem, progress=progress)
+        t1 = time.perf_counter()
         lift(net, coarse_problem, coarse.controller, epochs=lift_e, seed=sd, progress=progress)
+        lift_s = time.perf_counter() - t1
         bootstrap = (f"no expert data: the network was bootstrapped from an exhaustive solve on the grid "
                      f"coarsened {factor}x per state dimension ({coarse_model.n_cells} cells)")
     train_s = time.perf_counter() - t0
@@ -372,17 +394,27 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
             t0 = time.perf_counter()
             assert previous is not None  # set by the round before
             agreement = lift(net, problem, previous, epochs=lift_e, seed=sd + k, progress=progress)
+            lift_s = time.perf_counter() - t0
             if data is not None:
                 imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd + k, progress=progress)
             train_s = time.perf_counter() - t0
+            imitation_s = train_s - lift_s
         t0 = time.perf_counter()
         cand, proposal = project(net, problem, I)
         if baseline is not None:
             cand = np.concatenate([cand, _windows_around(baseline, problem, I)], axis=2)
+        if previous is not None:
+            # and the windows around the previous round's actions: that controller stays among the
+            # candidates, so no round is worse than the one before (Bellman's operator is monotone),
+            # however much of it the Lift reproduced
+            cand = np.concatenate([cand, _windows_around(previous, problem, I)], axis=2)
         coverage = None if previous is None else _coverage(previous, cand)
+        t1 = time.perf_counter()
         result = synthesize(model, spec, "local", candidates=cand, preferred=proposal, device=device,
                             max_memory=max_memory, problem=problem, progress=progress, objective=objective)
-        rounds.append(Round(k, result.v_avg, time.perf_counter() - t0, agreement, train_s, coverage))
+        t2 = time.perf_counter()
+        rounds.append(Round(k, result.v_avg, t2 - t0, agreement, train_s, coverage, imitation_s, lift_s,
+                            t1 - t0, t2 - t1))
         progress("round", k + 1, K)
         if best is None or result.v_avg > best.v_avg:
             best, best_round = result, k

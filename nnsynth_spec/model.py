@@ -173,6 +173,7 @@ GUIDE_KEYS: Mapping[str, tuple[str, str]] = {
     "iterations": ("int", "K, a positive whole number of rounds"),
     "learning_rate": ("float", "a positive number, e.g. 1e-3"),
     "seed": ("seed", "a whole number >= 0"),
+    "lift_epochs": ("int", "a positive whole number: the most epochs of a Lift"),
 }
 
 

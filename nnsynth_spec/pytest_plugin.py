@@ -14,7 +14,7 @@ The manifest (paths relative to it)::
     [[check]]
     model = "models/robot2d/robot2d.nnm"
     spec = "models/robot2d/reach-avoid.ltl"
-    mode = "guided"        # or "exhaustive"; default guided
+    mode = "auto"          # or "guided" or "exhaustive"; default auto (the cheaper, as the command line)
     objective = "centre"   # or "robust" (docs/objectives.md); default centre
     refine = "auto"        # the synthesis grid: K, or auto (1, 2, 4, ... until certified); default auto
     mc = 10000             # Monte Carlo trajectories; default 10000
@@ -64,8 +64,8 @@ def _load_manifest(path: Path) -> list[dict[str, Any]]:
                 ([f"unknown keys {', '.join(sorted(unknown))}"] if unknown else [])
                 + ([f"missing {', '.join(sorted(missing))}"] if missing else []))
                 + f" (keys: {', '.join(sorted(KEYS))})")
-        if c.get("mode", "guided") not in ("guided", "exhaustive"):
-            raise pytest.UsageError(f"{path}: check {i + 1}: mode is guided or exhaustive")
+        if c.get("mode", "auto") not in ("auto", "guided", "exhaustive"):
+            raise pytest.UsageError(f"{path}: check {i + 1}: mode is auto, guided or exhaustive")
     return checks
 
 
@@ -160,7 +160,7 @@ class CheckItem(_Item):
         spec = load_spec(self.base / c["spec"], model)
         refine = c.get("refine", "auto")
         levels = auto_levels(model) if refine == "auto" else [int(refine)]
-        chosen = refine_until_certified(model, spec, levels, mode=c.get("mode", "guided"),
+        chosen = refine_until_certified(model, spec, levels, mode=c.get("mode", "auto"),
                                         objective=c.get("objective", "centre"))
         cert = certify(chosen, samples=int(c.get("mc", 10_000)))
         if not cert.certified:

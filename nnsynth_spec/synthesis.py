@@ -16,7 +16,9 @@ from .model import Model
 from .product_abstraction import ProductAbstraction
 from .spec import Spec
 
-MODES = ("guided", "exhaustive", "local")
+MODES = ("auto", "guided", "exhaustive", "local")
+GUIDED_OPTIONS = ("local_actions", "iterations", "epochs", "hidden", "batch_size", "learning_rate", "seed",
+                  "expert", "lift_epochs", "stopping_rule", "lipschitz_f", "baseline")
 
 
 def synthesize(model: Model, spec: Spec, mode: str = "guided", **options: Any) -> SynthesisResult | GuidedResult:
@@ -24,12 +26,49 @@ def synthesize(model: Model, spec: Spec, mode: str = "guided", **options: Any) -
     batch_size, learning_rate, seed, expert, lift_epochs, stopping_rule, device, max_memory,
     progress), returning a :class:`~nnsynth_spec.guide.GuidedResult`. ``"exhaustive"`` and
     ``"local"`` (with ``candidates``) run the engine's DP directly and return a
-    :class:`~nnsynth_spec.engine.SynthesisResult`."""
+    :class:`~nnsynth_spec.engine.SynthesisResult`. ``"auto"`` runs the one
+    :func:`~nnsynth_spec.choice.choose` estimates cheaper (``exhaustive_fits=False``: the exhaustive
+    DP does not fit the memory budget) and records the choice on the result (``choice``)."""
+    if mode == "auto":
+        from .bellman import Problem
+        from .choice import choose
+        from .limits import supported
+
+        fits = options.pop("exhaustive_fits", None)
+        if fits is None:  # the exhaustive DP within the budget the run has (as the command line plans it)
+            fits = supported(model, spec, "exhaustive", budget=options.get("max_memory")).ok
+        problem = options.get("problem") or Problem(model, spec, options.get("device", "cpu"))
+        options["problem"] = problem
+        choice = choose(problem, guided_settings(model, options), fits)
+        if choice.chosen == "exhaustive":
+            result: SynthesisResult | GuidedResult = solve(
+                model, spec, "exhaustive", **{k: v for k, v in options.items() if k not in GUIDED_OPTIONS})
+        else:
+            result = guided_synthesis(model, spec, **options)
+        result.choice = choice
+        return result
     if mode == "guided":
         return guided_synthesis(model, spec, **options)
     if mode in ("exhaustive", "local"):
         return solve(model, spec, mode, **options)
     raise ValueError(f"synthesize: mode must be one of {', '.join(MODES)}, not {mode!r}")
+
+
+def guided_settings(model: Model, options: dict[str, Any]) -> dict[str, Any]:
+    """The guided loop's settings as it would run them: the options given, else the model's guide
+    block, else the defaults; with the expert file's row count (None without one)."""
+    out = {key: options.get(key) if options.get(key) is not None else model.guide_setting(key)
+           for key in ("local_actions", "iterations", "epochs", "hidden", "batch_size", "lift_epochs", "expert")}
+    expert = out.pop("expert")
+    rows = None
+    if expert is not None:
+        try:
+            with open(expert, "rb") as fh:
+                rows = max(0, sum(1 for _ in fh) - 1)  # the header line
+        except OSError:
+            rows = None  # the loop itself reports the file
+    out["expert_rows"] = rows
+    return out
 
 
 def best_of(result: SynthesisResult | GuidedResult) -> SynthesisResult:

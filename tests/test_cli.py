@@ -156,17 +156,36 @@ def test_run_table_and_exit_1_below_threshold(tmp_path):
     assert "exhaustive synthesis" in out and "does NOT meet" in out
 
 
-def test_run_guided_is_the_default(tmp_path):
+def test_run_auto_is_the_default_and_says_what_it_chose(tmp_path):
     import json
 
     model, spec = _tiny(tmp_path)
-    code, out, err = run(str(model), str(spec), "--json", "--iterations", "2", "--local-actions", "2",
-                         "--batch-size", "64", "--epochs", "5", "--seed", "3")
+    code, out, err = run(str(model), str(spec), "--json", "--mc", "0", "--no-report")
+    assert code in (0, 1), err
+    s = json.loads(out)
+    choice = s["mode_choice"]
+    assert choice["requested"] == "auto" and choice["chosen"] == s["mode"] == "exhaustive"
+    assert choice["exhaustive_seconds"] < choice["guided_seconds"] and "estimated" in choice["reason"]
+    code, table, _ = run(str(model), str(spec), "--mc", "0", "--no-report")
+    assert "--mode auto chose exhaustive" in table
+    code, _, err = run(str(model), str(spec), "--exhaustive", "--mode", "guided")
+    assert code == 2 and "contradicts" in err
+
+
+def test_run_guided(tmp_path):
+    import json
+
+    model, spec = _tiny(tmp_path)
+    code, out, err = run(str(model), str(spec), "--mode", "guided", "--json", "--iterations", "2",
+                         "--local-actions", "2", "--batch-size", "64", "--epochs", "5", "--seed", "3")
     assert code == 0, err
     s = json.loads(out)
     assert s["mode"] == "guided" and s["actions_per_cell"] == 2 and len(s["rounds"]) <= 2
     assert "coarsened" in s["bootstrap"] and s["margin"]["value"] > 0
-    code, table, _ = run(str(model), str(spec), "--iterations", "1", "--local-actions", "2", "--epochs", "5")
+    assert "mode_choice" not in s and set(s["guided_phases"]) == {"imitation", "lift", "projection", "synthesis",
+                                                                   "other"}
+    code, table, _ = run(str(model), str(spec), "--mode", "guided", "--iterations", "1", "--local-actions", "2",
+                         "--epochs", "5")
     assert "guided synthesis" in table and "margin" in table and "bootstrapped" in table
 
 

@@ -92,7 +92,8 @@ def test_cli_export_of_a_certificate(tmp_path):
     mp.write_text(LINE)
     sp.write_text(LINE_SPEC)
     err = io.StringIO()
-    assert main([str(mp), str(sp), "--out", str(tmp_path / "c"), "--mc", "200", "--no-report", "--iterations", "1",
+    assert main([str(mp), str(sp), "--mode", "guided", "--out", str(tmp_path / "c"), "--mc", "200", "--no-report",
+                 "--iterations", "1",
                  "--local-actions", "2", "--epochs", "3"], out=io.StringIO(), err=err) in (0, 1)
     cert = tmp_path / "c" / "certificate.json"
     for actions, kind in (("controller", "DTMC"), ("guided", "MDP"), ("all", "MDP")):

@@ -169,7 +169,9 @@ def test_guided_with_several_live_states_per_layer():
                        "probability >= 0.1\n", m)
     g = guided_synthesis(m, s, local_actions=2, iterations=2, epochs=5, lift_epochs=5, seed=1)
     assert max(len(layer) for layer in g.result.layers) > 1
-    assert g.result.actions_per_cell == 2 * max(len(layer) for layer in g.result.layers[:-1])
+    per_round = 2 * max(len(layer) for layer in g.result.layers[:-1])  # I^m per live state of the widest layer
+    # round 0 the network's windows; later rounds also the windows around the previous controller
+    assert g.result.actions_per_cell == (per_round if g.best_round == 0 else 2 * per_round)
     exhaustive = synthesize(m, s)
     assert np.all(g.result.v_init <= exhaustive.v_init + 1e-12)
 
