@@ -514,6 +514,15 @@ def _direct(problem: Problem, taken: list[str], operands: list[torch.Tensor], ta
     b = torch.einsum(f"{ty}->{''.join(beta + summed + my)}", y).reshape(n_beta, nk, size(my))
     out = _buffer(problem, "direct", [sizes.get(c, 1) for c in target], x)
     flat = out.view(-1)
+    s_b = collapsed(beta)
+    if s_b is not None:  # the batch evenly strided too: one batched product into one strided view
+        if s_y == 1:
+            view = flat.as_strided((n_beta, size(mx), size(my)), (s_b, s_x if size(mx) > 1 else size(my), 1))
+            torch.bmm(a, b, out=view)
+        else:
+            view = flat.as_strided((n_beta, size(my), size(mx)), (s_b, s_y if size(my) > 1 else size(mx), 1))
+            torch.bmm(b.transpose(1, 2), a.transpose(1, 2), out=view)
+        return out
     dims = [sizes.get(c, 1) for c in beta]
     for k in range(n_beta):
         offset, rest = 0, k
