@@ -392,6 +392,10 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
     p.add_argument("--junit", metavar="FILE", help="write the verdicts as JUnit XML (docs/ci.md)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
+    p.add_argument("--workers", type=_positive, metavar="N", help="shard the synthesis over N worker processes "
+                   "of a local Ray cluster started for the run (nnsynth[ray]; docs/cluster.md)")
+    p.add_argument("--ray", metavar="ADDRESS", help="shard the synthesis over the Ray cluster at ADDRESS "
+                   "(auto: the one `ray start` started on this machine), --workers actors (default: its CPUs)")
     p.add_argument("--max-memory", metavar="SIZE", type=parse_size,
                    help="memory budget, e.g. 8G or 512M (default: half of the available memory)")
     p.add_argument("-q", "--quiet", action="store_true",
@@ -530,6 +534,30 @@ def _junit_error(args: argparse.Namespace, message: str) -> None:
             pass
 
 
+def _synthesise(args: argparse.Namespace, model: Model, spec: Spec, mode: str, levels: list[int], budget: int,
+                options: dict, reporter, warn_labels):
+    """The synthesis on the grid the certificate needs: --refine adaptive or the uniform levels."""
+    from .abstraction import refined
+    from .limits import plan_run
+    from .refinement import adaptive_refine, refine_until_certified
+
+    progress = reporter.progress
+    if args.refine == "adaptive":
+        # the finest lattice must fit the budget as a uniform grid would (its labels, tables, bound)
+        fine_model, fine_spec = refined(model, spec, levels[-1])
+        plan_run(fine_model, fine_spec, budget, exhaustive=mode == "exhaustive", local_actions=args.local_actions,
+                 hidden=args.hidden, samples=args.mc)
+        return adaptive_refine(model, spec, max_cells=args.max_cells, mode=mode, objective=args.objective,
+                               device=args.device, max_memory=args.max_memory, progress=progress,
+                               phase=reporter.phase, on_problem=warn_labels, **options)
+    return refine_until_certified(
+        model, spec, levels, mode=mode, objective=args.objective, device=args.device,
+        max_memory=args.max_memory, budget=budget,
+        plan={"exhaustive": mode == "exhaustive", "local_actions": args.local_actions, "hidden": args.hidden,
+              "samples": args.mc},
+        progress=progress, phase=reporter.phase, on_problem=warn_labels, **options)
+
+
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     from .files import atomic_write_text
     from .limits import auto_levels, default_memory_budget, plan_run
@@ -572,11 +600,9 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     # a mistake in them is reported at once
     _preload(args, False)
     _check_device(args.device)
-    from .abstraction import refined
     from .certificate import certify, write
     from .console import render_run, render_summary, verdict_line
     from .document import to_json
-    from .refinement import adaptive_refine, refine_until_certified
     from .verdicts import monte_carlo_alarms
 
     if model.error is not None:
@@ -601,21 +627,21 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
             _print_warnings(problem.labelling.warnings, err)  # unaligned regions, once
             first[0] = False
 
-    if args.refine == "adaptive":
-        # the finest lattice must fit the budget as a uniform grid would (its labels, tables, bound)
-        fine_model, fine_spec = refined(model, spec, levels[-1])
-        plan_run(fine_model, fine_spec, budget, exhaustive=mode == "exhaustive", local_actions=args.local_actions,
-                 hidden=args.hidden, samples=args.mc)
-        chosen = adaptive_refine(model, spec, max_cells=args.max_cells, mode=mode, objective=args.objective,
-                                 device=args.device, max_memory=args.max_memory, progress=progress,
-                                 phase=reporter.phase, on_problem=warn_labels, **options)
-    else:
-        chosen = refine_until_certified(
-            model, spec, levels, mode=mode, objective=args.objective, device=args.device,
-            max_memory=args.max_memory, budget=budget,
-            plan={"exhaustive": mode == "exhaustive", "local_actions": args.local_actions, "hidden": args.hidden,
-                  "samples": args.mc},
-            progress=progress, phase=reporter.phase, on_problem=warn_labels, **options)
+    cluster = None
+    if args.workers is not None or args.ray is not None:
+        if args.objective != "centre":
+            raise UsageError("the robust objective does not run on a cluster yet",
+                             hint="drop --workers/--ray, or use --objective centre")
+        from .cluster import Cluster
+
+        with reporter.phase("Ray cluster"):
+            cluster = Cluster(args.workers, args.ray).__enter__()
+        options["cluster"] = cluster
+    try:
+        chosen = _synthesise(args, model, spec, mode, levels, budget, options, reporter, warn_labels)
+    finally:
+        if cluster is not None:
+            cluster.close()  # Ctrl-C included: the cluster goes down with the run
     result, K, model_k = chosen.result, chosen.refine, chosen.model
     with reporter.phase("certificate (margin, Monte Carlo)"):
         cert = certify(chosen, samples=args.mc, seed=args.mc_seed, lipschitz_f=args.lipschitz, progress=progress)

@@ -474,6 +474,18 @@ def maximise(problem: Problem, values: torch.Tensor, first: tuple[int, int] | No
     return grid_best, flat_arg
 
 
+def _collapsed(group: list[str], stride: dict[str, int], sizes: dict[str, int]) -> int | None:
+    """The stride of a group of labels taken as one index (1 for an empty group); None where they
+    are not evenly strided."""
+    real = [c for c in group if sizes.get(c, 1) > 1]
+    if not real:
+        return 1
+    for a, b in zip(real, real[1:]):
+        if stride[a] != stride[b] * sizes[b]:
+            return None
+    return stride[real[-1]]
+
+
 def _direct(problem: Problem, taken: list[str], operands: list[torch.Tensor], target: str, sizes: dict[str, int]
             ) -> torch.Tensor | None:
     """One pairwise product written straight into a contiguous tensor of the labels ``target``, in
@@ -493,14 +505,7 @@ def _direct(problem: Problem, taken: list[str], operands: list[torch.Tensor], ta
         acc *= sizes.get(c, 1)
 
     def collapsed(group: list[str]) -> int | None:
-        """The stride of the group as one index (1 for an empty group); None if not even."""
-        real = [c for c in group if sizes.get(c, 1) > 1]
-        if not real:
-            return 1
-        for a, b in zip(real, real[1:]):
-            if stride[a] != stride[b] * sizes[b]:
-                return None
-        return stride[real[-1]]
+        return _collapsed(group, stride, sizes)
 
     def size(group: list[str]) -> int:
         return math.prod(sizes.get(c, 1) for c in group)

@@ -138,6 +138,10 @@ class _Run(Recursion):
         self.use_cache = False
         self.prune = True  # the robust maximisation by branch and bound (False: every pair exactly)
         self._first_chunk = 0  # the contraction path: points of the first input per contraction
+        # the shard this run computes (nnsynth_spec.cluster): its cells on the gather path, its points
+        # of the first input on the contraction path; None: all of them
+        self.cells: tuple[int, int] | None = None
+        self.first: tuple[int, int] | None = None
         self.pruned_evaluated = 0  # pairs the pruned maximisation evaluated exactly, of
         self.pruned_total = 0
 
@@ -326,19 +330,20 @@ class _Run(Recursion):
         arg = torch.empty((S, N), dtype=torch.int64, device=p.device)
         first_live = max(t for t in range(p.spec.horizon) if p.product.layers[t])
         total = p.input_counts[0] if p.input_counts else 1
+        start, stop = self.first if self.first is not None else (0, total)
         if t == first_live:  # the masses the truncation drops and the box loses, of every pair once
             t0 = time.perf_counter()
             step = mass_chunk(p, CONTRACTION_BYTES)
-            for lo in range(0, total, step):
-                dropped, outside = pair_masses(p, (lo, min(total, lo + step)))
+            for lo in range(start, stop, step):
+                dropped, outside = pair_masses(p, (lo, min(stop, lo + step)))
                 self.max_dropped = max(self.max_dropped, dropped)
                 self.max_outside = max(self.max_outside, outside)
             self.timings["kernel"] += time.perf_counter() - t0
         rest = A // total  # actions per point of the first input (C order: the first input varies slowest)
         for s in range(S):
             best[s] = -math.inf
-            for lo in range(0, total, self._first_chunk):
-                hi = min(total, lo + self._first_chunk)
+            for lo in range(start, stop, self._first_chunk):
+                hi = min(stop, lo + self._first_chunk)
                 fused = maximise(p, stage.W[s], (lo, hi), self.timings)  # the first maximum within the chunk
                 if fused is None:  # no layout keeps a cell's actions together: the values whole
                     t1 = time.perf_counter()
@@ -370,8 +375,9 @@ class _Run(Recursion):
         cells_per_chunk = max(1, self._pair_chunk("centre" if objective == "centre" else "interval") // K)
         # the recursion runs backwards: the last layer with a live state comes first
         first_live = max(t for t in range(p.spec.horizon) if p.product.layers[t])
-        for lo in range(0, N, cells_per_chunk):
-            hi = min(N, lo + cells_per_chunk)
+        c_lo, c_hi = self.cells if self.cells is not None else (0, N)
+        for lo in range(c_lo, c_hi, cells_per_chunk):
+            hi = min(c_hi, lo + cells_per_chunk)
             cells = torch.arange(lo, hi, device=p.device)
             if candidates is None:
                 acts = torch.arange(A, device=p.device).repeat(hi - lo)
@@ -496,7 +502,7 @@ class _Run(Recursion):
 def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates: np.ndarray | None = None,
                preferred: np.ndarray | None = None, device: str = "cpu", max_memory: int | None = None,
                progress: Progress | None = None, problem: Problem | None = None,
-               objective: str = "centre") -> SynthesisResult:
+               objective: str = "centre", cluster: Any = None) -> SynthesisResult:
     """Synthesize a controller by the DP on the product.
 
     ``mode="exhaustive"`` searches every input grid point; ``mode="local"`` searches ``candidates``,
@@ -506,7 +512,8 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
     ``TIE_TOLERANCE`` (the NN's proposal, so that the controller stays learnable). ``objective``:
     ``"centre"`` maximises V (the paper's method), ``"robust"`` the sound bound V_lo
     (docs/objectives.md). ``max_memory`` is the budget in bytes (default: half of the available
-    memory). Pass a ``problem`` (from :class:`Problem`) to reuse its transition cache across calls.
+    memory). Pass a ``problem`` (from :class:`Problem`) to reuse its transition cache across calls,
+    and a ``cluster`` (an open :class:`~nnsynth_spec.cluster.Cluster`) to shard each step over Ray.
     """
     if mode not in MODES:
         raise ValueError(f"synthesize: mode must be one of {', '.join(MODES)}, not {mode!r}")
@@ -535,7 +542,12 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
                              f"cells={problem.n_cells})")
         if not bool((cand[:, None, :, :] == pref[:, :, :, None]).any(dim=3).all()):
             raise ValueError("synthesize: every preferred action must be among its cell's candidates")
-    result = _Run(problem, max_memory, progress).solve(cand, mode, pref, objective)
+    if cluster is not None:  # each step's maximisation sharded over a Ray cluster (nnsynth_spec.cluster)
+        from .cluster import ShardedRun
+
+        result = ShardedRun(problem, max_memory, progress, cluster).solve(cand, mode, pref, objective)
+    else:
+        result = _Run(problem, max_memory, progress).solve(cand, mode, pref, objective)
     if cand is not None:
         result.candidates = cand.cpu().numpy()
     return result

@@ -318,7 +318,8 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                      lift_epochs: int | None = None, stopping_rule: StoppingRule | None = None,
                      device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
                      problem: Problem | None = None, lipschitz_f: float | None = None,
-                     objective: str = "centre", baseline: Sequence[np.ndarray] | None = None) -> GuidedResult:
+                     objective: str = "centre", baseline: Sequence[np.ndarray] | None = None,
+                     cluster: Any = None) -> GuidedResult:
     """The NNSynth loop (Long: Algorithm 1 step by step, the bootstrap, then Project-by-Synth, Lift
     and Update per round, kept in one function so that it reads as the paper's listing). Settings
     default to the model's guide block, then to DEFAULTS. With the
@@ -411,7 +412,8 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         coverage = None if previous is None else _coverage(previous, cand)
         t1 = time.perf_counter()
         result = synthesize(model, spec, "local", candidates=cand, preferred=proposal, device=device,
-                            max_memory=max_memory, problem=problem, progress=progress, objective=objective)
+                            max_memory=max_memory, problem=problem, progress=progress, objective=objective,
+                            cluster=cluster)
         t2 = time.perf_counter()
         rounds.append(Round(k, result.v_avg, t2 - t0, agreement, train_s, coverage, imitation_s, lift_s,
                             t1 - t0, t2 - t1))

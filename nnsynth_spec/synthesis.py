@@ -18,7 +18,7 @@ from .spec import Spec
 
 MODES = ("auto", "guided", "exhaustive", "local")
 GUIDED_OPTIONS = ("local_actions", "iterations", "epochs", "hidden", "batch_size", "learning_rate", "seed",
-                  "expert", "lift_epochs", "stopping_rule", "lipschitz_f", "baseline")
+                  "expert", "lift_epochs", "stopping_rule", "lipschitz_f", "baseline")  # cluster goes to both
 
 
 def synthesize(model: Model, spec: Spec, mode: str = "guided", **options: Any) -> SynthesisResult | GuidedResult:

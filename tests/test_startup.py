@@ -52,3 +52,15 @@ def test_the_cli_module_imports_quickly_without_torch():
     shared CI machines; what it guards is the heavy imports coming back."""
     got = min((_probe("--version") for _ in range(3)), key=lambda g: g["import_seconds"])
     assert got["heavy"] == [] and got["import_seconds"] < 1.5, got
+
+
+def test_a_run_without_workers_imports_no_ray(tmp_path):
+    """--workers and --ray are the only ways in: a whole run (synthesis, bound, certificate) without
+    them never imports Ray."""
+    probe = PROBE.replace("%r" % (HEAVY,), "('ray',)")
+    folder = MODELS / "double-integrator"
+    model, spec = folder / "double-integrator.nnm", folder / "reach-avoid.ltl"
+    done = subprocess.run([sys.executable, "-c", probe, str(model), str(spec), "--mc", "0", "--no-report",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
+    got = json.loads(done.stdout.splitlines()[-1])
+    assert got["code"] in (0, 1) and got["heavy"] == [], got

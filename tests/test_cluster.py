@@ -1,0 +1,87 @@
+"""The DP sharded over a local 2-worker Ray cluster (nnsynth_spec/cluster.py) gives the in-process
+engine's values and controllers: bit for bit where the shards are the engine's own chunks and cells."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nnsynth_spec import load_model, load_spec
+from nnsynth_spec.engine import Problem, synthesize, window_candidates
+
+from .conftest import MODELS
+
+ray = pytest.importorskip("ray")
+
+CASES = [("robot2d", "reach-avoid.ltl"), ("double-integrator", "reach-avoid.ltl"), ("duffing", "stay.ltl"),
+         ("robot2d-gp", "reach-avoid.ltl"), ("room5d", "safety.ltl")]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from nnsynth_spec.cluster import Cluster
+
+    with Cluster(workers=2) as c:
+        yield c
+    assert not ray.is_initialized()  # the cluster went down with the context
+
+
+@pytest.mark.parametrize("name, spec_file", CASES)
+def test_two_workers_give_the_in_process_values_and_controller(cluster, name, spec_file):
+    model = load_model(MODELS / name / f"{name}.nnm")
+    if model.error is not None:
+        from nnsynth_spec.gp import fitted
+
+        model = fitted(model)
+    spec = load_spec(MODELS / name / spec_file, model)
+    p = Problem(model, spec, "cpu")
+    here = synthesize(model, spec, problem=p)
+    there = synthesize(model, spec, problem=p, cluster=cluster)
+    assert there.kernel_path == here.kernel_path and there.timings["workers"] == 2
+    assert max(float(abs(a - b).max()) for a, b in zip(here.values, there.values)) <= 1e-12
+    assert all(np.array_equal(a, b) for a, b in zip(here.controller, there.controller))
+    assert (there.max_dropped_mass, there.max_outside_mass) == (here.max_dropped_mass, here.max_outside_mass)
+    # a local search (the guided loop's DPs), sharded by cells
+    centre = np.stack([c[0] if c.shape[0] else np.zeros(model.n_cells, dtype=np.int64) for c in here.controller])
+    cand = window_candidates(model.input_counts, centre, 2)
+    a = synthesize(model, spec, "local", candidates=cand, problem=p)
+    b = synthesize(model, spec, "local", candidates=cand, problem=p, cluster=cluster)
+    assert all(np.array_equal(x, y) for x, y in zip(a.values, b.values))
+    assert all(np.array_equal(x, y) for x, y in zip(a.controller, b.controller))
+
+
+def test_the_robust_objective_is_refused_on_a_cluster(cluster):
+    from nnsynth_spec.diagnostics import UsageError
+
+    model = load_model(MODELS / "double-integrator" / "double-integrator.nnm")
+    spec = load_spec(MODELS / "double-integrator" / "reach-avoid.ltl", model)
+    with pytest.raises(UsageError, match="robust"):
+        synthesize(model, spec, objective="robust", cluster=cluster)
+
+
+def test_the_command_line_shards_with_workers(cluster, tmp_path):
+    import io
+    import json
+
+    from nnsynth_spec.cli import main
+
+    model, spec = MODELS / "robot2d" / "robot2d.nnm", MODELS / "robot2d" / "reach-avoid.ltl"
+    cluster._release()  # the fixture's workers hold both CPUs: the run's own need them
+    runs = []
+    for extra in ([], ["--workers", "2"]):
+        out = io.StringIO()
+        code = main([str(model), str(spec), "--mode", "exhaustive", "--mc", "0", "--no-report", "--json",
+                     "--out", str(tmp_path / str(len(extra))), *extra], out=out, err=io.StringIO())
+        assert code == 0
+        runs.append(json.loads(out.getvalue()))
+    assert "workers" not in runs[0]["timings"] and runs[1]["timings"]["workers"] == 2
+    assert runs[0]["v_avg"] == runs[1]["v_avg"] and runs[0]["v_lo_avg"] == runs[1]["v_lo_avg"]
+    assert ray.is_initialized()  # a cluster it joined (the fixture's) stays up
+    err = io.StringIO()
+    assert main([str(model), str(spec), "--workers", "2", "--objective", "robust"], out=io.StringIO(), err=err) == 2
+    assert "robust objective does not run on a cluster" in err.getvalue()
+    cluster.actors(Problem(load_model(model), load_spec(spec, load_model(model)), "cpu"))  # holds both CPUs again
+    err = io.StringIO()
+    assert main([str(model), str(spec), "--workers", "1", "--mc", "0", "--no-report", "--out", str(tmp_path / "x")],
+                out=io.StringIO(), err=err) == 2  # no free CPU: a clear error (E609), never a wait
+    assert "E609" in err.getvalue() and "free CPUs" in err.getvalue()
