@@ -618,8 +618,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
                        epochs=args.epochs, hidden=args.hidden, batch_size=args.batch_size,
                        lift_epochs=args.lift_epochs, learning_rate=args.learning_rate,
                        seed=args.seed, expert=expert, lipschitz_f=args.lipschitz)
-        if mode == "auto":
-            options["exhaustive_fits"] = exhaustive_fits
+        # auto: whether the exhaustive DP fits is asked again on each grid --refine tries (synthesis.py)
     first = [True]
 
     def warn_labels(problem) -> None:

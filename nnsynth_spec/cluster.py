@@ -25,6 +25,8 @@ from .bellman import Problem, Progress
 from .diagnostics import ResourceError, UsageError
 from .engine import CONTRACTION_BYTES, SynthesisResult, _Run  # noqa: F401 - the run the shards share
 
+RESTARTS = 3  # how often Ray restarts a worker that died, and the run retries its step
+
 
 class Cluster:
     """A Ray cluster to shard the DP over: ``workers`` local worker processes (Ray started here and
@@ -38,6 +40,7 @@ class Cluster:
         self.started = False
         self._actors: list[Any] = []
         self._problem: Problem | None = None
+        self.loaded: tuple[Any, Any, str] | None = None  # the problem's object refs and device
 
     def __enter__(self) -> "Cluster":
         try:
@@ -86,11 +89,12 @@ class Cluster:
             if free < wanted:  # an actor without a CPU would wait for one forever
                 raise ResourceError(f"the Ray cluster has {free:g} free CPUs for {wanted} workers",
                                     code="E609", hint="ask for fewer --workers, or free the cluster's CPUs")
-            worker = ray.remote(num_cpus=1)(ShardWorker)
+            # an actor that dies is restarted by Ray (empty): the run gives it its problem and shard again
+            worker = ray.remote(num_cpus=1, max_restarts=RESTARTS)(ShardWorker)
             self._actors = [worker.remote() for _ in range(wanted)]
         if self._problem is not problem:
-            model, spec = ray.put(problem.model), ray.put(problem.spec)
-            ray.get([a.load.remote(model, spec, str(problem.device)) for a in self._actors])
+            self.loaded = (ray.put(problem.model), ray.put(problem.spec), str(problem.device))
+            ray.get([a.load.remote(*self.loaded) for a in self._actors])
             self._problem = problem
         return self._actors
 
@@ -132,8 +136,10 @@ class ShardWorker:
                 p.cache.add(p.cache.missing(ids), run._pair_chunk())
                 run.use_cache = True
 
-    def step(self, t: int, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The shard's (best, arg) of step t for the landing values ``values`` (S, N)."""
+    def step(self, t: int, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """The shard's (best, arg) of step t for the landing values ``values`` (S, N), and the
+        largest dropped and outside masses it has seen (the driver keeps them: a restarted worker
+        starts from none)."""
         assert self.run is not None and self.problem is not None, "prepare comes first"
         W = torch.as_tensor(np.array(values), device=self.problem.device)
         stage = self.run.stage(W, "centre")
@@ -141,7 +147,7 @@ class ShardWorker:
         if not self.run.contract:
             lo, hi = self.shard
             best, arg = best[:, lo:hi], arg[:, lo:hi]
-        return best.cpu().numpy(), arg.cpu().numpy()
+        return best.cpu().numpy(), arg.cpu().numpy(), self.run.max_dropped, self.run.max_outside
 
     def finish(self) -> tuple[float, float, dict[str, float]]:
         assert self.run is not None, "prepare comes first"
@@ -183,6 +189,24 @@ class ShardedRun(_Run):
         per = -(-N // n)
         return [(i * per, min(N, (i + 1) * per)) for i in range(n) if i * per < N], self._first_chunk
 
+    def _recover(self, actor: Any, settings: tuple, t: int, values: Any) -> tuple:
+        """Step t of a worker that died, on the worker Ray restarted in its place: its problem and
+        shard again, then the step (the layers before it are the driver's: nothing else is lost)."""
+        import ray
+
+        for attempt in range(RESTARTS):
+            try:
+                assert self.cluster.loaded is not None, "actors() loads the problem first"
+                ray.get(actor.load.remote(*self.cluster.loaded))
+                ray.get(actor.prepare.remote(*settings))
+                part = ray.get(actor.step.remote(t, values))
+                self.timings["restarts"] = self.timings.get("restarts", 0.0) + 1
+                return part
+            except ray.exceptions.RayActorError:
+                time.sleep(0.5 * (attempt + 1))  # while Ray restarts it
+        raise ResourceError(f"a Ray worker died at time step {t} and could not be restarted "
+                            f"({RESTARTS} tries)", code="E609", hint="check the cluster's nodes (ray status)")
+
     def solve(self, candidates: torch.Tensor | None, mode: str, preferred: torch.Tensor | None = None,
               objective: str = "centre") -> SynthesisResult:
         import ray
@@ -200,10 +224,20 @@ class ShardedRun(_Run):
         actors = actors[:len(shards)]
         cand = None if candidates is None else ray.put(candidates.cpu().numpy())
         pref = None if preferred is None else ray.put(preferred.cpu().numpy())
-        ray.get([a.prepare.remote(self.contract, chunk, s, self.budget, cand, pref) for a, s in zip(actors, shards)])
+        settings = [(self.contract, chunk, s, self.budget, cand, pref) for s in shards]
+        ray.get([a.prepare.remote(*x) for a, x in zip(actors, settings)])
+
         def step(t: int, stage: Any) -> tuple[torch.Tensor, torch.Tensor]:
             ref = ray.put(stage.W.cpu().numpy())
-            parts = ray.get([a.step.remote(t, ref) for a in actors])
+            futures = [a.step.remote(t, ref) for a in actors]
+            parts = []
+            for a, future, x in zip(actors, futures, settings):
+                try:
+                    part = ray.get(future)
+                except ray.exceptions.RayActorError:  # it died: restarted, it computes this step again
+                    part = self._recover(a, x, t, ref)
+                self.max_dropped, self.max_outside = max(self.max_dropped, part[2]), max(self.max_outside, part[3])
+                parts.append(part[:2])
             if not self.contract:
                 return (torch.tensor(np.concatenate([b for b, _ in parts], axis=1), device=p.device),
                         torch.tensor(np.concatenate([i for _, i in parts], axis=1), device=p.device))

@@ -85,3 +85,24 @@ def test_the_command_line_shards_with_workers(cluster, tmp_path):
     assert main([str(model), str(spec), "--workers", "1", "--mc", "0", "--no-report", "--out", str(tmp_path / "x")],
                 out=io.StringIO(), err=err) == 2  # no free CPU: a clear error (E609), never a wait
     assert "E609" in err.getvalue() and "free CPUs" in err.getvalue()
+
+
+def test_a_worker_killed_mid_run_is_restarted_and_its_shard_recomputed(cluster):
+    """One worker killed after the third time step: Ray restarts it, the run gives it its problem
+    and shard again and recomputes that step; values and controller stay the in-process ones."""
+    model = load_model(MODELS / "robot2d" / "robot2d.nnm")
+    spec = load_spec(MODELS / "robot2d" / "reach-avoid.ltl", model)
+    p = Problem(model, spec, "cpu")
+    here = synthesize(model, spec, problem=p)
+    killed = []
+
+    def progress(what, done, total):
+        if what == "time step" and done == 3 and not killed:
+            ray.kill(cluster.actors(p)[0], no_restart=False)
+            killed.append(done)
+
+    there = synthesize(model, spec, problem=p, cluster=cluster, progress=progress)
+    assert killed and there.timings["restarts"] >= 1
+    assert all(np.array_equal(a, b) for a, b in zip(here.values, there.values))
+    assert all(np.array_equal(a, b) for a, b in zip(here.controller, there.controller))
+    assert (there.max_dropped_mass, there.max_outside_mass) == (here.max_dropped_mass, here.max_outside_mass)
