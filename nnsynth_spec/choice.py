@@ -68,13 +68,12 @@ def _window_reads(problem: Problem) -> int:
 
 def exhaustive_seconds(problem: Problem) -> tuple[float, str]:
     """The exhaustive DP's estimated seconds and the path it would take."""
-    from .contraction import _path, kernel_elements
+    from .contraction import _path, pays
 
     steps = _steps(problem)
     pairs = problem.n_cells * problem.n_actions
     path = _path(problem)
-    reads = pairs * math.prod(int(problem.window.width[i]) for i in range(len(problem.model.states)))
-    if path is not None and path.macs <= reads and 8 * kernel_elements(problem) <= 512 << 20:
+    if path is not None and pays(problem):  # the engine's own rule
         coupled = all(set(t.input_dims) == set(range(len(problem.model.inputs))) for t in problem.dim_tables or [])
         rate = COUPLED_FLOPS if coupled and len(problem.model.inputs) > 1 else CONTRACTION_FLOPS
         seconds = (2 * path.macs * steps / rate + pairs * steps / MAXIMUM_ELEMENTS

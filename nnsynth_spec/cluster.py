@@ -23,7 +23,7 @@ import torch
 
 from .bellman import Problem, Progress
 from .diagnostics import ResourceError, UsageError
-from .engine import CONTRACTION_BYTES, SynthesisResult, _Run  # noqa: F401 - the run the shards share
+from .engine import SynthesisResult, _Run
 
 RESTARTS = 3  # how often Ray restarts a worker that died, and the run retries its step
 

@@ -166,6 +166,17 @@ def contraction_cost(problem: Problem) -> tuple[int, int] | None:
     return path.macs, problem.n_cells * problem.n_actions * window
 
 
+KERNEL_BYTES = 512 << 20  # the most the dense kernels may hold (a banded window on a long axis: far more)
+
+
+def pays(problem: Problem) -> bool:
+    """Whether the exhaustive DP takes the contraction: it applies, costs fewer multiply-adds along its
+    path than the pair gathers read elements, and its dense kernels fit KERNEL_BYTES (the engine then
+    sizes its chunks to the budget; choice.py estimates the same path)."""
+    cost = contraction_cost(problem)
+    return cost is not None and cost[0] <= cost[1] and 8 * kernel_elements(problem) <= KERNEL_BYTES
+
+
 def kernel_elements(problem: Problem) -> int:
     """Elements of the dense kernels the contraction holds (0 where it does not apply)."""
     tables = dimension_tables(problem)

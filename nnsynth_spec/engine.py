@@ -279,10 +279,9 @@ class _Run(Recursion):
         """The contraction path: it applies, costs fewer multiply-adds than the pair gathers read
         elements, and its largest intermediate (three float64 tensors of it, per automaton state)
         fits beside the rest."""
-        from .contraction import contraction_cost, kernel_elements
+        from .contraction import pays
 
-        cost = contraction_cost(self.p)
-        if cost is None or cost[0] > cost[1] or 8 * kernel_elements(self.p) > CONTRACTION_BYTES:
+        if not pays(self.p):
             return False  # dearer than the gathers, or dense kernels too large (a banded window on a long axis)
         self._first_chunk = self._contraction_chunk()
         return self._first_chunk > 0
