@@ -86,7 +86,9 @@ def guided_seconds(problem: Problem, settings: dict[str, Any]) -> float:
     """The guided loop's estimated seconds, every round of ``settings["iterations"]`` run."""
     model = problem.model
     m, n = len(model.inputs), len(model.states)
-    sizes = [(n + 1) * 25, *settings["hidden"], sum(model.input_counts)]  # features: guide.FREQUENCIES = 12
+    from .guide import FREQUENCIES
+
+    sizes = [(n + 1) * (1 + 2 * FREQUENCIES), *settings["hidden"], sum(model.input_counts)]  # PolicyNet's
     params = sum(a * b for a, b in zip(sizes, sizes[1:]))
     H, N = problem.spec.horizon, problem.n_cells
     widest = max([len(layer) for layer in problem.product.layers] + [1])

@@ -1,4 +1,4 @@
-"""The centre expectation of every (cell, action) pair as a tensor contraction (issue 17, in part).
+"""The centre expectation of every (cell, action) pair as a tensor contraction (issue 17).
 
 For a separable kernel the expectation of the landing values W over the next cell is
 
@@ -13,9 +13,10 @@ and gives all N x A values with a few batched matrix products instead of one gat
 :func:`expected_values` is that contraction; it returns None where it does not apply (a GP error's
 per-pair variance, non-uniform leaves, or an intermediate larger than the budget), and is checked
 against the pair-gather path of :class:`~nnsynth_spec.bellman.CentreStage` to 1e-12. The exhaustive
-DP takes it where :func:`contraction_cost` says it is cheaper (docs/engine.md, "Exhaustive steps as
-a contraction"); fusing it with the maximum, chunk by chunk, for grids whose pairs do not fit at
-once (traffic5d) is still to come.
+DP takes it where :func:`pays` says so (docs/engine.md, "Exhaustive steps as a contraction"), through
+:func:`maximise`: the same contraction with its last product fused with the maximum over the actions,
+piece by piece, so that the N x A values are never written whole; and :func:`pair_masses` gives the
+masses the run reports without a gather per pair.
 """
 
 from __future__ import annotations
@@ -198,13 +199,31 @@ def largest_intermediate(problem: Problem, first: int | None = None) -> int:
     return max(path.largest, _output_elements(problem, first))
 
 
-def mass_chunk(problem: Problem, max_bytes: int) -> int:
-    """Points of the first input whose pairs :func:`pair_masses` takes at once: its three grids
-    of float64 within ``max_bytes`` (at least one point)."""
+def mass_bytes(problem: Problem, points: int) -> int:
+    """Bytes :func:`pair_masses` holds for ``points`` points of the first input: each dimension's
+    inside and kept masses laid over (cells, the inputs it reads), and its pieces (four of them)."""
+    assert problem.dim_tables is not None, "pair_masses needs the per-dimension tables"
+    factors = 0
+    for table in problem.dim_tables:
+        factors += 2 * problem.n_cells * math.prod(points if k == 0 else problem.input_counts[k]
+                                                   for k in table.input_dims)
     m = len(problem.model.inputs)
-    per_point = _output_elements(problem, 1) if m else problem.n_cells
-    total = problem.input_counts[0] if m else 1
-    return max(1, min(total, max_bytes // (3 * 8 * per_point)))
+    per_cell = problem.n_actions // (problem.input_counts[0] if m else 1) * (points if m else 1)
+    return 8 * (factors + 4 * max(FUSED_ELEMENTS, per_cell))
+
+
+def mass_chunk(problem: Problem, max_bytes: int) -> int:
+    """Points of the first input whose pairs :func:`pair_masses` takes at once: the most whose
+    :func:`mass_bytes` fit ``max_bytes`` (at least one point)."""
+    total = problem.input_counts[0] if problem.input_counts else 1
+    lo, hi = 1, total  # the bytes grow with the points
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if mass_bytes(problem, mid) <= max_bytes:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
 
 
 def _output_elements(problem: Problem, first: int | None) -> int:

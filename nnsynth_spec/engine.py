@@ -290,11 +290,10 @@ class _Run(Recursion):
         """What the contraction path's intermediates hold at most (0 on the gather path)."""
         if not self.contract:
             return 0
-        from .contraction import kernel_elements, largest_intermediate, mass_chunk
+        from .contraction import kernel_elements, largest_intermediate, mass_bytes, mass_chunk
 
         p = self.p
-        masses = 3 * 8 * mass_chunk(p, CONTRACTION_BYTES) * (p.n_cells * p.n_actions // max(1, p.input_counts[0]
-                                                                                          if p.input_counts else 1))
+        masses = mass_bytes(p, mass_chunk(p, CONTRACTION_BYTES))  # the masses pass, before the step's contraction
         return max(3 * 8 * largest_intermediate(p, self._first_chunk), masses) + 8 * kernel_elements(p)
 
     def _contraction_chunk(self) -> int:
