@@ -906,41 +906,57 @@ class Recursion:
                  ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
         """Values of a fixed controller Ψ(t, s, q): the same recursion with Ψ's action instead of the max.
         ``memo`` keeps kernels of chunks across calls (the interval and plain operators share theirs)."""
-        p = self.p
-        N = p.n_cells
-        H = p.spec.horizon
+        H = self.p.spec.horizon
         if len(controller) != H:
             raise ValueError(f"evaluate: the controller has {len(controller)} layers, the horizon is {H}")
         chunk = self._pair_chunk(operator)
         memo = {} if memo is None else memo
-        kind = "centre" if operator == "centre" else "interval"  # plain reads the interval kernel
 
         def fixed(t: int, stage: Stage) -> tuple[torch.Tensor, torch.Tensor]:
-            psi = torch.as_tensor(np.asarray(controller[t]), dtype=torch.int64, device=p.device)
-            if psi.shape != (stage.S, N):
-                raise ValueError(f"evaluate: the controller of layer {t} has shape {tuple(psi.shape)}, "
-                                 f"expected ({stage.S}, {N})")
-            if psi.numel() and (int(psi.min()) < 0 or int(psi.max()) >= p.n_actions):
-                raise ValueError(f"evaluate: the controller of layer {t} takes inputs outside 0 .. {p.n_actions - 1}")
-            out = torch.empty((stage.S, N), dtype=torch.float64, device=p.device)
-            t0 = time.perf_counter()
-            for r in range(stage.S):
-                for lo in range(0, N, chunk):
-                    cells = torch.arange(lo, min(N, lo + chunk), device=p.device)
-                    acts = psi[r, lo:lo + chunk]
-                    # a controller often repeats its actions across t: the kernel of a chunk is kept
-                    key = (kind, lo, cells.numel(), acts.cpu().numpy().tobytes())
-                    k = memo.get(key)
-                    if k is None:
-                        if len(memo) > 64:
-                            memo.clear()
-                        k = memo[key] = self.kernels(cells, acts, operator)
-                    out[r, lo:lo + chunk] = stage.values(p, cells, k, rows=torch.tensor([r], device=p.device))[0]
-            self.timings["dp"] += time.perf_counter() - t0
-            return out, psi
+            psi = self.fixed_layer(controller, t, stage.S)
+            return self.fixed_values(stage, psi, operator, chunk, memo, (0, self.p.n_cells)), psi
 
         values, _, v_init = self.backward(fixed, operator)
         return values, v_init
+
+    def fixed_layer(self, controller: Sequence[np.ndarray], t: int, S: int) -> torch.Tensor:
+        """Layer t of a fixed controller as a tensor, checked: (S, N) indices of inputs."""
+        p = self.p
+        psi = torch.as_tensor(np.asarray(controller[t]), dtype=torch.int64, device=p.device)
+        if psi.shape != (S, p.n_cells):
+            raise ValueError(f"evaluate: the controller of layer {t} has shape {tuple(psi.shape)}, "
+                             f"expected ({S}, {p.n_cells})")
+        if psi.numel() and (int(psi.min()) < 0 or int(psi.max()) >= p.n_actions):
+            raise ValueError(f"evaluate: the controller of layer {t} takes inputs outside 0 .. {p.n_actions - 1}")
+        return psi
+
+    def fixed_values(self, stage: Stage, psi: torch.Tensor, operator: str, chunk: int,
+                     memo: dict[tuple[str, int, int, bytes], PairKernel | IntervalPairs],
+                     cells: tuple[int, int]) -> torch.Tensor:
+        """(S, hi - lo) values of the cells lo .. hi - 1 (``cells``, lo a multiple of ``chunk``) under
+        the fixed actions ``psi`` (S, N): chunk by chunk of ``chunk`` cells, as every shard of a
+        cluster computes them (the same chunks, so the same figures)."""
+        p = self.p
+        kind = "centre" if operator == "centre" else "interval"  # plain reads the interval kernel
+        first, last = cells
+        out = torch.empty((stage.S, last - first), dtype=torch.float64, device=p.device)
+        t0 = time.perf_counter()
+        for r in range(stage.S):
+            for lo in range(first, last, chunk):
+                hi = min(last, lo + chunk)
+                idx = torch.arange(lo, hi, device=p.device)
+                acts = psi[r, lo:hi]
+                # a controller often repeats its actions across t: the kernel of a chunk is kept
+                key = (kind, lo, idx.numel(), acts.cpu().numpy().tobytes())
+                k = memo.get(key)
+                if k is None:
+                    if len(memo) > 64:
+                        memo.clear()
+                    k = memo[key] = self.kernels(idx, acts, operator)
+                row = torch.tensor([r], device=p.device)
+                out[r, lo - first:hi - first] = stage.values(p, idx, k, rows=row)[0]
+        self.timings["dp"] += time.perf_counter() - t0
+        return out
 
 
 def interval_width_guess(win: Window) -> int:

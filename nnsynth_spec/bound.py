@@ -19,7 +19,7 @@ must never exceed it.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -46,9 +46,13 @@ class Evaluation:
 
 
 def evaluate(ab: ProductAbstraction, controller: Sequence[np.ndarray], kind: str = "centre",
-             progress: Progress | None = None, max_memory: int | None = None) -> Evaluation:
+             progress: Progress | None = None, max_memory: int | None = None, *, device: str = "cpu",
+             cluster: Any = None) -> Evaluation:
     """Values of the fixed controller ``controller[t]`` (live states of layer t, cells) of action
-    indices: ``kind="centre"`` the abstraction's value V, ``kind="interval"`` the sound bound V_lo."""
+    indices: ``kind="centre"`` the abstraction's value V, ``kind="interval"`` the sound bound V_lo.
+    On ``device`` (the enclosures of the cells' images stay on the CPU: their rounding is numpy's,
+    directed), or with each step's cells shared among a ``cluster``'s workers (nnsynth_spec.cluster:
+    the same chunks, so the same figures)."""
     if kind not in KINDS:
         raise ValueError(f"evaluate: kind must be 'centre' or 'interval', not {kind!r}")
     H, N = ab.spec.horizon, ab.n_sources  # the cells, or the leaves of a non-uniform grid
@@ -58,18 +62,27 @@ def evaluate(ab: ProductAbstraction, controller: Sequence[np.ndarray], kind: str
         expected = (len(ab.product.layers[t]), N)
         if np.shape(psi) != expected:
             raise ValueError(f"evaluate: layer {t} of the controller has shape {np.shape(psi)}, expected {expected}")
-    problem = Problem(ab.model, ab.spec, abstraction=ab)
+    problem = Problem(ab.model, ab.spec, device, abstraction=ab)
+
+    def run(report: Progress | None) -> Recursion:
+        if cluster is None:
+            return Recursion(problem, max_memory, report)
+        from .cluster import ShardedEvaluation
+
+        return ShardedEvaluation(problem, max_memory, report, cluster)
+
     memo: dict = {}  # the plain cross-check reads the same interval kernels: computed once
-    values, v_init = Recursion(problem, max_memory, progress).evaluate(controller, kind, memo)
+    values, v_init = run(progress).evaluate(controller, kind, memo)
     if kind == "centre":
         return Evaluation(values, v_init)
-    _, plain = Recursion(problem, max_memory, None).evaluate(controller, "plain", memo)
+    _, plain = run(None).evaluate(controller, "plain", memo)
     return Evaluation(values, v_init, plain)
 
 
 def interval_bound(ab: ProductAbstraction, controller: Sequence[np.ndarray], progress: Progress | None = None,
-                   max_memory: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   max_memory: int | None = None, *, device: str = "cpu", cluster: Any = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """(V_lo, plain) per cell of the abstraction's grid for the controller synthesised on it."""
-    ev = evaluate(ab, controller, "interval", progress, max_memory)
+    ev = evaluate(ab, controller, "interval", progress, max_memory, device=device, cluster=cluster)
     assert ev.plain_init is not None
     return ev.v_init, ev.plain_init

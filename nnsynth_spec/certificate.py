@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Literal, Mapping, cast
+from typing import Any, Callable, Literal, Mapping, cast
 
 import numpy as np
 
@@ -111,10 +111,12 @@ def synthesis_section(outcome: Outcome, v_lo: float, bound_seconds: float) -> Sy
 
 
 def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, lipschitz_f: float | None = None,
-            progress: Progress | None = None) -> Certificate:
+            progress: Progress | None = None, device: str = "cpu", cluster: Any = None) -> Certificate:
     """The certificate of the controller of ``outcome`` (see the module docstring), on the grid it was
     synthesised on: the model file's refined ``outcome.refine`` times (recorded so that ``verify``
-    rebuilds the same grid). The outcome's bound and abstraction are used where it carries them.
+    rebuilds the same grid). The outcome's bound and abstraction are used where it carries them. The
+    bound and the Monte Carlo run go to ``device``, or are shared among a ``cluster``'s workers (the
+    same figures: nnsynth_spec.cluster).
     Long: the verdicts, then the sections of the document one after another (docs/certificate.md)."""
     model, spec, best = outcome.model, outcome.spec, outcome.best
     p, everywhere = spec.threshold.p, spec.threshold.everywhere
@@ -133,7 +135,7 @@ def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, 
 
     t0 = time.perf_counter()
     if outcome.bound is None:
-        v_lo, plain = interval_bound(ab, best.controller, progress)
+        v_lo, plain = interval_bound(ab, best.controller, progress, device=device, cluster=cluster)
         bound_seconds = time.perf_counter() - t0
     else:
         v_lo, plain, bound_seconds = outcome.bound.v_lo, outcome.bound.plain, outcome.bound.seconds
@@ -142,7 +144,8 @@ def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, 
     interval_s = interval_section(v_lo, plain, mask, p, everywhere, outcome.refine, bound_seconds, ab.gp is not None)
 
     mc = simulate(model, spec, ab.automaton, ab.product.layers, best.controller, mask, samples=samples,
-                  seed=seed, v_lo=v_lo, progress=progress, gp=ab.gp) if samples > 0 else None
+                  seed=seed, v_lo=v_lo, progress=progress, gp=ab.gp, device=device,
+                  cluster=cluster) if samples > 0 else None
     certified, reason = overall(margin_s, interval_s)
     psi, live = pack_controller(best.controller, best.layers)
     document = Document(

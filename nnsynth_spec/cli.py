@@ -391,10 +391,12 @@ def _run_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-report", action="store_true", help="do not write report.html beside the certificate")
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
     p.add_argument("--junit", metavar="FILE", help="write the verdicts as JUnit XML (docs/ci.md)")
-    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default: cpu)")
-    p.add_argument("--workers", type=_positive, metavar="N", help="shard the synthesis over N worker processes "
-                   "of a local Ray cluster started for the run (nnsynth[ray]; docs/cluster.md)")
-    p.add_argument("--ray", metavar="ADDRESS", help="shard the synthesis over the Ray cluster at ADDRESS "
+    p.add_argument("--device", default="cpu", help="torch device of the synthesis, the interval bound and the "
+                   "Monte Carlo's dynamics, e.g. cpu or cuda (default: cpu); with --workers, one GPU per worker")
+    p.add_argument("--workers", type=_positive, metavar="N", help="shard the synthesis, the interval bound and the "
+                   "Monte Carlo run over N worker processes of a local Ray cluster started for the run "
+                   "(nnsynth[ray]; docs/cluster.md)")
+    p.add_argument("--ray", metavar="ADDRESS", help="shard them over the Ray cluster at ADDRESS "
                    "(auto: the one `ray start` started on this machine), --workers actors (default: its CPUs)")
     p.add_argument("--max-memory", metavar="SIZE", type=parse_size,
                    help="memory budget, e.g. 8G or 512M (default: half of the available memory)")
@@ -634,16 +636,17 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         from .cluster import Cluster
 
         with reporter.phase("Ray cluster"):
-            cluster = Cluster(args.workers, args.ray).__enter__()
+            cluster = Cluster(args.workers, args.ray, args.device).__enter__()
         options["cluster"] = cluster
     try:
         chosen = _synthesise(args, model, spec, mode, levels, budget, options, reporter, warn_labels)
+        result, K, model_k = chosen.result, chosen.refine, chosen.model
+        with reporter.phase("certificate (margin, Monte Carlo)"):
+            cert = certify(chosen, samples=args.mc, seed=args.mc_seed, lipschitz_f=args.lipschitz, progress=progress,
+                           device=args.device, cluster=cluster)
     finally:
         if cluster is not None:
             cluster.close()  # Ctrl-C included: the cluster goes down with the run
-    result, K, model_k = chosen.result, chosen.refine, chosen.model
-    with reporter.phase("certificate (margin, Monte Carlo)"):
-        cert = certify(chosen, samples=args.mc, seed=args.mc_seed, lipschitz_f=args.lipschitz, progress=progress)
     report_path = folder / "report.html"
     with reporter.phase("writing"):
         # what an earlier run left here no longer matches: a report must not outlive its certificate

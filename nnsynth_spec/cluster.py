@@ -1,46 +1,62 @@
-"""The synthesis DP sharded over a Ray cluster (issue 18, in part; docs/cluster.md).
+"""A Ray cluster for the DP, the interval bound and the Monte Carlo run (issue 18; docs/cluster.md).
 
-Each Ray actor (:class:`ShardWorker`) builds the problem once and keeps it — its kernel tables, its
-dense contraction kernels and scratch — across time steps and guided rounds. At every step the driver
-puts the next layer's landing values into the object store once; each actor computes its shard and
-returns its part of the step's values and actions; the driver assembles them. The shards are the
-cells on the pair-gather path (local searches, GP errors), and the points of the first input on the
-contraction path (every cell, some actions: the driver keeps the first maximum across shards, in
-order, as the in-process engine does across its chunks). The network and the product's bookkeeping
-stay on the driver.
+Each Ray actor (:class:`ShardWorker`) is given a product abstraction once and builds its
+:class:`~nnsynth_spec.bellman.Problem` from it — its kernel tables, dense contraction kernels and
+scratch — and keeps it across time steps, guided rounds and the bound. At every step the driver puts
+the next layer's landing values into the object store once; each actor computes its shard and
+returns its part of the step; the driver assembles them. The shards:
+
+- the synthesis (:mod:`nnsynth_spec.sharded_synthesis`): the points of the first input on the
+  contraction path, cells on the pair-gather path;
+- the evaluation of a fixed controller, the interval bound among them (:class:`ShardedEvaluation`):
+  ranges of whole chunks of cells, the chunks of the in-process recursion, so the same figures;
+- the Monte Carlo run: its batches (:func:`nnsynth_spec.montecarlo.simulate_batch`), each on its
+  own random stream, so the same figures as in process.
+
+The network and the product's bookkeeping stay on the driver. A worker that dies is restarted by
+Ray; the driver gives it its problem again and recomputes its part of the step. This module is the
+certificate's side of the cluster: it imports no synthesis code (the checker may use it).
 
 Ray is imported only when a :class:`Cluster` is opened: ``nnsynth[ray]`` is an optional extra.
 """
 
 from __future__ import annotations
 
-import math
 import time
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
-from .bellman import Problem, Progress
+from .bellman import Problem, Progress, Recursion
 from .diagnostics import ResourceError, UsageError
-from .engine import SynthesisResult, _Run
+from .montecarlo import Batch, simulate_batch
 
 RESTARTS = 3  # how often Ray restarts a worker that died, and the run retries its step
 
 
-class Cluster:
-    """A Ray cluster to shard the DP over: ``workers`` local worker processes (Ray started here and
-    shut down on exit), or an existing cluster at ``address`` (``"auto"``: the one ``ray start``
-    started on this machine), with ``workers`` actors (default: one per CPU it has)."""
+def _ray_errors() -> tuple[type[BaseException], ...]:
+    import ray
 
-    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+    return (ray.exceptions.RayActorError,)
+
+
+class Cluster:
+    """A Ray cluster to shard the work over: ``workers`` local worker processes (Ray started here and
+    shut down on exit), or an existing cluster at ``address`` (``"auto"``: the one ``ray start``
+    started on this machine), with ``workers`` actors (default: one per CPU it has). With a CUDA
+    ``device`` each actor takes one GPU of the cluster (Ray makes it the actor's ``cuda``)."""
+
+    def __init__(self, workers: int | None = None, address: str | None = None, device: str = "cpu") -> None:
         if workers is not None and workers < 1:
             raise ValueError("Cluster: workers must be at least 1")
         self.workers, self.address = workers, address
+        self.gpus = torch.device(device).type == "cuda"
         self.started = False
+        self.restarts = 0  # workers restarted and their part recomputed, over the cluster's life
         self._actors: list[Any] = []
-        self._problem: Problem | None = None
-        self.loaded: tuple[Any, Any, str] | None = None  # the problem's object refs and device
+        self._abstraction: Any = None
+        self.loaded: tuple[Any, str] | None = None  # the abstraction's object ref and the workers' device
 
     def __enter__(self) -> "Cluster":
         try:
@@ -56,7 +72,8 @@ class Cluster:
                 ray.init(num_cpus=self.workers, **kwargs)
             self.started = True
         if self.workers is None:
-            self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+            have = ray.cluster_resources()
+            self.workers = max(1, int(have.get("GPU" if self.gpus else "CPU", 1)))
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -75,195 +92,227 @@ class Cluster:
 
         for actor in self._actors:
             ray.kill(actor)
-        self._actors, self._problem = [], None
+        self._actors, self._abstraction, self.loaded = [], None, None
 
-    def actors(self, problem: Problem) -> list[Any]:
-        """The workers, holding ``problem``: started once per cluster (their imports take seconds),
-        given each new problem once (a refined grid, the next call) and keeping it across steps and
-        calls."""
+    def _start(self) -> list[Any]:
+        """The workers, started once per cluster (their imports take seconds)."""
         import ray
 
         if not self._actors:
             wanted = int(self.workers or 1)
-            free = float(ray.available_resources().get("CPU", 0.0))
-            if free < wanted:  # an actor without a CPU would wait for one forever
-                raise ResourceError(f"the Ray cluster has {free:g} free CPUs for {wanted} workers",
-                                    code="E609", hint="ask for fewer --workers, or free the cluster's CPUs")
+            free = ray.available_resources()
+            what, have = ("GPUs", free.get("GPU", 0.0)) if self.gpus else ("CPUs", free.get("CPU", 0.0))
+            if float(have) < wanted:  # an actor without its CPU (GPU) would wait for one forever
+                raise ResourceError(f"the Ray cluster has {float(have):g} free {what} for {wanted} workers",
+                                    code="E609", hint=f"ask for fewer --workers, or free the cluster's {what}")
             # an actor that dies is restarted by Ray (empty): the run gives it its problem and shard again
-            worker = ray.remote(num_cpus=1, max_restarts=RESTARTS)(ShardWorker)
+            worker = ray.remote(num_cpus=1, num_gpus=1 if self.gpus else 0, max_restarts=RESTARTS)(ShardWorker)
             self._actors = [worker.remote() for _ in range(wanted)]
-        if self._problem is not problem:
-            self.loaded = (ray.put(problem.model), ray.put(problem.spec), str(problem.device))
-            ray.get([a.load.remote(*self.loaded) for a in self._actors])
-            self._problem = problem
         return self._actors
+
+    def actors(self, problem: Problem) -> list[Any]:
+        """The workers, holding ``problem``'s abstraction: given each new one once (a refined grid,
+        the next call) and keeping it across steps, calls and the bound on the same grid."""
+        import ray
+
+        if (problem.device.type == "cuda") != self.gpus:
+            raise UsageError(f"the cluster's workers run on {'cuda' if self.gpus else 'cpu'}, "
+                             f"the problem on {problem.device}", hint="open the Cluster with the run's --device")
+        actors = self._start()
+        if self._abstraction is not problem.abstraction:
+            self.loaded = (ray.put(problem.abstraction), "cuda" if self.gpus else "cpu")
+            ray.get([a.load.remote(*self.loaded) for a in actors])
+            self._abstraction = problem.abstraction
+        return actors
+
+    def collect(self, futures: Sequence[Any], redo: Callable[[int], Any], what: str, reload: bool = True) -> list[Any]:
+        """The answers of ``futures`` (one per actor, in order); an actor that died is restarted by
+        Ray, given its problem again (``reload``) and asked once more by ``redo(i)``."""
+        import ray
+
+        out = []
+        for i, future in enumerate(futures):
+            try:
+                out.append(ray.get(future))
+            except _ray_errors():
+                out.append(self._retry(i, redo, what, reload))
+        return out
+
+    def _retry(self, i: int, redo: Callable[[int], Any], what: str, reload: bool) -> Any:
+        import ray
+
+        for attempt in range(RESTARTS):
+            try:
+                if reload:
+                    assert self.loaded is not None, "actors() loads the problem first"
+                    ray.get(self._actors[i].load.remote(*self.loaded))
+                part = redo(i)
+                self.restarts += 1
+                return part
+            except _ray_errors():
+                time.sleep(0.5 * (attempt + 1))  # while Ray restarts it
+        raise ResourceError(f"a Ray worker died {what} and could not be restarted ({RESTARTS} tries)",
+                            code="E609", hint="check the cluster's nodes (ray status)")
+
+    def simulate(self, args: tuple, sizes: Sequence[int], *, seed: int, v_lo: np.ndarray | None,
+                 gp: Any, progress: Progress | None = None) -> list[Batch]:
+        """The Monte Carlo run's batches (``args``: simulate_batch's positional arguments) shared out
+        among the workers in turn; the answers in batch order."""
+        import ray
+
+        actors = self._start()
+        shared = ray.put((args, v_lo, gp))
+
+        device = "cuda" if self.gpus else "cpu"
+
+        def submit(b: int) -> Any:
+            return actors[b % len(actors)].simulate.remote(shared, sizes[b], seed, b, device)
+
+        def again(b: int) -> Callable[[int], Any]:
+            return lambda i: ray.get(submit(b))
+
+        futures = [submit(b) for b in range(len(sizes))]
+        out = []
+        for b, future in enumerate(futures):
+            try:
+                out.append(ray.get(future))
+            except _ray_errors():
+                out.append(self._retry(b % len(actors), again(b), f"in Monte Carlo batch {b}", reload=False))
+            if progress is not None:
+                progress("Monte Carlo batch", b + 1, len(sizes))
+        return out
 
 
 class ShardWorker:
-    """One shard of the DP, as a Ray actor (wrapped by :meth:`Cluster.actors`)."""
+    """One worker of a :class:`Cluster` (a Ray actor, wrapped by :meth:`Cluster._start`)."""
 
     def __init__(self) -> None:
         self.problem: Problem | None = None
-        self.run: _Run | None = None
+        self.run: Any = None
+        self.evaluation: tuple[Recursion, Any, str, int, tuple[int, int], dict] | None = None
 
-    def load(self, model: Any, spec: Any, device: str) -> None:
+    def load(self, abstraction: Any, device: str) -> None:
         """The problem every later call computes a shard of (its tables built here, once)."""
-        self.problem, self.run = Problem(model, spec, device), None
+        self.problem = Problem(abstraction.model, abstraction.spec, device, abstraction=abstraction)
+        self.run = self.evaluation = None
+
+    # --- the synthesis (nnsynth_spec.sharded_synthesis) ---------------------------------------
 
     def prepare(self, contract: bool, first_chunk: int, shard: tuple[int, int], max_memory: int | None,
                 candidates: np.ndarray | None, preferred: np.ndarray | None) -> None:
+        from .sharded_synthesis import prepare_shard  # the synthesis side, imported where it runs
+
         assert self.problem is not None, "load comes first"
-        run = _Run(self.problem, max_memory, None)
-        run.contract, run._first_chunk, run.use_cache = contract, first_chunk, False
-        if contract:
-            run.first = shard
-        else:
-            run.cells = shard
-        self.run, self.shard = run, shard
-        dev = self.problem.device
-        self.candidates = None if candidates is None else torch.as_tensor(np.array(candidates), device=dev)
-        self.preferred = None if preferred is None else torch.as_tensor(np.array(preferred), device=dev)
-        self.K = self.problem.n_actions if candidates is None else int(candidates.shape[-1])
-        if not contract and (candidates is None or self.problem.dim_tables is None):
-            # the shard's pairs' kernels once, read at every step (as the in-process run caches them)
-            p, (lo, hi), A = self.problem, shard, self.problem.n_actions
-            if self.candidates is None:
-                ids = torch.arange(lo * A, hi * A, device=dev)
-            else:
-                base = torch.arange(lo, hi, device=dev)[None, :, None] * A
-                ids = torch.unique((base + self.candidates[:, lo:hi]).reshape(-1))
-            if run._estimate(int(ids.numel()), int(ids.numel())) <= run.budget:
-                p.cache.add(p.cache.missing(ids), run._pair_chunk())
-                run.use_cache = True
+        self.run = prepare_shard(self.problem, contract, first_chunk, shard, max_memory, candidates, preferred)
 
     def step(self, t: int, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
         """The shard's (best, arg) of step t for the landing values ``values`` (S, N), and the
         largest dropped and outside masses it has seen (the driver keeps them: a restarted worker
         starts from none)."""
-        assert self.run is not None and self.problem is not None, "prepare comes first"
-        W = torch.as_tensor(np.array(values), device=self.problem.device)
-        stage = self.run.stage(W, "centre")
-        best, arg = self.run._maximise(stage, self.candidates, t, self.K, self.preferred, "centre")
-        if not self.run.contract:
-            lo, hi = self.shard
-            best, arg = best[:, lo:hi], arg[:, lo:hi]
-        return best.cpu().numpy(), arg.cpu().numpy(), self.run.max_dropped, self.run.max_outside
+        assert self.run is not None, "prepare comes first"
+        return self.run.step(t, values)
 
     def finish(self) -> tuple[float, float, dict[str, float]]:
         assert self.run is not None, "prepare comes first"
-        return self.run.max_dropped, self.run.max_outside, dict(self.run.timings)
+        return self.run.finish()
+
+    # --- the evaluation of a fixed controller (the interval bound) -----------------------------
+
+    def prepare_evaluation(self, controller: Sequence[np.ndarray], operator: str, chunk: int,
+                           shard: tuple[int, int], max_memory: int | None) -> None:
+        """The shard's cells and the controller of the evaluation to come; the chunk kernels are kept
+        from an earlier evaluation of the same controller (the plain cross-check reads the interval
+        bound's)."""
+        assert self.problem is not None, "load comes first"
+        memo: dict = {}
+        if self.evaluation is not None:
+            _, before, _, before_chunk, before_shard, before_memo = self.evaluation
+            if before_shard == shard and before_chunk == chunk and _same(before, controller):
+                memo = before_memo
+        self.evaluation = (Recursion(self.problem, max_memory, None), controller, operator, chunk, shard, memo)
+
+    def evaluate_step(self, t: int, values: np.ndarray) -> np.ndarray:
+        """(S, shard) values of step t's live states on the shard's cells, for landing values ``values``."""
+        assert self.evaluation is not None and self.problem is not None, "prepare_evaluation comes first"
+        run, controller, operator, chunk, shard, memo = self.evaluation
+        W = torch.as_tensor(np.array(values), device=self.problem.device)
+        stage = run.stage(W, operator)
+        psi = run.fixed_layer(controller, t, stage.S)
+        return run.fixed_values(stage, psi, operator, chunk, memo, shard).cpu().numpy()
+
+    # --- the Monte Carlo run -------------------------------------------------------------------
+
+    def simulate(self, shared: tuple, samples: int, seed: int, b: int, device: str) -> Batch:
+        """Batch b of the Monte Carlo run (its own random stream: montecarlo.batch_rng)."""
+        (model, spec, automaton, layers, controller, mask), v_lo, gp = shared
+        return simulate_batch(model, spec, automaton, layers, controller, mask, samples=samples, seed=seed, b=b,
+                              v_lo=v_lo, gp=gp, device=device)
 
 
-class _Values:
+def _same(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> bool:
+    return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+class Values:
     """A step's landing values on the driver (the workers build the stage)."""
 
     def __init__(self, W: torch.Tensor) -> None:
         self.W, self.S = W, W.shape[0]
 
 
-class ShardedRun(_Run):
-    """The centre-objective synthesis DP with each step's maximisation sharded over a cluster."""
+def cell_shards(n_cells: int, chunk: int, n: int) -> list[tuple[int, int]]:
+    """At most ``n`` contiguous ranges of whole chunks of ``chunk`` cells, in order."""
+    chunks = -(-n_cells // chunk)
+    per = -(-chunks // n)
+    bounds = [(i * per * chunk, min(n_cells, (i + 1) * per * chunk)) for i in range(n)]
+    return [b for b in bounds if b[0] < b[1]]
+
+
+class ShardedEvaluation(Recursion):
+    """The values of a fixed controller (:meth:`Recursion.evaluate`: centre, interval or plain) with
+    each step's cells shared among a cluster's workers: ranges of the in-process recursion's chunks,
+    so every cell's value is the one the in-process recursion computes."""
 
     def __init__(self, problem: Problem, max_memory: int | None, progress: Progress | None, cluster: Cluster) -> None:
         super().__init__(problem, max_memory, progress)
         self.cluster = cluster
 
     def stage(self, values: torch.Tensor, operator: str) -> Any:
-        return _Values(values)
+        return Values(values)
 
-    def shards(self, n: int) -> tuple[list[tuple[int, int]], int]:
-        """Contiguous shards in order, and the points of the first input per contraction: whole
-        chunks of the in-process engine's where there are at least ``n`` of them (the same products
-        as in process), else ``n`` equal parts."""
-        p = self.p
-        if self.contract:
-            total = p.input_counts[0] if p.input_counts else 1
-            chunk = self._first_chunk
-            chunks = -(-total // chunk)
-            if chunks < n:
-                chunk, chunks = -(-total // min(n, total)), min(n, total)
-            per = -(-chunks // n)
-            bounds = [(i * per * chunk, min(total, (i + 1) * per * chunk)) for i in range(n)]
-            return [b for b in bounds if b[0] < b[1]], chunk
-        N = p.n_cells
-        per = -(-N // n)
-        return [(i * per, min(N, (i + 1) * per)) for i in range(n) if i * per < N], self._first_chunk
-
-    def _recover(self, actor: Any, settings: tuple, t: int, values: Any) -> tuple:
-        """Step t of a worker that died, on the worker Ray restarted in its place: its problem and
-        shard again, then the step (the layers before it are the driver's: nothing else is lost)."""
+    def evaluate(self, controller: Sequence[np.ndarray], operator: str = "centre",
+                 memo: dict | None = None) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
         import ray
 
-        for attempt in range(RESTARTS):
-            try:
-                assert self.cluster.loaded is not None, "actors() loads the problem first"
-                ray.get(actor.load.remote(*self.cluster.loaded))
-                ray.get(actor.prepare.remote(*settings))
-                part = ray.get(actor.step.remote(t, values))
-                self.timings["restarts"] = self.timings.get("restarts", 0.0) + 1
-                return part
-            except ray.exceptions.RayActorError:
-                time.sleep(0.5 * (attempt + 1))  # while Ray restarts it
-        raise ResourceError(f"a Ray worker died at time step {t} and could not be restarted "
-                            f"({RESTARTS} tries)", code="E609", hint="check the cluster's nodes (ray status)")
-
-    def solve(self, candidates: torch.Tensor | None, mode: str, preferred: torch.Tensor | None = None,
-              objective: str = "centre") -> SynthesisResult:
-        import ray
-
-        if objective != "centre":
-            raise UsageError("the robust objective does not run on a cluster yet",
-                             hint="drop --workers/--ray, or use --objective centre")
         p = self.p
-        H, A, N = p.spec.horizon, p.n_actions, p.n_cells
-        K = A if candidates is None else int(candidates.shape[-1])
-        t_start = time.perf_counter()
-        self.contract = candidates is None and preferred is None and self._contraction_fits()
+        if len(controller) != p.spec.horizon:
+            raise ValueError(f"evaluate: the controller has {len(controller)} layers, the horizon is {p.spec.horizon}")
+        chunk = self._pair_chunk(operator)
         actors = self.cluster.actors(p)
-        shards, chunk = self.shards(len(actors))
+        shards = cell_shards(p.n_cells, chunk, len(actors))
         actors = actors[:len(shards)]
-        cand = None if candidates is None else ray.put(candidates.cpu().numpy())
-        pref = None if preferred is None else ray.put(preferred.cpu().numpy())
-        settings = [(self.contract, chunk, s, self.budget, cand, pref) for s in shards]
-        ray.get([a.prepare.remote(*x) for a, x in zip(actors, settings)])
+        ctrl = ray.put([np.asarray(c) for c in controller])
+        settings = [(ctrl, operator, chunk, s, self.budget) for s in shards]
 
-        def step(t: int, stage: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        def prepare(i: int) -> Any:
+            return actors[i].prepare_evaluation.remote(*settings[i])
+
+        self.cluster.collect([prepare(i) for i in range(len(actors))], lambda i: ray.get(prepare(i)),
+                             "preparing the evaluation")
+
+        def fixed(t: int, stage: Any) -> tuple[torch.Tensor, torch.Tensor]:
+            psi = self.fixed_layer(controller, t, stage.S)
             ref = ray.put(stage.W.cpu().numpy())
-            futures = [a.step.remote(t, ref) for a in actors]
-            parts = []
-            for a, future, x in zip(actors, futures, settings):
-                try:
-                    part = ray.get(future)
-                except ray.exceptions.RayActorError:  # it died: restarted, it computes this step again
-                    part = self._recover(a, x, t, ref)
-                self.max_dropped, self.max_outside = max(self.max_dropped, part[2]), max(self.max_outside, part[3])
-                parts.append(part[:2])
-            if not self.contract:
-                return (torch.tensor(np.concatenate([b for b, _ in parts], axis=1), device=p.device),
-                        torch.tensor(np.concatenate([i for _, i in parts], axis=1), device=p.device))
-            best = torch.full((stage.S, N), -math.inf, dtype=torch.float64, device=p.device)
-            arg = torch.zeros((stage.S, N), dtype=torch.int64, device=p.device)
-            for b, i in parts:  # in shard order: an earlier shard's (lower) index keeps a tie
-                # copies: the arrays Ray returns are read-only
-                b_t, i_t = torch.tensor(b, device=p.device), torch.tensor(i, device=p.device)
-                better = b_t > best
-                best, arg = torch.where(better, b_t, best), torch.where(better, i_t, arg)
-            return best, arg
 
-        t_dp = time.perf_counter()
-        values, controller, v_init = self.backward(step, "centre")
-        self.timings["dp"] = time.perf_counter() - t_dp
-        for dropped, outside, timings in ray.get([a.finish.remote() for a in actors]):
-            self.max_dropped, self.max_outside = max(self.max_dropped, dropped), max(self.max_outside, outside)
-            for key, value in timings.items():
-                if key != "dp":
-                    self.timings[f"workers_{key}"] = self.timings.get(f"workers_{key}", 0.0) + value
-        self.timings["workers"] = float(len(actors))
-        return SynthesisResult(
-            mode=mode, cells=N, actions=A, actions_per_cell=K, horizon=H, v_init=v_init,
-            init_mask=p.init_mask, values=values, controller=controller, layers=p.product.layers,
-            max_dropped_mass=self.max_dropped, max_outside_mass=self.max_outside,
-            seconds=time.perf_counter() - t_start, timings=dict(self.timings),
-            memory_estimate=self._estimate(N * K, 0) + self._contraction_bytes(), device=str(p.device),
-            objective=objective, weights=None if p.abstraction.leaves is None else p.weights,
-            kernel_path="contraction" if self.contract else "gather")
+            def redo(i: int) -> Any:
+                ray.get(prepare(i))
+                return ray.get(actors[i].evaluate_step.remote(t, ref))
+
+            parts = self.cluster.collect([a.evaluate_step.remote(t, ref) for a in actors], redo,
+                                         f"at time step {t} of the evaluation")
+            return torch.tensor(np.concatenate(parts, axis=1), device=p.device), psi
+
+        t0 = time.perf_counter()
+        values, _, v_init = self.backward(fixed, operator)
+        self.timings["dp"] += time.perf_counter() - t0
+        return values, v_init

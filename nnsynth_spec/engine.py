@@ -541,7 +541,7 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
         if not bool((cand[:, None, :, :] == pref[:, :, :, None]).any(dim=3).all()):
             raise ValueError("synthesize: every preferred action must be among its cell's candidates")
     if cluster is not None:  # each step's maximisation sharded over a Ray cluster (nnsynth_spec.cluster)
-        from .cluster import ShardedRun
+        from .sharded_synthesis import ShardedRun
 
         result = ShardedRun(problem, max_memory, progress, cluster).solve(cand, mode, pref, objective)
     else:

@@ -47,6 +47,9 @@ MAX_RESIDUAL_NODES = 500_000  # E604: BDD nodes of the progression's residual fo
 MAX_AUTOMATON_LETTERS = 1 << 16  # E604: transitions of its tables, 2^|regions read| per state
 MAX_PRODUCT_STATES = 1_000_000  # E604: live (time step, automaton state) pairs of the product
 MAX_SAMPLES = 10**7  # E606: Monte Carlo trajectories (--mc, a certificate's, report --trajectories)
+# a certificate's Monte Carlo runs in batches of this many trajectories, batch b on its own random stream
+# (docs/certificate.md, derivation 3): the memory of one batch, and the unit a cluster shares out
+MC_BATCH = 100_000
 MAX_REFINE = 64  # E607: the interval bound's split per dimension (--refine, a certificate's)
 DEFAULT_MAX_CELLS = 10_000  # --refine auto refines no further than this many cells (--max-cells)
 MAX_EXPORT_TRANSITIONS = 10**9  # E608: transitions of an exported product
@@ -681,7 +684,7 @@ def certificate_estimate(model: "Model", spec: "Spec", pb: ProductBound, *, refi
         inherit = pb.live_pairs * fine.N * F8 + fine.N * F8 * (fine.n + 4)
         interval = max(f_build, f_res + _evaluation_bytes(fine, pb) + inherit)
     parts["interval bound" + (f" (refined {refine}x)" if refine > 1 else "")] = interval
-    mc = monte_carlo_bytes(samples, spec.horizon, g.n, g.m, len(spec.regions)) if samples > 0 else 0
+    mc = monte_carlo_bytes(min(samples, MC_BATCH), spec.horizon, g.n, g.m, len(spec.regions)) if samples > 0 else 0
     if mc:
         parts["Monte Carlo"] = mc + bounds_peak(g.N, g.n)
     peak = max(build, resident + max(interval, parts.get("Monte Carlo", 0)))

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -28,7 +28,7 @@ from .abstraction import UniformGrid
 from .automaton import Automaton
 from .gp import GPError
 from .gp import of_model as gp_of_model
-from .limits import check_samples
+from .limits import MC_BATCH, check_samples
 from .model import Model
 from .semantics import holds
 from .spec import Spec
@@ -132,17 +132,19 @@ class Rollout:
 def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
             controller: Sequence[np.ndarray], init_mask: np.ndarray | None, *, samples: int,
             rng: np.random.Generator, progress: Progress | None = None, gp: GPError | None = None,
-            x0: np.ndarray | None = None, record_inputs: bool = False) -> Rollout:
+            x0: np.ndarray | None = None, record_inputs: bool = False, device: str = "cpu") -> Rollout:
     """Trajectories of the continuous closed loop from uniform initial states of init (or from the
     given ``x0``, (samples, dims), inside the box). With a GP error (``gp``, default the model's own)
     the step is the GP posterior model's: ``f + μ_g + sqrt(σ² + σ_g²) ξ``. Long: one loop over the
-    time steps; each groups the trajectories by their automaton state."""
+    time steps; each groups the trajectories by their automaton state. On another ``device`` (cuda)
+    the dynamics and the GP error are evaluated there; the noise is drawn here, so that a seed gives
+    the same trajectories on every device (to the rounding of f)."""
     check_samples(samples)  # E606 before the paths exist
     progress = progress or (lambda what, done, total: None)
     gp = gp if gp is not None else gp_of_model(model)
     grid = UniformGrid.of(model)
     H = spec.horizon
-    f = model.dynamics_numpy()
+    f = dynamics_on(model, device)
     sigma = np.array(model.std, dtype=np.float64)
     axes = [model.input_points(j) for j in range(len(model.inputs))]
     actions = np.stack([g.reshape(-1) for g in np.meshgrid(*axes, indexing="ij")], axis=1)
@@ -174,8 +176,9 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
             inputs[inside, t] = u[inside]
         mean, sd = f(x, u), sigma
         if gp is not None:
-            mu, var = gp.predict(torch.as_tensor(np.concatenate([x, u], axis=1), dtype=torch.float64))
-            mean, sd = mean + mu.numpy(), np.sqrt(sigma ** 2 + var.numpy())
+            xu = torch.as_tensor(np.concatenate([x, u], axis=1), dtype=torch.float64, device=device)
+            mu, var = gp.predict(xu)
+            mean, sd = mean + mu.cpu().numpy(), np.sqrt(sigma ** 2 + var.cpu().numpy())
         x = np.where(inside[:, None], mean + sd * rng.standard_normal(x.shape), x)
         path[:, t + 1] = x
         out = inside & (grid.locate(x) < 0)
@@ -188,16 +191,36 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
     return Rollout(path, masks, state, left_at, decided_before_leaving, start_cells, inputs)
 
 
-def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
-             controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int,
-             v_lo: np.ndarray | None = None, progress: Progress | None = None,
-             gp: GPError | None = None) -> MonteCarlo:
-    """Run the closed loop from ``samples`` initial states; raise :class:`MonteCarloInconsistent` when
-    the Clopper–Pearson upper end lies below the mean of ``v_lo`` over the sampled initial cells."""
-    t0 = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    ro = rollout(model, spec, automaton, layers, controller, init_mask, samples=samples, rng=rng,
-                 progress=progress, gp=gp)
+def batch_sizes(samples: int, batch: int = MC_BATCH) -> list[int]:
+    """The trajectories of each batch: ``batch`` each, the last one the rest."""
+    return [min(batch, samples - i) for i in range(0, samples, batch)]
+
+
+def batch_rng(seed: int, b: int) -> np.random.Generator:
+    """Batch b's random stream: the seed's own for the first (so a run of at most one batch is the
+    seed's stream, as before batches), ``default_rng([seed, b])`` for the others."""
+    return np.random.default_rng(seed if b == 0 else [seed, b])
+
+
+@dataclass(frozen=True)
+class Batch:
+    """One batch of the Monte Carlo run: its trajectories, their successes, and the interval bound
+    summed over their initial cells (None without a bound)."""
+
+    samples: int
+    successes: int
+    v_lo_sum: float | None
+
+
+def simulate_batch(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
+                   controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int, b: int,
+                   v_lo: np.ndarray | None = None, progress: Progress | None = None,
+                   gp: GPError | None = None, device: str = "cpu") -> Batch:
+    """Batch b of :func:`simulate` (``samples`` trajectories from :func:`batch_rng`), each judged by
+    the reference semantics; raise :class:`MonteCarloInconsistent` where the automaton disagrees.
+    A cluster's worker runs this for its batches (nnsynth_spec.cluster)."""
+    ro = rollout(model, spec, automaton, layers, controller, init_mask, samples=samples, rng=batch_rng(seed, b),
+                 progress=progress, gp=gp, device=device)
     names = [r.name for r in spec.regions]
     n = ro.x.shape[0]
     success = np.zeros(n, dtype=bool)
@@ -216,16 +239,60 @@ def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Se
     if disagree.size:
         raise MonteCarloInconsistent(
             f"the automaton and the reference semantics disagree on {disagree.size} simulated trajectories")
-    k = int(success.sum())
+    v_lo_sum = None if v_lo is None else float(np.sum(np.asarray(v_lo)[ro.start_cells]))
+    return Batch(n, int(success.sum()), v_lo_sum)
+
+
+def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
+             controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int,
+             v_lo: np.ndarray | None = None, progress: Progress | None = None,
+             gp: GPError | None = None, device: str = "cpu", cluster: Any = None,
+             batch: int = MC_BATCH) -> MonteCarlo:
+    """Run the closed loop from ``samples`` initial states, in batches of ``batch`` (batch b from
+    :func:`batch_rng`; with a ``cluster``, the batches shared among its workers: the same figures);
+    raise :class:`MonteCarloInconsistent` when the Clopper–Pearson upper end lies below the mean of
+    ``v_lo`` over the sampled initial cells."""
+    check_samples(samples)  # E606 before anything runs
+    t0 = time.perf_counter()
+    sizes = batch_sizes(samples, batch)
+    args = (model, spec, automaton, layers, controller, init_mask)
+    if cluster is not None:
+        batches = cluster.simulate(args, sizes, seed=seed, v_lo=v_lo, gp=gp, progress=progress)
+    else:
+        batches = []
+        for b, size in enumerate(sizes):
+            step = progress if len(sizes) == 1 else None  # one line per batch, not per step of each
+            batches.append(simulate_batch(*args, samples=size, seed=seed, b=b, v_lo=v_lo, progress=step,
+                                          gp=gp, device=device))
+            if len(sizes) > 1 and progress is not None:
+                progress("Monte Carlo batch", b + 1, len(sizes))
+    n = sum(x.samples for x in batches)
+    k = sum(x.successes for x in batches)
     low, high = clopper_pearson(k, n)
     comparand = None
     if v_lo is not None:
-        comparand = float(np.mean(np.asarray(v_lo)[ro.start_cells]))
+        comparand = sum(float(x.v_lo_sum or 0.0) for x in batches) / n
         if high < comparand:
             raise MonteCarloInconsistent(
                 f"Monte Carlo's {100 * CONFIDENCE:.0f}% interval [{low:.4f}, {high:.4f}] lies below the sound "
                 f"bound's mean {comparand:.4f} over the same initial cells: the bound is wrong")
     return MonteCarlo(n, k, seed, CONFIDENCE, low, high, comparand, time.perf_counter() - t0)
+
+
+def dynamics_on(model: Model, device: str = "cpu", use_torch: bool | None = None
+                ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``f(x, u)`` on arrays: numpy's on the CPU, torch's on another device (the arrays moved there
+    and the result back; ``use_torch`` forces either)."""
+    if not (torch.device(device).type != "cpu" if use_torch is None else use_torch):
+        return model.dynamics_numpy()
+    f = model.dynamics_torch()
+
+    def on_device(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        xt = torch.as_tensor(x, dtype=torch.float64, device=device)
+        ut = torch.as_tensor(u, dtype=torch.float64, device=device)
+        return f(xt, ut).cpu().numpy()
+
+    return on_device
 
 
 def _step_all(automaton: Automaton, state: np.ndarray, masks: np.ndarray) -> np.ndarray:

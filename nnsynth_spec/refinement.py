@@ -70,7 +70,8 @@ def refine_until_certified(model: Model, spec: Spec, levels: Sequence[int], *, m
         with phase("interval bound" + where):
             t0 = time.perf_counter()
             ab = problem.abstraction
-            v_lo, plain = interval_bound(ab, best_of(result).controller, progress, max_memory)
+            v_lo, plain = interval_bound(ab, best_of(result).controller, progress, max_memory, device=device,
+                                         cluster=options.get("cluster"))
             seconds = time.perf_counter() - t0
         del problem  # its tables and transition cache before the next level (limits.plan_run)
         mask = ab.init_mask
@@ -159,8 +160,10 @@ def adaptive_refine(model: Model, spec: Spec, *, max_cells: int = DEFAULT_MAX_CE
         with phase("interval bound" + where):
             t0 = time.perf_counter()
             controller = expand(best.controller, leaves.owner)
-            v_lo, plain = interval_bound(lattice, controller, progress, max_memory)
-            v_lattice = evaluate(lattice, controller, "centre").v_init  # V on the certificate's grid
+            cluster = options.get("cluster")
+            v_lo, plain = interval_bound(lattice, controller, progress, max_memory, device=device, cluster=cluster)
+            # V on the certificate's grid
+            v_lattice = evaluate(lattice, controller, "centre", device=device, cluster=cluster).v_init
             bound_s = time.perf_counter() - t0
         measured = float(v_lo[mask].min() if everywhere else v_lo[mask].mean())
         tried.append(RefinementLevel(refine=finest, cells=int(lattice.n_cells), v_lo=measured,

@@ -3,6 +3,8 @@ engine's values and controllers: bit for bit where the shards are the engine's o
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -13,8 +15,25 @@ from .conftest import MODELS
 
 ray = pytest.importorskip("ray")
 
+# every shipped model and spec
 CASES = [("robot2d", "reach-avoid.ltl"), ("double-integrator", "reach-avoid.ltl"), ("duffing", "stay.ltl"),
-         ("robot2d-gp", "reach-avoid.ltl"), ("room5d", "safety.ltl")]
+         ("robot2d-gp", "reach-avoid.ltl"), ("room5d", "safety.ltl"), ("robot2d-paper", "reach-avoid.ltl"),
+         ("traffic5d", "safety.ltl"), ("thruster3d", "reach-avoid.ltl")]
+LARGE = {"traffic5d", "thruster3d"}  # their local searches take long: exhaustive only, and the bound
+
+
+def test_the_cases_are_every_shipped_model():
+    shipped = {(m.name, s.name) for m in MODELS.iterdir() if m.is_dir() for s in m.glob("*.ltl")}
+    assert shipped == set(CASES)
+
+
+def _load(name, spec_file):
+    model = load_model(MODELS / name / f"{name}.nnm")
+    if model.error is not None:
+        from nnsynth_spec.gp import fitted
+
+        model = fitted(model)
+    return model, load_spec(MODELS / name / spec_file, model)
 
 
 @pytest.fixture(scope="module")
@@ -28,26 +47,79 @@ def cluster():
 
 @pytest.mark.parametrize("name, spec_file", CASES)
 def test_two_workers_give_the_in_process_values_and_controller(cluster, name, spec_file):
-    model = load_model(MODELS / name / f"{name}.nnm")
-    if model.error is not None:
-        from nnsynth_spec.gp import fitted
-
-        model = fitted(model)
-    spec = load_spec(MODELS / name / spec_file, model)
+    model, spec = _load(name, spec_file)
     p = Problem(model, spec, "cpu")
     here = synthesize(model, spec, problem=p)
     there = synthesize(model, spec, problem=p, cluster=cluster)
-    assert there.kernel_path == here.kernel_path and there.timings["workers"] == 2
+    # the contraction path's shards are the in-process chunks of the first input (one on a small grid)
+    assert there.kernel_path == here.kernel_path and there.timings["workers"] in (1, 2)
+    print(name, "workers", there.timings["workers"])
     assert max(float(abs(a - b).max()) for a, b in zip(here.values, there.values)) <= 1e-12
     assert all(np.array_equal(a, b) for a, b in zip(here.controller, there.controller))
     assert (there.max_dropped_mass, there.max_outside_mass) == (here.max_dropped_mass, here.max_outside_mass)
+    if name in LARGE:
+        return
     # a local search (the guided loop's DPs), sharded by cells
     centre = np.stack([c[0] if c.shape[0] else np.zeros(model.n_cells, dtype=np.int64) for c in here.controller])
     cand = window_candidates(model.input_counts, centre, 2)
     a = synthesize(model, spec, "local", candidates=cand, problem=p)
     b = synthesize(model, spec, "local", candidates=cand, problem=p, cluster=cluster)
+    assert b.timings["workers"] == 2  # cells shared on the gather path
     assert all(np.array_equal(x, y) for x, y in zip(a.values, b.values))
     assert all(np.array_equal(x, y) for x, y in zip(a.controller, b.controller))
+
+
+# traffic5d's interval bound takes about two minutes in process (its 5-d windows), so four here
+BOUND_CASES = [c if c[0] != "traffic5d" else pytest.param(*c, marks=pytest.mark.skipif(
+    not os.environ.get("NNSYNTH_SLOW"), reason="traffic5d's bound takes minutes: NNSYNTH_SLOW=1 runs it"))
+    for c in CASES]
+
+
+@pytest.mark.parametrize("name, spec_file", BOUND_CASES)
+def test_two_workers_give_the_in_process_bound(cluster, name, spec_file, monkeypatch):
+    """The interval bound, its plain cross-check and the centre values of a fixed controller, each
+    step's cells shared between the workers: bit for bit the in-process figures. The chunks of cells
+    are made small (a fifth of the grid; the driver tells the workers its chunk), so that both
+    workers have several."""
+    from nnsynth_spec.bellman import Recursion
+    from nnsynth_spec.bound import evaluate
+    from nnsynth_spec.cluster import cell_shards
+
+    model, spec = _load(name, spec_file)
+    p = Problem(model, spec, "cpu")
+    ab = p.abstraction
+    # a controller that is not the synthesis's: random actions per cell, the same at every step (so
+    # that the chunks' kernels are computed once, as for a synthesised controller that repeats itself)
+    acts = np.random.default_rng(1).integers(0, model.n_inputs, size=ab.n_sources)
+    controller = [np.tile(acts, (len(layer), 1)) for layer in ab.product.layers[:-1]]
+    chunk = -(-ab.n_sources // 5)
+    monkeypatch.setattr(Recursion, "_pair_chunk", lambda self, operator="centre": chunk)
+    assert len(cell_shards(ab.n_sources, chunk, 2)) == 2
+    for kind in ("interval", "centre"):
+        here = evaluate(ab, controller, kind)
+        there = evaluate(ab, controller, kind, cluster=cluster)
+        assert np.array_equal(here.v_init, there.v_init)
+        assert all(np.array_equal(a, b) for a, b in zip(here.values, there.values))
+        if kind == "interval":
+            assert np.array_equal(here.plain_init, there.plain_init)
+
+
+def test_two_workers_give_the_in_process_monte_carlo(cluster):
+    """Batches shared between the workers, each on its own stream: the in-process figures."""
+    from nnsynth_spec.bound import interval_bound
+    from nnsynth_spec.montecarlo import simulate
+
+    model, spec = _load("robot2d", "reach-avoid.ltl")
+    p = Problem(model, spec, "cpu")
+    result = synthesize(model, spec, problem=p)
+    ab = p.abstraction
+    args = (model, spec, ab.automaton, ab.product.layers, result.controller, ab.init_mask)
+    v_lo, _ = interval_bound(ab, result.controller)
+    here = simulate(*args, samples=2500, seed=5, v_lo=v_lo, batch=1000)
+    there = simulate(*args, samples=2500, seed=5, v_lo=v_lo, batch=1000, cluster=cluster)
+    assert (here.samples, here.successes, here.ci_low, here.ci_high, here.v_lo_sample_mean) == \
+        (there.samples, there.successes, there.ci_low, there.ci_high, there.v_lo_sample_mean)
+    assert here.samples == 2500
 
 
 def test_the_robust_objective_is_refused_on_a_cluster(cluster):

@@ -260,10 +260,11 @@ def test_estimates_grow_with_every_size():
     assert synthesis(points=301) > synthesis(points=3)
     model, spec, plan = _plan(model_text(states=(("x", 0, 100, 100), ("y", 0, 10, 10))), spec_text())
     cert = [limits.certificate_estimate(model, spec, plan.product, refine=r, samples=n)
-            for r, n in ((1, 0), (2, 0), (4, 0), (4, 10**5), (4, 10**6), (4, 10**7))]
+            for r, n in ((1, 0), (2, 0), (4, 0), (4, 10**4), (4, 10**5), (4, 10**7))]
     peaks = [c.peak for c in cert]
-    assert peaks == sorted(peaks) and peaks[0] < peaks[1] < peaks[2] < peaks[-1]
-    assert cert[3].parts["Monte Carlo"] < cert[4].parts["Monte Carlo"]
+    assert peaks == sorted(peaks) and peaks[0] < peaks[1] < peaks[2]
+    # the Monte Carlo run holds one batch of trajectories at a time (limits.MC_BATCH = 10^5)
+    assert cert[3].parts["Monte Carlo"] < cert[4].parts["Monte Carlo"] == cert[5].parts["Monte Carlo"]
     g = limits.Geometry.of(model)
     assert limits.export_estimate(g, plan.product, 3).peak > limits.export_estimate(g, plan.product, 1).peak
 
@@ -316,6 +317,11 @@ def test_estimates_bound_the_numpy_allocations_of_small_stages():
     mc = limits.monte_carlo_bytes(5000, spec.horizon, g.n, g.m, len(spec.regions)) + limits.bounds_peak(g.N, g.n)
     assert _numpy_peak(lambda: simulate(model, spec, ab.automaton, ab.product.layers, ctrl, ab.init_mask,
                                         samples=5000, seed=0)) <= mc
+    # in batches of 1000, what one batch holds
+    one = limits.monte_carlo_bytes(1000, spec.horizon, g.n, g.m, len(spec.regions)) + limits.bounds_peak(g.N, g.n)
+    assert one < mc
+    assert _numpy_peak(lambda: simulate(model, spec, ab.automaton, ab.product.layers, ctrl, ab.init_mask,
+                                        samples=5000, seed=0, batch=1000)) <= one
 
 
 RSS_SCRIPT = """

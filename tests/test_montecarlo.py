@@ -65,3 +65,36 @@ def test_leaving_the_box_fails_unless_already_accepted():
     # x_0 in [0, 1): accepted at once (a); x_0 in [1, 4]: b holds at x_0 but x_1 = x_0 + 3 (+ u) > 4 leaves
     # the box before G[0,1] b is decided: failure. So the rate is the share of [0, 1] in [0, 4]
     assert mc.ci_low <= 0.25 <= mc.ci_high
+
+
+def test_batches_each_draw_their_own_stream_the_first_the_seeds():
+    """A run of at most one batch is the seed's own stream (the rollout from default_rng(seed)); a
+    longer run is its batches, batch b from default_rng([seed, b]), summed."""
+    from nnsynth_spec.montecarlo import batch_sizes, rollout, simulate_batch
+
+    model, spec, ab, r = _line()
+    args = (model, spec, ab.automaton, ab.product.layers, r.controller, ab.init_mask)
+    one = simulate(*args, samples=400, seed=9)
+    ro = rollout(*args, samples=400, rng=np.random.default_rng(9))
+    assert one.successes == int(ro.satisfied(ab.automaton).sum())
+    assert batch_sizes(2500, 1000) == [1000, 1000, 500] and batch_sizes(1000, 1000) == [1000]
+    v_lo = np.full(ab.n_cells, 0.1)
+    whole = simulate(*args, samples=2500, seed=9, batch=1000, v_lo=v_lo)
+    parts = [simulate_batch(*args, samples=n, seed=9, b=b, v_lo=v_lo) for b, n in enumerate([1000, 1000, 500])]
+    assert whole.samples == 2500 and whole.successes == sum(p.successes for p in parts)
+    assert whole.v_lo_sample_mean == pytest.approx(0.1, abs=1e-15)
+    assert parts[0].successes == simulate(*args, samples=1000, seed=9).successes  # batch 0: the seed's stream
+    streams = [rollout(*args, samples=50, rng=np.random.default_rng(s)).x for s in (9, [9, 1], [9, 2])]
+    assert not np.array_equal(streams[0], streams[1]) and not np.array_equal(streams[1], streams[2])
+
+
+def test_the_dynamics_on_another_device_are_the_same_function():
+    """rollout's device path: torch's f(x, u) (here on the CPU: the code a GPU runs) equals numpy's."""
+    from nnsynth_spec.montecarlo import dynamics_on
+
+    model, _, _, _ = _line()
+    x, u = np.random.default_rng(0).random((64, 1)) * 4, np.random.default_rng(1).random((64, 1))
+    numpy_f, torch_f = dynamics_on(model, "cpu"), dynamics_on(model, "cpu", use_torch=True)
+    assert torch_f.__name__ == "on_device" and numpy_f.__name__ != "on_device"
+    assert np.allclose(numpy_f(x, u), torch_f(x, u), rtol=0, atol=1e-12)
+    assert isinstance(torch_f(x, u), np.ndarray)
