@@ -191,6 +191,14 @@ class ShardWorker:
         self.run: Any = None
         self.evaluation: tuple[Recursion, Any, str, int, tuple[int, int], dict] | None = None
 
+    def peak_memory(self) -> int:
+        """The worker process's peak resident memory in bytes (benchmarks/scaling.py)."""
+        import resource
+        import sys
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return int(peak if sys.platform == "darwin" else peak * 1024)
+
     def load(self, abstraction: Any, device: str) -> None:
         """The problem every later call computes a shard of (its tables built here, once)."""
         self.problem = Problem(abstraction.model, abstraction.spec, device, abstraction=abstraction)

@@ -53,7 +53,6 @@ def test_two_workers_give_the_in_process_values_and_controller(cluster, name, sp
     there = synthesize(model, spec, problem=p, cluster=cluster)
     # the contraction path's shards are the in-process chunks of the first input (one on a small grid)
     assert there.kernel_path == here.kernel_path and there.timings["workers"] in (1, 2)
-    print(name, "workers", there.timings["workers"])
     assert max(float(abs(a - b).max()) for a, b in zip(here.values, there.values)) <= 1e-12
     assert all(np.array_equal(a, b) for a, b in zip(here.controller, there.controller))
     assert (there.max_dropped_mass, there.max_outside_mass) == (here.max_dropped_mass, here.max_outside_mass)
@@ -146,7 +145,8 @@ def test_the_command_line_shards_with_workers(cluster, tmp_path):
                      "--out", str(tmp_path / str(len(extra))), *extra], out=out, err=io.StringIO())
         assert code == 0
         runs.append(json.loads(out.getvalue()))
-    assert "workers" not in runs[0]["timings"] and runs[1]["timings"]["workers"] == 2
+    # robot2d's contraction is one chunk: one shard (docs/cluster.md); its bound's cells are two
+    assert "workers" not in runs[0]["timings"] and runs[1]["timings"]["workers"] == 1
     assert runs[0]["v_avg"] == runs[1]["v_avg"] and runs[0]["v_lo_avg"] == runs[1]["v_lo_avg"]
     assert ray.is_initialized()  # a cluster it joined (the fixture's) stays up
     err = io.StringIO()
@@ -178,3 +178,44 @@ def test_a_worker_killed_mid_run_is_restarted_and_its_shard_recomputed(cluster):
     assert all(np.array_equal(a, b) for a, b in zip(here.values, there.values))
     assert all(np.array_equal(a, b) for a, b in zip(here.controller, there.controller))
     assert (there.max_dropped_mass, there.max_outside_mass) == (here.max_dropped_mass, here.max_outside_mass)
+
+
+def test_gpu_workers_need_free_gpus(cluster):
+    """With a CUDA device each worker takes one GPU: a cluster without them is refused (E609) at
+    once, never waited on; and a CPU problem is not given to GPU workers."""
+    from nnsynth_spec.cluster import Cluster
+    from nnsynth_spec.diagnostics import ResourceError, UsageError
+
+    gpus = Cluster(workers=1, device="cuda").__enter__()  # joins the fixture's Ray: no GPU in it
+    assert not gpus.started
+    with pytest.raises(ResourceError, match="free GPUs") as info:
+        gpus._start()
+    assert info.value.code == "E609"
+    model, spec = _load("double-integrator", "reach-avoid.ltl")
+    with pytest.raises(UsageError, match="workers run on cuda"):
+        gpus.actors(Problem(model, spec, "cpu"))
+
+
+def test_a_worker_killed_during_the_bound_is_restarted_and_its_cells_recomputed(cluster, monkeypatch):
+    """The same for the interval bound: one worker killed after its third time step; V_lo and the
+    plain cross-check stay the in-process ones, bit for bit."""
+    from nnsynth_spec.bellman import Recursion
+    from nnsynth_spec.bound import interval_bound
+
+    model, spec = _load("robot2d", "reach-avoid.ltl")
+    p = Problem(model, spec, "cpu")
+    result = synthesize(model, spec, problem=p)
+    chunk = -(-p.n_cells // 4)
+    monkeypatch.setattr(Recursion, "_pair_chunk", lambda self, operator="centre": chunk)
+    here = interval_bound(p.abstraction, result.controller)
+    killed = []
+
+    def progress(what, done, total):
+        if what == "time step" and done == 3 and not killed:
+            ray.kill(cluster.actors(p)[1], no_restart=False)
+            killed.append(done)
+
+    before = cluster.restarts
+    there = interval_bound(p.abstraction, result.controller, progress, cluster=cluster)
+    assert killed and cluster.restarts > before
+    assert np.array_equal(here[0], there[0]) and np.array_equal(here[1], there[1])
