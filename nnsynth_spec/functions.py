@@ -104,12 +104,73 @@ def _ifpos(z_lo: np.ndarray, z_hi: np.ndarray, a_lo: np.ndarray, a_hi: np.ndarra
 
 @dataclass(frozen=True)
 class Domain:
-    """Where a function's first argument leaves its domain: ``bad(lo, hi)`` marks the boxes whose
-    range may hold a point outside it; ``message`` says what, ``hint`` what to write instead."""
+    """Where a function leaves its domain: ``bad(lo_1, hi_1, ..., lo_k, hi_k)`` marks the boxes of its
+    arguments that may hold a point outside it; ``message`` says what, ``hint`` what to write
+    instead, ``argument`` which argument the message names."""
 
-    bad: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    bad: Callable[..., np.ndarray]
     message: str
     hint: str
+    argument: int = 0
+
+
+_PI_UP = float(np.nextafter(math.pi, math.inf))  # above the real pi (math.pi lies below it)
+
+
+def _atan2(y_lo: np.ndarray, y_hi: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray) -> Bounds:
+    """atan2(y, x) over boxes: the corners' angles, or [-pi, pi] where the box holds the origin or
+    meets the branch cut (y = 0, x < 0; a box that touches y = 0 from either side counts). Elsewhere
+    the angle is continuous on the box and takes its extremes at the corners (a convex set)."""
+    with np.errstate(invalid="ignore"):
+        corners = [np.arctan2(y, x) for y in (y_lo, y_hi) for x in (x_lo, x_hi)]
+    lo, hi = down(np.minimum.reduce(corners), 2), up(np.maximum.reduce(corners), 2)
+    wide = _meets_cut(y_lo, y_hi, x_lo, x_hi)
+    return np.where(wide, -_PI_UP, np.maximum(lo, -_PI_UP)), np.where(wide, _PI_UP, np.minimum(hi, _PI_UP))
+
+
+def _meets_cut(y_lo: np.ndarray, y_hi: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray) -> np.ndarray:
+    """Boxes where atan2 jumps or has no limit: they hold the origin or meet y = 0 at some x < 0."""
+    straddles = (y_lo <= 0) & (y_hi >= 0)
+    return np.asarray(straddles & (x_lo <= 0))
+
+
+def _mod(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray) -> Bounds:
+    """mod(a, b) = a - b floor(a / b) (the sign of the divisor, as numpy and Python) over boxes: in
+    [0, b] for b > 0, [b, 0] for b < 0 (closed: rounding reaches the ends). Where a / b stays clearly
+    inside one period [k, k + 1) over the whole box (its extremes are at the corners), it is a - k b
+    there: that interval, widened by 4 spacings of what it is computed from, within the former."""
+    pos, neg = b_lo > 0, b_hi < 0
+    lo = np.where(pos, 0.0, b_lo)
+    hi = np.where(neg, 0.0, b_hi)
+    with np.errstate(all="ignore"):
+        q = [a / b for a in (a_lo, a_hi) for b in (b_lo, b_hi)]
+        q_lo, q_hi = np.minimum.reduce(q), np.maximum.reduce(q)
+        k = np.floor(q_lo)
+        slack = 4 * np.spacing(np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1.0)
+        one_period = (pos | neg) & (q_lo - k > slack) & (k + 1 - q_hi > slack)
+        kb_lo, kb_hi = np.minimum(k * b_lo, k * b_hi), np.maximum(k * b_lo, k * b_hi)
+        eps = 4 * np.spacing(np.maximum.reduce([np.abs(a_lo), np.abs(a_hi), np.abs(kb_lo), np.abs(kb_hi)]))
+        s_lo, s_hi = a_lo - kb_hi - eps, a_hi - kb_lo + eps
+    return np.where(one_period, np.maximum(lo, s_lo), lo), np.where(one_period, np.minimum(hi, s_hi), hi)
+
+
+def _may_jump(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray) -> np.ndarray:
+    """Boxes where mod(a, b) may jump: a / b may reach a whole number (or b may be 0)."""
+    with np.errstate(all="ignore"):
+        q = [a / b for a in (a_lo, a_hi) for b in (b_lo, b_hi)]
+        q_lo, q_hi = np.minimum.reduce(q), np.maximum.reduce(q)
+        slack = 4 * np.spacing(np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1.0)
+        k = np.floor(q_lo)
+    return np.asarray(((b_lo <= 0) & (b_hi >= 0)) | ~(q_lo - k > slack) | ~(k + 1 - q_hi > slack))
+
+
+def _ones(y: np.ndarray, x: np.ndarray) -> Bounds:
+    one = np.ones(np.broadcast_shapes(np.shape(y), np.shape(x)))
+    return one, one
+
+
+def _floor(lo: np.ndarray, hi: np.ndarray) -> Bounds:
+    return np.floor(lo), np.floor(hi)
 
 
 @dataclass(frozen=True)
@@ -157,6 +218,17 @@ TABLE: tuple[Function, ...] = (
                     "keep sqrt's argument at or above 0"),
              meaning="square root"),
     Function("abs", 1, lambda xp: xp.abs, _abs, lambda a, d: _mul(Call("sign", a), d[0]), meaning="absolute value"),
+    Function("atan2", 2, lambda xp: xp.arctan2, _atan2,
+             lambda a, d: _mul(BinOp("/", BinOp("-", _mul(a[1], d[0]), _mul(a[0], d[1])),
+                                     BinOp("+", BinOp("^", a[0], Num(2.0)), BinOp("^", a[1], Num(2.0)))),
+                               Call("nocut", a)),
+             meaning="atan2(y, x): the angle of the point (x, y), in [-pi, pi]"),
+    Function("mod", 2, lambda xp: xp.remainder, _mod,
+             lambda a, d: _mul(BinOp("-", d[0], _mul(d[1], Call("floor", (BinOp("/", a[0], a[1]),)))),
+                               Call("nojump", a)),
+             Domain(lambda a_lo, a_hi, b_lo, b_hi: (b_lo <= 0) & (b_hi >= 0), "mod by a value that may be 0",
+                    "keep mod's divisor away from 0", argument=1),
+             meaning="mod(a, b) = a - b floor(a / b), with the sign of b (as Python's %)"),
     Function("tanh", 1, lambda xp: xp.tanh, _clamped(_monotone(np.tanh), -1.0, 1.0),
              lambda a, d: _mul(BinOp("-", Num(1.0), BinOp("^", Call("tanh", a), Num(2.0))), d[0]),
              meaning="hyperbolic tangent"),
@@ -172,6 +244,21 @@ TABLE: tuple[Function, ...] = (
     Function("ifpos", 3, lambda xp: lambda z, a, b: xp.where(z > 0, a, b), _ifpos,
              lambda a, d: Call("ifpos", (a[0], d[1], d[2])), internal=True,
              meaning="ifpos(z, a, b) = a where z > 0, else b (the branch of min, max and clip)"),
+    # the derivatives of mod and atan2 hold only between their jumps: they are multiplied by a factor 1
+    # (nojump, nocut) that leaves its domain over a box holding a jump, so that no mean-value form (and
+    # no Lipschitz bound) is formed across one; a factor, so that simplifying the rest cannot drop it
+    Function("floor", 1, lambda xp: xp.floor, _floor, lambda a, d: Num(0.0), internal=True,
+             meaning="the floor, in mod's derivative"),
+    Function("nojump", 2, lambda xp: lambda a, b: xp.ones_like(a * b), lambda *b: _ones(b[0], b[2]),
+             lambda a, d: Num(0.0),
+             Domain(_may_jump, "mod jumps (where a / b is a whole number) or divides by 0 in the range",
+                    "a derivative of mod exists only between its jumps"),
+             internal=True, meaning="1 between mod's jumps (in mod's derivative)"),
+    Function("nocut", 2, lambda xp: lambda y, x: xp.ones_like(y * x), lambda *b: _ones(b[0], b[2]),
+             lambda a, d: Num(0.0),
+             Domain(_meets_cut, "atan2 jumps (at y = 0, x < 0) or has no limit (at 0, 0) in the range",
+                    "a derivative of atan2 exists only off its branch cut"),
+             internal=True, meaning="1 off atan2's branch cut (in atan2's derivative)"),
 )
 
 BY_NAME: Mapping[str, Function] = {f.name: f for f in TABLE}

@@ -241,11 +241,12 @@ class _Enclosure:
         f = BY_NAME.get(e.func)
         if f is None:
             raise ValueError(f"unknown function {e.func}")
-        a = args[0]
         if f.domain is not None:
-            bad = f.domain.bad(a.lo, a.hi)
+            bad = f.domain.bad(*[bound for iv in args for bound in (iv.lo, iv.hi)])
             if np.any(bad):
-                shape = np.broadcast_shapes(a.lo.shape, a.hi.shape)
-                raise _domain_error(e.args[0], f.domain.message, a, np.broadcast_to(bad, shape), f.domain.hint)
+                a = args[f.domain.argument]
+                shape = np.broadcast_shapes(*[np.shape(b) for iv in args for b in (iv.lo, iv.hi)])
+                raise _domain_error(e.args[f.domain.argument], f.domain.message, a,
+                                    np.broadcast_to(bad, shape), f.domain.hint)
         lo, hi = f.enclose(*[bound for iv in args for bound in (iv.lo, iv.hi)])
         return Interval(lo, hi)

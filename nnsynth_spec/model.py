@@ -35,6 +35,7 @@ from .syntax import (
     GuideBlock,
     GuideEntry,
     ModelFile,
+    Number,
     ValuesDecl,
     VariableDecl,
     parse_model_source,
@@ -46,6 +47,8 @@ KEYWORDS = frozenset({
 })
 RESERVED = KEYWORDS | frozenset(F.FUNCTIONS) | frozenset(F.INTERNAL_FUNCTIONS)
 
+# built-in constants: any expression of the model may read them, a model may declare its own instead
+BUILTIN_CONSTANTS = {"pi": math.pi}
 DEFAULT_CUTOFF_PROBABILITY = 1e-9  # docs/semantics.md, "Truncation"
 TRIM_SIGMAS = 8.3  # Φ(-8.3) < 1e-16: wider kernel windows only add mass below float64 resolution
 
@@ -196,6 +199,8 @@ class Model:
     source: Source | None = field(default=None, compare=False, repr=False)
     guide_written: GuideBlock | None = field(default=None, compare=False, repr=False)  # for printing back
     constant_values: Mapping[str, float] = field(default_factory=dict, compare=False, repr=False)
+    # the constants the file's numbers read (bounds, steps, noise: `[-pi, pi]`), so that one used only there is used
+    number_names: frozenset[str] = field(default=frozenset(), compare=False, repr=False)
     warnings: tuple[DiagnosticWarning, ...] = field(default=(), compare=False, repr=False)
     # the learned error g, fitted once by gp.fitted (the explicit stage) and carried from here on:
     # the refined and coarsened grids keep it (with_cells), so no later stage fits it again
@@ -621,8 +626,12 @@ def build_model(file: ModelFile) -> Model:
     states = [v for v in variables if v.role == "state"]
     inputs = [v for v in variables if v.role == "input"]
     _check_names(constants, variables, out)
-    _check_variables(file, states, inputs, variables, out)
     constant_values = _evaluate_constants(constants, variables, out)
+    file, in_numbers = _resolve_numbers(file, constants, constant_values, variables, out)
+    variables = [d for d in file.declarations if isinstance(d, VariableDecl)]
+    states = [v for v in variables if v.role == "state"]
+    inputs = [v for v in variables if v.role == "input"]
+    _check_variables(file, states, inputs, variables, out)
     blocks = _single_blocks(file, out)
     state_names = [v.name for v in states]
     input_names = [u.name for u in inputs]
@@ -641,7 +650,7 @@ def build_model(file: ModelFile) -> Model:
         cost=None if blocks.cost is None else blocks.cost.expr,
         guide={} if blocks.guide is None else _guide_settings(blocks.guide, file.source.directory),
         constants=tuple(constants), source=file.source, constant_values=constant_values,
-        guide_written=blocks.guide,
+        guide_written=blocks.guide, number_names=frozenset(in_numbers),
     )
     return _with_warnings(model, out)
 
@@ -723,11 +732,18 @@ def _check_variables(file: ModelFile, states: list[VariableDecl], inputs: list[V
         _check_grid(v, out)
 
 
+def builtin_constants(constants: Sequence[ConstDecl], variables: Sequence[VariableDecl]) -> dict[str, float]:
+    """The built-in constants (``pi``) a model has: those it does not declare itself."""
+    declared = {d.name for d in constants} | {v.name for v in variables}
+    return {k: v for k, v in BUILTIN_CONSTANTS.items() if k not in declared}
+
+
 def _evaluate_constants(constants: list[ConstDecl], variables: list[VariableDecl], out: Collector
                         ) -> dict[str, float]:
-    """Each constant from numbers and earlier constants only, evaluated here, once."""
-    constant_values: dict[str, float] = {}
-    ok_names: dict[str, str] = {}  # the constants with a value so far (kept as we go: no O(n^2))
+    """Each constant from numbers, built-in and earlier constants only, evaluated here, once."""
+    constant_values: dict[str, float] = builtin_constants(constants, variables)
+    # the constants with a value so far (kept as we go: no O(n^2))
+    ok_names: dict[str, str] = {k: "constant" for k in constant_values}
     constant_names = {d.name for d in constants}
     var_names = {v.name for v in variables}
     for c in constants:
@@ -748,6 +764,61 @@ def _evaluate_constants(constants: list[ConstDecl], variables: list[VariableDecl
             constant_values[c.name] = value
             ok_names[c.name] = "constant"
     return constant_values
+
+
+def _resolve_numbers(file: ModelFile, constants: list[ConstDecl], constant_values: Mapping[str, float],
+                     variables: list[VariableDecl], out: Collector) -> tuple[ModelFile, set[str]]:
+    """The file with every number written as a constant expression (``[-pi, pi]``, ``step 2 * w``)
+    replaced by its value, from numbers, functions and constants only (E220 at a state or input, E225
+    where it is not finite). One that reads a constant in error is left out silently: that
+    constant's own error says why; the check then stops before the bounds, so that no NaN is judged.
+    Also the names the numbers read (a constant used only there is used)."""
+    allowed = {**{d.name: "constant" for d in constants}, **{k: "constant" for k in constant_values}}
+    var_names = {v.name for v in variables}
+    unresolved = False
+    read: set[str] = set()
+
+    def hint(name: str, what: str) -> str | None:
+        if name not in var_names:
+            return None
+        if what.startswith("the noise"):
+            return ("noise is Gaussian with one constant standard deviation per state, a number or a list "
+                    "[s1, s2]: state-dependent noise is not supported")
+        return "a number may use numbers, constants and pi, not states or inputs"
+
+    def value(n: Number, what: str) -> float:
+        nonlocal unresolved
+        if n.expr is None:
+            return n.value
+        read.update(E.names(n.expr))
+        before = len(out.errors)
+        check_expression(n.expr, allowed, out, context=what, extra_hint=lambda name: hint(name, what))
+        if len(out.errors) > before or not E.names(n.expr) <= set(constant_values):
+            unresolved = True
+            return math.nan
+        v = float(to_numpy(n.expr, [], constant_values)())
+        if not math.isfinite(v):
+            out.error(f"{what} is not a finite number ({v})", n.span, code="E225")
+            unresolved = True
+        return v
+
+    decls: list[Any] = []
+    for d in file.declarations:
+        if isinstance(d, VariableDecl) and (d.bound_exprs is not None or d.grid.expr is not None):
+            where = f"{d.role} '{d.name}'"
+            lo, hi = d.bound_exprs if d.bound_exprs is not None else (Number(d.lo), Number(d.hi))
+            written = Number(d.grid.value, d.grid.value_span, d.grid.expr)
+            grid = d.grid if d.grid.expr is None else dataclasses.replace(
+                d.grid, value=value(written, f"the {d.grid.kind} of {where}"), expr=None)
+            d = dataclasses.replace(d, lo=value(lo, f"the lower bound of {where}"),
+                                    hi=value(hi, f"the upper bound of {where}"), grid=grid, bound_exprs=None)
+        elif isinstance(d, ValuesDecl) and d.numbers is not None:
+            d = dataclasses.replace(d, values=tuple(value(n, f"the {d.keyword} value") for n in d.numbers),
+                                    numbers=None)
+        decls.append(d)
+    if unresolved:
+        out.raise_if_any()
+    return dataclasses.replace(file, declarations=tuple(decls)), read
 
 
 @dataclass(frozen=True)
@@ -888,7 +959,7 @@ def _with_warnings(model: Model, out: Collector) -> Model:
     """Warnings about a valid model: unused inputs and constants, expressions that may leave their
     domain somewhere in X x U (interval arithmetic over the whole box)."""
     in_dynamics: set[str] = set().union(*(E.names(eq.expr) for eq in model.dynamics))
-    used = in_dynamics.union(*(E.names(c.expr) for c in model.constants))
+    used = in_dynamics.union(*(E.names(c.expr) for c in model.constants)) | model.number_names
     if model.cost is not None:
         used |= E.names(model.cost)
     for u in model.inputs:

@@ -50,10 +50,12 @@ def _span() -> Any:
 
 @dataclass(frozen=True)
 class Number:
-    """A literal number with where it was written."""
+    """A number with where it was written: a literal, or a constant expression (``expr``: ``-pi``,
+    ``2 * w``) whose value the model's check computes once the constants are known (NaN until then)."""
 
     value: float
     span: Span | None = _span()
+    expr: E.Expr | None = None
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,7 @@ class GridSpec:
     value: float
     span: Span | None = _span()
     value_span: Span | None = _span()
+    expr: E.Expr | None = field(default=None, compare=False)  # a constant expression, until resolved
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,8 @@ class VariableDecl:
     span: Span | None = _span()
     name_span: Span | None = _span()
     range_span: Span | None = _span()
+    # the bounds written as constant expressions (lo, hi; None: a literal), until the model resolves them
+    bound_exprs: tuple[Number, Number] | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -112,6 +117,8 @@ class ValuesDecl:
     is_list: bool
     span: Span | None = _span()
     value_spans: tuple[Span, ...] = field(default=(), compare=False, repr=False)
+    # the values written as constant expressions, until the model resolves them (None: all literals)
+    numbers: tuple[Number, ...] | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -599,12 +606,23 @@ class _ModelBuilder(_Builder):
         @v_args(meta=True)
         def rule(self: "_ModelBuilder", meta: Any, items: list) -> VariableDecl:
             name, (lo, hi, range_span), grid = items
+            pending = (lo, hi) if lo.expr is not None or hi.expr is not None else None
             return VariableDecl(role, str(name), lo.value, hi.value, grid, self._s(meta),
-                                self._t(name), range_span)
+                                self._t(name), range_span, pending)
         return rule
 
     state = _variable("state")
     input = _variable("input")
+
+    @v_args(meta=True)
+    def number(self, meta: Any, items: list) -> Number:
+        """A literal (``3``, ``-0.5``) is its value; anything else waits for the constants."""
+        expr, span = items[0], self._s(meta)
+        if isinstance(expr, E.Num):
+            return Number(expr.value, span)
+        if isinstance(expr, E.Neg) and isinstance(expr.arg, E.Num):
+            return Number(-expr.arg.value, span)
+        return Number(math.nan, span, expr)
 
     @v_args(meta=True)
     def range(self, meta: Any, items: list) -> tuple[Number, Number, Span | None]:
@@ -614,7 +632,7 @@ class _ModelBuilder(_Builder):
     def _grid(kind: str) -> Callable[..., GridSpec]:
         @v_args(meta=True)
         def rule(self: "_ModelBuilder", meta: Any, items: list) -> GridSpec:
-            return GridSpec(kind, items[0].value, self._s(meta), items[0].span)
+            return GridSpec(kind, items[0].value, self._s(meta), items[0].span, items[0].expr)
         return rule
 
     grid_step = _grid("step")
@@ -640,8 +658,9 @@ class _ModelBuilder(_Builder):
         @v_args(meta=True)
         def rule(self: "_ModelBuilder", meta: Any, items: list) -> ValuesDecl:
             kind, (is_list, numbers) = items
+            pending = tuple(numbers) if any(n.expr is not None for n in numbers) else None
             return ValuesDecl(keyword, str(kind), tuple(n.value for n in numbers), is_list,
-                              self._s(meta), tuple(n.span for n in numbers))
+                              self._s(meta), tuple(n.span for n in numbers), pending)
         return rule
 
     noise = _values("noise")
@@ -852,13 +871,6 @@ def _token_hint(token: Token, value: str, expected: set[str], parser: Lark, kind
         return "a bound is F<=k (the steps 0 .. k) or F[a,b]; PRISM's strict F<k is F<=k-1"
     line = text[text.rfind("\n", 0, token.start_pos) + 1:token.start_pos]
     words = line.split()
-    if kind == "model" and words[:1] == ["noise"] and value in "+-*/^(" and len(words) >= 4:
-        return ("noise is Gaussian with one constant standard deviation per state, a number or a list [s1, s2]: "
-                "state-dependent noise is not supported")
-    if kind == "model" and token.type == "NAME" and "a number" in described and words[:1] in (
-            ["noise"], ["cutoff"], ["state"], ["input"]):
-        return (f"write the number: ranges, steps, noise and cutoffs take numbers, not names ('{value}' is "
-                "not read there, even when it is a constant)")
     if kind != "model" and value == "in":
         return ("a formula names regions: declare the set as one (region start = x in [0, 3]) and write its name, "
                 "e.g. init start")

@@ -129,6 +129,34 @@ def test_mean_value_form_is_sound_and_tighter_where_a_state_repeats():
         assert lo[k, 0] <= y.min() and y.max() <= hi[k, 0]
 
 
+def test_cell_images_are_sound_across_the_jumps_of_mod_and_atan2():
+    """A wrapped angle (mod) and a bearing (atan2) whose cells hold their jumps: the mean-value form
+    is not formed across a jump (its derivative leaves its domain there), so every point of every
+    cell maps inside its enclosure; cells clear of the jumps keep the tighter form."""
+    model = model_from_text("model wrap\nstate th in [-pi, pi] cells 16\nstate y in [-2, 2] cells 8\n"
+                            "input u in [-1, 1] points 3\n"
+                            "dynamics { th' = mod(th + 0.4 * u + pi, 2 * pi) - pi\n y' = atan2(y, th - 0.3 * u) }\n"
+                            "noise gaussian std 0.1\ncutoff probability 0.01\n")
+    spec = spec_from_text("region a = y in [-0.5, 0.5]\nrequire F[0,2] a\nprobability >= 0.5\n", model)
+    ab = build_abstraction(model, spec)
+    images = CellImages(ab)
+    cells = np.repeat(np.arange(ab.n_cells), ab.n_actions)
+    actions = np.tile(np.arange(ab.n_actions), ab.n_cells)
+    lo, hi = images.enclose(cells, actions)
+    f = model.dynamics_numpy()
+    cl, ch = ab.grid.bounds()
+    rng = np.random.default_rng(0)
+    for k, (q, a) in enumerate(zip(cells, actions)):
+        grid = np.stack(np.meshgrid(np.linspace(cl[q, 0], ch[q, 0], 21), np.linspace(cl[q, 1], ch[q, 1], 21)),
+                        axis=-1).reshape(-1, 2)
+        xs = np.concatenate([grid, cl[q] + rng.random((200, 2)) * (ch[q] - cl[q])])
+        y = f(xs, np.repeat(ab.actions[[a]], xs.shape[0], axis=0))
+        assert np.all(lo[k] <= y.min(axis=0)) and np.all(y.max(axis=0) <= hi[k]), (q, a)
+    # th' wraps: a cell whose image stays inside one period keeps a narrow enclosure
+    width = hi[:, 0] - lo[:, 0]
+    assert np.median(width) < 0.5 and width.max() >= 2 * np.pi - 1e-9
+
+
 def test_guided_robust_bounds_the_guided_centre_controller_cell_by_cell():
     from nnsynth_spec.guide import guided_synthesis
 

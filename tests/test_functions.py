@@ -68,7 +68,7 @@ def test_the_enclosure_holds_every_sampled_value(f):
             assert np.all((out_lo <= v) & (v <= out_hi)), f.name
 
 
-@pytest.mark.parametrize("f", [r for r in ROWS if r.values[0].name not in ("sign", "ifpos")])
+@pytest.mark.parametrize("f", [r for r in ROWS if r.values[0].name not in ("sign", "ifpos", "nocut", "nojump")])
 def test_the_derivative_matches_central_differences(f):
     rng = np.random.default_rng(3)
     names = [f"a{i}" for i in range(f.arity)]
@@ -89,34 +89,46 @@ def test_the_derivative_matches_central_differences(f):
             kinks = ([args[0]] if f.name == "abs" else [args[0] - args[1]] if f.name in ("min", "max")
                      else [args[0] - args[1], args[0] - args[2]])
             far = np.all([np.abs(k) > 1e-3 for k in kinks], axis=0)
+        if f.name == "mod":  # away from its jumps (a / b whole) and from b = 0
+            q = args[0] / args[1]
+            far = (np.abs(q - np.round(q)) > 1e-3) & (np.abs(args[1]) > 0.05)
+        if f.name == "atan2":  # away from its branch cut (y = 0, x < 0)
+            far = ~((np.abs(args[0]) < 1e-3) & (args[1] < 0))
         assert far.sum() > 50
         np.testing.assert_allclose(d[far], central[far], rtol=1e-5, atol=1e-6)
 
 
+# per function with a domain: its arguments over a box outside it, and over one inside it
+DOMAIN_BOXES = {"log": ([(-1.0, 0.5)], [(0.06, 4.99)]), "sqrt": ([(-0.5, 1.0)], [(0.01, 4.99)]),
+                "tan": ([(1.0, 2.0)], [(-1.39, 1.39)]),
+                "nojump": ([(0.5, 1.5), (1.0, 1.0)], [(0.11, 0.89), (1.0, 1.0)]),
+                "mod": ([(1.0, 2.0), (-0.5, 0.5)], [(1.0, 2.0), (0.5, 3.0)]),
+                "nocut": ([(-0.1, 0.1), (-2.0, -1.0)], [(-0.1, 0.1), (1.0, 2.0)])}
+
+
 @pytest.mark.parametrize("f", [r for r in ROWS if r.values[0].domain is not None])
 def test_a_domain_violation_is_a_domain_error_and_a_safe_box_is_not(f):
-    x = Name("x")
-    e = Call(f.name, (x,))
-    outside = {"log": (-1.0, 0.5), "sqrt": (-0.5, 1.0), "tan": (1.0, 2.0)}[f.name]
+    names = [f"a{i}" for i in range(f.arity)]
+    e = Call(f.name, tuple(Name(n) for n in names))
+    outside, inside = DOMAIN_BOXES[f.name]
     with pytest.raises(DomainError):
-        enclose(e, {"x": Interval.of(*outside)})
-    lo, hi = SAFE[f.name]
-    iv = enclose(e, {"x": Interval.of(lo + 0.01, hi - 0.01)})
+        enclose(e, {n: Interval.of(*b) for n, b in zip(names, outside)})
+    iv = enclose(e, {n: Interval.of(*b) for n, b in zip(names, inside)})
     assert np.all(np.isfinite(iv.lo)) and np.all(np.isfinite(iv.hi))
-    assert bool(f.domain.bad(np.array(outside[0]), np.array(outside[1])))
-    assert not bool(f.domain.bad(np.array(lo + 0.01), np.array(hi - 0.01)))
+    assert bool(f.domain.bad(*[np.array(x) for b in outside for x in b]))
+    assert not bool(f.domain.bad(*[np.array(x) for b in inside for x in b]))
 
 
 def test_the_user_functions_and_the_internal_ones_partition_the_table():
     assert set(FUNCTIONS) | set(INTERNAL_FUNCTIONS) == set(BY_NAME)
     assert not set(FUNCTIONS) & set(INTERNAL_FUNCTIONS)
     assert len(BY_NAME) == len(TABLE)
-    assert set(INTERNAL_FUNCTIONS) == {"sign", "ifpos"}
+    assert set(INTERNAL_FUNCTIONS) == {"sign", "ifpos", "floor", "nocut", "nojump"}
 
 
 def test_the_language_reference_documents_every_function_a_user_may_write():
     doc = (ROOT / "docs" / "language.md").read_text(encoding="utf-8")
-    rows = re.findall(r"^\| `([a-z]+)\(([^)]*)\)` \|", doc, flags=re.M)
+    rows = re.findall(r"^\| `([a-z][a-z0-9]*)\(([^)]*)\)` \|", doc, flags=re.M)
     documented = {name: len(args.split(",")) for name, args in rows}
     assert documented == dict(FUNCTIONS), "docs/language.md's function table differs from the code's"
     assert not set(documented) & set(INTERNAL_FUNCTIONS)

@@ -28,7 +28,9 @@ def _hint(kind: str, text: str) -> str:
 
 @pytest.mark.parametrize("kind, text, says", [
     ("model", MODEL.format(noise="noise gaussian std 0.05 + 0.1*abs(x)"), "state-dependent noise is not supported"),
-    ("model", MODEL.format(noise="const s = 0.1\nnoise gaussian std s"), "take numbers, not names"),
+    ("model", MODEL.format(noise="noise gaussian std [0.1, y]"), "state-dependent noise is not supported"),
+    ("model", MODEL.format(noise="noise gaussian std 0.1\nstate z in [0, u] cells 4"),
+     "numbers, constants and pi, not states or inputs"),
     ("spec", "region goal = x in [4, 5]\ninit x in [0, 3]\nrequire F[0,5] goal\nprobability >= 0.5\n",
      "declare the set as one (region start"),
     ("spec", "region goal = x in [4, 5]\nrequire eventually goal\nprobability >= 0.5\n", "write F for 'eventually'"),

@@ -223,3 +223,63 @@ def test_a_model_built_in_python_is_checked_by_the_files_rules(changes, code):
     with pytest.raises(ModelError) as info:
         dataclasses.replace(model, **changes(model)).checked()
     assert code in [info.value.code, *(d.code for d in info.value.also)], info.value.render()
+
+
+CONSTANT_NUMBERS = """model wheel
+const w = 2
+state th in [-pi, pi] cells 2 * 18
+state x in [0, 2 * w] step w / 4
+input u in [-1, 1] points w + 1
+dynamics {
+  th' = th + 0.1 * u
+  x' = x + 0.1 * cos(th) * sin(pi / 2)
+}
+noise gaussian std [0.05, pi / 100]
+cutoff radius [3 * 0.05, sqrt(w)]
+"""
+
+
+def test_constant_expressions_wherever_a_number_is_taken():
+    m = model_from_text(CONSTANT_NUMBERS)
+    th, x = m.states
+    assert (th.lo, th.hi, th.cells) == (-math.pi, math.pi, 36) and th.step == pytest.approx(math.pi / 18, abs=1e-15)
+    assert (x.lo, x.hi, x.cells, x.step) == (0.0, 4.0, 8, 0.5)
+    assert m.input_counts == (3,)
+    assert m.noise.std == (0.05, math.pi / 100)
+    assert m.cutoff.radii == pytest.approx((0.15, math.sqrt(2)), abs=1e-15)
+    assert m.constant_values["pi"] == math.pi and m.warnings == ()  # pi is built in and needs no use
+    f = m.dynamics_numpy()  # pi in the dynamics: sin(pi / 2) = 1
+    assert f(np.array([[0.0, 1.0]]), np.array([[1.0]]))[0, 1] == pytest.approx(1.1, abs=1e-15)
+    assert model_from_text(format_model(m)) == m
+
+
+def test_a_model_may_declare_its_own_pi():
+    m = model_from_text(CONSTANT_NUMBERS.replace("const w = 2", "const w = 2\nconst pi = 3"))
+    assert (m.states[0].lo, m.states[0].hi) == (-3.0, 3.0) and m.constant_values["pi"] == 3.0
+    named = CONSTANT_NUMBERS.replace("state x in", "state pi in").replace("x' = x +", "pi' = pi +")
+    with pytest.raises(ModelError) as err:  # a state named pi: the bounds' pi is a state then
+        model_from_text(named)
+    assert err.value.code == "E220" and "not states or inputs" in (err.value.hint or "")
+
+
+@pytest.mark.parametrize("text, code, where, says", [
+    ("state th in [-pi, x] cells 36", "E220", "x]", "unknown name 'x' in the upper bound of state 'th'"),
+    ("state th in [-pi, pi] cells sqrt(-1)", "E225", "sqrt(-1)", "the cells of state 'th' is not a finite number"),
+    ("state th in [-pi, pi] cells v", "E220", "v\n", "unknown name 'v' in the cells of state 'th'"),
+    ("state th in [-pi, pi] cells log(0)", "E225", "log(0)", "not a finite number"),
+])
+def test_a_bad_constant_expression_is_reported_at_it(text, code, where, says):
+    src = CONSTANT_NUMBERS.replace("state th in [-pi, pi] cells 2 * 18", text)
+    with pytest.raises(ModelError) as err:
+        model_from_text(src)
+    assert err.value.code == code and says in err.value.message
+    offset = src.index(where)
+    span = err.value.span
+    assert (span.line, span.column) == (src.count("\n", 0, offset) + 1, offset - src.rfind("\n", 0, offset))
+
+
+def test_a_constant_in_error_is_reported_once_not_at_every_number_that_reads_it():
+    src = CONSTANT_NUMBERS.replace("const w = 2", "const w = log(-1)")
+    with pytest.raises(ModelError) as err:
+        model_from_text(src)
+    assert err.value.code == "E225" and "constant 'w'" in err.value.message and not err.value.also
