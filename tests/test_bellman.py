@@ -106,16 +106,20 @@ def test_local_robust_search_keeps_within_its_candidates():
     assert np.all(full.v_init >= local.v_init - 1e-12)
 
 
+def _every_pair(model, region):
+    """The abstraction of a one-region reach spec, its cell images and every (cell, action) pair."""
+    spec = spec_from_text(f"region a = {region}\nrequire F[0,2] a\nprobability >= 0.5\n", model)
+    ab = build_abstraction(model, spec)
+    cells = np.repeat(np.arange(ab.n_cells), ab.n_actions)
+    return ab, CellImages(ab), cells, np.tile(np.arange(ab.n_actions), ab.n_cells)
+
+
 def test_mean_value_form_is_sound_and_tighter_where_a_state_repeats():
     # x' = x - 0.3 x^3: x is read twice, so the natural extension over a cell is wider than the image
     model = model_from_text("model cubic\nstate x in [-2, 2] step 0.5\ninput u in [-1, 1] step 1\n"
                             "dynamics { x' = x - 0.3 * x^3 + 0.2 * u }\nnoise gaussian std 0.2\n"
                             "cutoff probability 0.01\n")
-    spec = spec_from_text("region a = x in [-0.5, 0.5]\nrequire F[0,2] a\nprobability >= 0.5\n", model)
-    ab = build_abstraction(model, spec)
-    images = CellImages(ab)
-    cells = np.repeat(np.arange(ab.n_cells), ab.n_actions)
-    actions = np.tile(np.arange(ab.n_actions), ab.n_cells)
+    ab, images, cells, actions = _every_pair(model, "x in [-0.5, 0.5]")
     lo, hi = images.enclose(cells, actions)
     images.use_mean_value = False
     n_lo, n_hi = images.enclose(cells, actions)
@@ -137,11 +141,7 @@ def test_cell_images_are_sound_across_the_jumps_of_mod_and_atan2():
                             "input u in [-1, 1] points 3\n"
                             "dynamics { th' = mod(th + 0.4 * u + pi, 2 * pi) - pi\n y' = atan2(y, th - 0.3 * u) }\n"
                             "noise gaussian std 0.1\ncutoff probability 0.01\n")
-    spec = spec_from_text("region a = y in [-0.5, 0.5]\nrequire F[0,2] a\nprobability >= 0.5\n", model)
-    ab = build_abstraction(model, spec)
-    images = CellImages(ab)
-    cells = np.repeat(np.arange(ab.n_cells), ab.n_actions)
-    actions = np.tile(np.arange(ab.n_actions), ab.n_cells)
+    ab, images, cells, actions = _every_pair(model, "y in [-0.5, 0.5]")
     lo, hi = images.enclose(cells, actions)
     f = model.dynamics_numpy()
     cl, ch = ab.grid.bounds()
