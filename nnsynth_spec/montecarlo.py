@@ -26,6 +26,7 @@ from scipy import stats
 
 from .abstraction import UniformGrid
 from .automaton import Automaton
+from .diagnostics import ResourceError
 from .gp import GPError
 from .gp import of_model as gp_of_model
 from .limits import MC_BATCH, check_samples
@@ -35,6 +36,7 @@ from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
 CONFIDENCE = 0.99
+INIT_ROUNDS = 1000  # rounds of rejection sampling of init's points before E610
 
 
 class MonteCarloInconsistent(AssertionError):
@@ -95,7 +97,7 @@ def initial_states(model: Model, spec: Spec, grid: UniformGrid, init_mask: np.nd
     lo, hi = grid.bounds()
     out: list[np.ndarray] = []
     have = 0
-    for _ in range(1000):
+    for _ in range(INIT_ROUNDS):
         pick = cells[rng.integers(0, cells.size, size=samples)]
         x = lo[pick] + (hi[pick] - lo[pick]) * rng.random((samples, grid.dim))
         x = x[_init_ok(spec, region_masks(spec, x))]
@@ -103,8 +105,14 @@ def initial_states(model: Model, spec: Spec, grid: UniformGrid, init_mask: np.nd
         have += x.shape[0]
         if have >= samples:
             break
-    else:
-        raise ValueError("initial_states: init has almost no volume in its cells")
+    else:  # a user's init (unaligned with a huge cell) that rejection sampling cannot reach: say so
+        tried = INIT_ROUNDS * samples
+        raise ResourceError(
+            f"the Monte Carlo run cannot draw its initial states: init holds almost none of the cells it meets "
+            f"(only {have} of {tried:,} uniform points in them met init)", getattr(spec.init, "span", None),
+            code="E610", needed=float(samples), limit=float(have), unit="points",
+            hint="align init's bounds with the grid's cell edges (or refine the grid), or skip the Monte Carlo "
+                 "run with --mc 0")
     return np.concatenate(out)[:samples]
 
 

@@ -98,3 +98,19 @@ def test_the_dynamics_on_another_device_are_the_same_function():
     assert torch_f.__name__ == "on_device" and numpy_f.__name__ != "on_device"
     assert np.allclose(numpy_f(x, u), torch_f(x, u), rtol=0, atol=1e-12)
     assert isinstance(torch_f(x, u), np.ndarray)
+
+
+def test_an_init_that_rejection_sampling_cannot_reach_is_a_clear_error():
+    """init [0, 2] inside cells 10^9 wide: almost no uniform point of its cell meets it. E610 at the
+    init line, with the fix; before, an internal error (found by benchmarks/fuzz.py, seed 7)."""
+    from nnsynth_spec.diagnostics import ResourceError
+
+    model = model_from_text("model huge\nstate x in [0, 4e9] cells 4\ninput u in [-1, 1] points 3\n"
+                            "dynamics { x' = x + u }\nnoise gaussian std 0.5\n")
+    spec = spec_from_text("region start = x in [0, 2]\nregion goal = x in [2e9, 3e9]\ninit start\n"
+                          "require F[0,2] goal\nprobability >= 0.1\n", model)
+    ab = Abstraction.build(model, spec)
+    with pytest.raises(ResourceError) as info:
+        initial_states(model, spec, UniformGrid.of(model), ab.init_mask, 200, np.random.default_rng(0))
+    assert info.value.code == "E610" and "--mc 0" in (info.value.hint or "")
+    assert info.value.span is not None and info.value.span.line == 3
