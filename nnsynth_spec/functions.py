@@ -134,20 +134,30 @@ def _meets_cut(y_lo: np.ndarray, y_hi: np.ndarray, x_lo: np.ndarray, x_hi: np.nd
     return np.asarray(straddles & (x_lo <= 0))
 
 
-def _mod(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray) -> Bounds:
-    """mod(a, b) = a - b floor(a / b) (the sign of the divisor, as numpy and Python) over boxes: in
-    [0, b] for b > 0, [b, 0] for b < 0 (closed: rounding reaches the ends). Where a / b stays clearly
-    inside one period [k, k + 1) over the whole box (its extremes are at the corners), it is a - k b
-    there: that interval, widened by 4 spacings of what it is computed from, within the former."""
-    pos, neg = b_lo > 0, b_hi < 0
-    lo = np.where(pos, 0.0, b_lo)
-    hi = np.where(neg, 0.0, b_hi)
+def _one_period(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(k, inside): whether a / b stays clearly inside one period [k, k + 1) over the whole box (its
+    extremes are at the corners; 4 spacings of slack for the division's rounding), for mod's
+    enclosure and for where its derivative holds."""
     with np.errstate(all="ignore"):
         q = [a / b for a in (a_lo, a_hi) for b in (b_lo, b_hi)]
         q_lo, q_hi = np.minimum.reduce(q), np.maximum.reduce(q)
         k = np.floor(q_lo)
         slack = 4 * np.spacing(np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1.0)
-        one_period = (pos | neg) & (q_lo - k > slack) & (k + 1 - q_hi > slack)
+        inside = (q_lo - k > slack) & (k + 1 - q_hi > slack)
+    return k, np.asarray(inside & ~((b_lo <= 0) & (b_hi >= 0)))
+
+
+def _mod(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray) -> Bounds:
+    """mod(a, b) = a - b floor(a / b) (the sign of the divisor, as numpy and Python) over boxes: in
+    [0, b] for b > 0, [b, 0] for b < 0 (closed: rounding reaches the ends). Where a / b stays clearly
+    inside one period [k, k + 1) (:func:`_one_period`), it is a - k b there: that interval, widened by
+    4 spacings of what it is computed from, within the former."""
+    pos, neg = b_lo > 0, b_hi < 0
+    lo = np.where(pos, 0.0, b_lo)
+    hi = np.where(neg, 0.0, b_hi)
+    k, one_period = _one_period(a_lo, a_hi, b_lo, b_hi)
+    with np.errstate(all="ignore"):
         kb_lo, kb_hi = np.minimum(k * b_lo, k * b_hi), np.maximum(k * b_lo, k * b_hi)
         eps = 4 * np.spacing(np.maximum.reduce([np.abs(a_lo), np.abs(a_hi), np.abs(kb_lo), np.abs(kb_hi)]))
         s_lo, s_hi = a_lo - kb_hi - eps, a_hi - kb_lo + eps
@@ -156,12 +166,7 @@ def _mod(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray)
 
 def _may_jump(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray) -> np.ndarray:
     """Boxes where mod(a, b) may jump: a / b may reach a whole number (or b may be 0)."""
-    with np.errstate(all="ignore"):
-        q = [a / b for a in (a_lo, a_hi) for b in (b_lo, b_hi)]
-        q_lo, q_hi = np.minimum.reduce(q), np.maximum.reduce(q)
-        slack = 4 * np.spacing(np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1.0)
-        k = np.floor(q_lo)
-    return np.asarray(((b_lo <= 0) & (b_hi >= 0)) | ~(q_lo - k > slack) | ~(k + 1 - q_hi > slack))
+    return ~_one_period(a_lo, a_hi, b_lo, b_hi)[1]
 
 
 def _ones(y: np.ndarray, x: np.ndarray) -> Bounds:
