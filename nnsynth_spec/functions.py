@@ -114,6 +114,7 @@ class Domain:
     argument: int = 0
 
 
+_TINY = float(np.finfo(np.float64).tiny)  # mod's divisor below this counts as 0 (_python_mod)
 _PI_UP = float(np.nextafter(math.pi, math.inf))  # above the real pi (math.pi lies below it)
 
 
@@ -134,6 +135,16 @@ def _meets_cut(y_lo: np.ndarray, y_hi: np.ndarray, x_lo: np.ndarray, x_hi: np.nd
     return np.asarray(straddles & (x_lo <= 0))
 
 
+def _python_mod(xp: Any) -> Callable[[Any, Any], Any]:
+    """Python's (and numpy's) a % b from the exact C fmod, one definition for numpy and torch. A
+    subnormal divisor counts as 0 (NaN): torch's vectorised fmod flushes it to 0, numpy's does not."""
+    def mod(a: Any, b: Any) -> Any:
+        r = xp.fmod(a, b)
+        r = xp.where((r != 0) & ((r < 0) != (b < 0)), r + b, r)
+        return xp.where(xp.abs(b) >= _TINY, r, math.nan)
+    return mod
+
+
 def _one_period(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
     """(k, inside): whether a / b stays clearly inside one period [k, k + 1) over the whole box (its
@@ -145,7 +156,7 @@ def _one_period(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.n
         k = np.floor(q_lo)
         slack = 4 * np.spacing(np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1.0)
         inside = (q_lo - k > slack) & (k + 1 - q_hi > slack)
-    return k, np.asarray(inside & ~((b_lo <= 0) & (b_hi >= 0)))
+    return k, np.asarray(inside & ~((b_lo < _TINY) & (b_hi > -_TINY)))
 
 
 def _mod(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray) -> Bounds:
@@ -228,10 +239,10 @@ TABLE: tuple[Function, ...] = (
                                      BinOp("+", BinOp("^", a[0], Num(2.0)), BinOp("^", a[1], Num(2.0)))),
                                Call("nocut", a)),
              meaning="atan2(y, x): the angle of the point (x, y), in [-pi, pi]"),
-    Function("mod", 2, lambda xp: xp.remainder, _mod,
+    Function("mod", 2, lambda xp: _python_mod(xp), _mod,
              lambda a, d: _mul(BinOp("-", d[0], _mul(d[1], Call("floor", (BinOp("/", a[0], a[1]),)))),
                                Call("nojump", a)),
-             Domain(lambda a_lo, a_hi, b_lo, b_hi: (b_lo <= 0) & (b_hi >= 0), "mod by a value that may be 0",
+             Domain(lambda a_lo, a_hi, b_lo, b_hi: (b_lo < _TINY) & (b_hi > -_TINY), "mod by a value that may be 0",
                     "keep mod's divisor away from 0", argument=1),
              meaning="mod(a, b) = a - b floor(a / b), with the sign of b (as Python's %)"),
     Function("tanh", 1, lambda xp: xp.tanh, _clamped(_monotone(np.tanh), -1.0, 1.0),
