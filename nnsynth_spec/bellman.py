@@ -65,6 +65,21 @@ ROUNDING_SLACK = 1e-12
 PARTIAL_ORDER = 16  # the ordering algorithm orders this many least values first (pessimistic)
 
 
+@dataclass(frozen=True)
+class CostRule:
+    """How a synthesis weighs the model's cost c(x, u) against the satisfaction probability V
+    (docs/objectives.md, "Cost"). ``weight`` 0: lexicographic, V first, then among the actions within
+    ``tolerance / H`` of the best V at a step the least expected cost-to-go J (so V stays within
+    ``tolerance`` of the optimum in every cell); ``weight`` w > 0: the Lagrangian step, the action
+    of the largest V - w·J (the constrained sweep's probes)."""
+
+    tolerance: float = 0.0
+    weight: float = 0.0
+
+    def step_tolerance(self, horizon: int) -> float:
+        return self.tolerance / max(1, horizon)
+
+
 class NonFiniteDynamics(ModelError):
     """f(x, u) is NaN or infinite at some cell centre and input: the model is not usable there (E403,
     at the equation)."""
@@ -102,6 +117,7 @@ class Problem:
         self.centres = torch.as_tensor(ab.source_centres(), dtype=dtype, device=self.device)
         self.actions = torch.as_tensor(ab.actions, dtype=dtype, device=self.device)  # (A, m), C order
         self.f = model.dynamics_torch()
+        self.cost = model.cost_torch() if model.cost is not None else None  # c(x, u), docs/objectives.md "Cost"
         inputs = set(model.input_names)
         reads_input = [self.gp is not None or bool(E.names(eq.expr) & inputs) for eq in model.dynamics]
         self.u_dims = tuple(i for i, r in enumerate(reads_input) if r)
@@ -132,17 +148,28 @@ class Problem:
         base = torch.as_tensor(self.window.base_sigma, dtype=mean.dtype, device=mean.device)
         return mean + mu, torch.sqrt(base ** 2 + var)
 
-    def checked(self, mean: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``mean`` unchanged, or a clear error where the dynamics are not a finite number."""
+    def step_costs(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """c(ct(q), u) per pair: the cost of a step from the cell's centre (the model must declare one)."""
+        assert self.cost is not None, "step_costs: the model declares no cost"
+        x, u = self.centres[cells], self.actions[actions]
+        c: torch.Tensor = self.cost(x, u)
+        if not bool(torch.isfinite(c).all()):
+            self.checked(c[:, None], x, u, cost=True)
+        return c
+
+    def checked(self, mean: torch.Tensor, x: torch.Tensor, u: torch.Tensor, cost: bool = False) -> torch.Tensor:
+        """``mean`` unchanged, or a clear error where the dynamics (or the cost) are not a finite number."""
         bad = ~torch.isfinite(mean)
         if bool(bad.any()):
             row, dim = (int(i) for i in torch.nonzero(bad)[0])
             names = self.model.state_names
             point = ", ".join(f"{n} = {float(v):.6g}" for n, v in zip(names, x[row]))
             action = ", ".join(f"{n} = {float(v):.6g}" for n, v in zip(self.model.input_names, u[row]))
+            what = "the cost gives" if cost else f"the dynamics of {names[dim]}' give"
             raise NonFiniteDynamics(
-                f"the dynamics of {names[dim]}' give {float(mean[row, dim])} at the cell centre ({point}) "
-                f"under the input ({action})", self.model.dynamics[dim].span, code="E403",
+                f"{what} {float(mean[row, dim])} at the cell centre ({point}) "
+                f"under the input ({action})", self.model.cost_span if cost else self.model.dynamics[dim].span,
+                code="E403",
                 hint="every f(x, u) must be a finite number at every cell centre and input grid point: "
                      "guard the expression (clip, max) or shrink the grid")
         return mean
@@ -469,12 +496,19 @@ def _adversarial(v_next: torch.Tensor, table: torch.Tensor, owner: torch.Tensor)
     return v_next[table, owner[:, None]].min(dim=1).values
 
 
-def _per_source(p: "Problem", values: torch.Tensor) -> torch.Tensor:
-    """The least of each source's grid cells' values: (sources,) from (N,)."""
+def _costliest(j_next: torch.Tensor, table: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
+    """max over the letters a grid cell may have of the next layer's cost-to-go of its source: a cost
+    is as adversarial as a value (docs/objectives.md, "Cost")."""
+    return j_next[table, owner[:, None]].max(dim=1).values
+
+
+def _per_source(p: "Problem", values: torch.Tensor, reduce: str = "amin") -> torch.Tensor:
+    """The least (``amax``: the largest) of each source's grid cells' values: (sources,) from (N,)."""
     if p.abstraction.leaves is None:
         return values
-    out = torch.full((p.n_cells,), math.inf, dtype=values.dtype, device=values.device)
-    return out.scatter_reduce_(0, p.owner, values, reduce="amin")
+    fill = math.inf if reduce == "amin" else -math.inf
+    out = torch.full((p.n_cells,), fill, dtype=values.dtype, device=values.device)
+    return out.scatter_reduce_(0, p.owner, values, reduce=reduce)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -857,17 +891,26 @@ class Recursion:
             return CentreStage(self.p, values, self.chunk_elems, lazy=self.contract)
         return IntervalStage(self.p, values, operator)
 
-    def backward(self, step: Callable[[int, "CentreStage | IntervalStage"], tuple[torch.Tensor, torch.Tensor]],
-                 operator: str = "centre") -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], np.ndarray]:
+    def backward(self, step: Callable[[int, "CentreStage | IntervalStage"], tuple[torch.Tensor, ...]],
+                 operator: str = "centre", *, costs: bool = False
+                 ) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], np.ndarray]:
         """The recursion from t = H - 1 down to 0; ``step(t, stage)`` gives (values, actions) of
-        layer t's live states. Returns the values and actions per layer and v_init per cell."""
+        layer t's live states. Returns the values and actions per layer and v_init per cell.
+
+        With ``costs`` the stage's landing values are two blocks, V's (the least over a cell's
+        letters) and then the cost-to-go J's (the largest), and the step gives (values, actions,
+        costs-to-go) with J_t = c + E J_{t+1}, 0 at the sinks and at t = H (docs/objectives.md,
+        "Cost"); the costs-to-go per layer and j_init per cell are left in ``cost_values`` and
+        ``j_init``. Long: one loop over the layers, whose V and J rows are built side by side."""
         if operator not in OPERATORS:
             raise ValueError(f"backward: the operator is one of {', '.join(OPERATORS)}, not {operator!r}")
         p = self.p
         H, N = p.spec.horizon, p.n_cells
         v_next = torch.zeros((len(p.product.layers[H]) + 2, N), dtype=torch.float64, device=p.device)
         v_next[:] = torch.as_tensor(p.product.terminal_values(), device=p.device)[:, None]
+        j_next = torch.zeros_like(v_next)
         values: list[np.ndarray] = [v_next.cpu().numpy()]
+        cost_values: list[np.ndarray] = [j_next.cpu().numpy()]
         actions: list[np.ndarray] = []
         slack = 0.0 if operator == "centre" else ROUNDING_SLACK
         for t in range(H - 1, -1, -1):
@@ -875,17 +918,27 @@ class Recursion:
             S = len(layer)
             v_t = torch.zeros((S + 2, N), dtype=torch.float64, device=p.device)
             v_t[S] = 1.0  # the accepting sink; the rejecting sink's row stays 0
+            j_t = torch.zeros_like(v_t)  # the run is decided at a sink: nothing more is spent
             psi = torch.zeros((S, N), dtype=torch.int64, device=p.device)
             if S:
                 w = torch.stack([_adversarial(v_next, p.tables[(t, s)], p.owner) for s in layer])
-                best, arg = step(t, self.stage(w, operator))
+                if costs:
+                    w = torch.cat([w, torch.stack([_costliest(j_next, p.tables[(t, s)], p.owner) for s in layer])])
+                out = step(t, self.stage(w, operator))
+                best, arg = out[0], out[1]
                 # sums of probabilities can exceed 1 by rounding: a probability is at most 1
                 v_t[:S], psi[:] = (best - slack).clamp_(0.0, 1.0), arg
+                if costs:
+                    j_t[:S] = out[2]
             values.append(v_t.cpu().numpy())
+            cost_values.append(j_t.cpu().numpy())
             actions.append(psi.cpu().numpy())
-            v_next = v_t
+            v_next, j_next = v_t, j_t
             self.progress("time step", H - t, H)
         v_init = _per_source(p, _adversarial(v_next, p.initial_table, p.owner)).cpu().numpy()
+        if costs:
+            self.cost_values = tuple(reversed(cost_values))
+            self.j_init = _per_source(p, _costliest(j_next, p.initial_table, p.owner), "amax").cpu().numpy()
         return tuple(reversed(values)), tuple(reversed(actions)), v_init
 
     def kernels(self, cells: torch.Tensor, actions: torch.Tensor, operator: str) -> PairKernel | IntervalPairs:

@@ -27,10 +27,13 @@ from typing import Any, Callable, Literal, Mapping, cast
 import numpy as np
 
 from .bound import evaluate, interval_bound
+from .cost import average, cost_to_go
 from .document import (
     SCHEMA,
     SCHEMA_VERSION,
     ControllerArrays,
+    CostProbe,
+    CostSection,
     Document,
     FileEntry,
     GuidedSettings,
@@ -50,6 +53,7 @@ from .montecarlo import simulate
 from .product_abstraction import ProductAbstraction, build_abstraction
 from .synthesis import Outcome
 from .verdicts import (
+    cost_section,
     interval_section,
     margin_section,
     model_error_section,
@@ -143,9 +147,15 @@ def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, 
         raise AssertionError("certify: the plain bound exceeds the ordering algorithm's: a bug in nnsynth")
     interval_s = interval_section(v_lo, plain, mask, p, everywhere, outcome.refine, bound_seconds, ab.gp is not None)
 
+    t0 = time.perf_counter()
+    enclosure = None if model.cost is None else cost_to_go(ab, best.controller, "interval", device=device,
+                                                           progress=progress)
+    cost_seconds = time.perf_counter() - t0
+    j_bounds = None if enclosure is None else enclosure.bounds
     mc = simulate(model, spec, ab.automaton, ab.product.layers, best.controller, mask, samples=samples,
                   seed=seed, v_lo=v_lo, progress=progress, gp=ab.gp, device=device,
-                  cluster=cluster) if samples > 0 else None
+                  cluster=cluster, j_bounds=j_bounds) if samples > 0 else None
+    expected_cost = None if model.cost is None else _cost_section(ab, best, mask, mc, enclosure, cost_seconds)
     certified, reason = overall(margin_s, interval_s)
     psi, live = pack_controller(best.controller, best.layers)
     document = Document(
@@ -157,7 +167,8 @@ def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, 
         model_error=model_error_section(ab.gp),
         v_avg=float(v_init[mask].mean()), v_min=float(v_init[mask].min()), v_max=float(v_init[mask].max()),
         margin=margin_s, interval=interval_s, monte_carlo=monte_carlo_section(mc, samples, seed, p),
-        certified=certified, verdict="certified" if certified else "not certified", reason=reason)
+        expected_cost=expected_cost, certified=certified, verdict="certified" if certified else "not certified",
+        reason=reason)
     candidates = getattr(best, "candidates", None)  # a guided run's windows (export --actions guided)
     arrays = ControllerArrays(psi, live, v_init, np.asarray(v_lo, dtype=np.float64), mask,
                               None if candidates is None else np.asarray(candidates, dtype=np.int32))
@@ -167,6 +178,25 @@ def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, 
     if ab.gp is not None:
         inputs["error"] = Path(ab.gp.path)
     return Certificate(document, arrays, inputs)
+
+
+def _cost_section(ab: ProductAbstraction, best: Any, mask: np.ndarray, mc: Any, enclosure: Any,
+                  seconds: float) -> CostSection:
+    """The expected cost of the controller: J from the synthesis where it weighed the cost (else its
+    own evaluation), the enclosure's means, the Monte Carlo estimate, the rule that weighed it."""
+    t0 = time.perf_counter()
+    j_init = best.j_init if best.j_init is not None else cost_to_go(ab, best.controller, "centre").values
+    weights = None if ab.leaves is None else ab.source_weights()
+    method, tolerance, weight = "off", None, None
+    probes: tuple[CostProbe, ...] = ()
+    if best.cost_rule is not None:
+        method, tolerance, weight = "lexicographic", best.cost_rule.tolerance, best.cost_rule.weight
+        if best.cost_sweep is not None:
+            method = "constrained"
+            probes = tuple(CostProbe(x.weight, x.v_avg, x.j_avg, x.meets) for x in best.cost_sweep.probes)
+    return cost_section(ab.model, method, tolerance, weight, probes, average(j_init, mask, weights),
+                        (average(enclosure.j_lo, mask, weights), average(enclosure.j_hi, mask, weights)), mc,
+                        seconds + time.perf_counter() - t0)
 
 
 def _relative(target: Path, folder: Path) -> str:

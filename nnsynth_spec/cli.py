@@ -16,7 +16,7 @@ import time
 import traceback
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, NoReturn, Sequence, TextIO
 
 from . import __version__
 from .abstraction import Labelling, UniformGrid, label_cells
@@ -337,6 +337,7 @@ SUBCOMMANDS = ("parse", "automaton", "verify", "report", "export", "examples")
 MODE_CHOICES = ("auto", "guided", "exhaustive")
 OBJECTIVE_CHOICES = ("centre", "robust")  # engine.OBJECTIVES, without importing the engine at start-up
 DEFAULT_OBJECTIVE = "centre"
+COST_CHOICES = ("lexicographic", "constrained", "off")
 AUTO_MAX_CELLS = DEFAULT_MAX_CELLS  # limits', without importing the engine at start-up
 
 
@@ -360,6 +361,14 @@ def _run_parser() -> argparse.ArgumentParser:
                    help="what the synthesis maximises: centre, the abstraction's value V (the paper's "
                         "method), or robust, the sound bound V_lo the certificate rests on "
                         f"(default {DEFAULT_OBJECTIVE}; docs/objectives.md)")
+    p.add_argument("--cost", choices=COST_CHOICES, default=None,
+                   help="how a model's `cost` is weighed: lexicographic (the default with a cost: the best V, then "
+                        "the least expected cost J among the actions within the tolerance), constrained (the "
+                        "least J subject to V_avg >= p, by a sweep over a Lagrangian weight), off (V alone; J "
+                        "still reported); docs/objectives.md")
+    p.add_argument("--cost-tolerance", type=_fraction, metavar="T",
+                   help="how much of V the cost may take, in [0, 1) (default: the model's `cost ... tolerance`, "
+                        "else H x 1e-9, the engine's tie tolerance)")
     g = p.add_argument_group("guided synthesis (defaults: the model's guide block)")
     g.add_argument("--local-actions", type=_positive, metavar="I", help="grid points per input dimension around "
                    "the network's action")
@@ -439,6 +448,42 @@ def _positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"a finite number > 0, not {text}")
     return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"{text} is not in [0, 1)")
+    return value
+
+
+def cost_request(args: argparse.Namespace, model: Model, horizon: int) -> Any:
+    """What the synthesis does with the model's cost (docs/objectives.md, "Cost"): a CostRule, the
+    constrained sweep's request, or None (no cost, or --cost off)."""
+    from .bellman import CostRule
+    from .constrained import Constrained
+    from .engine import TIE_TOLERANCE
+
+    if model.cost is None:
+        if args.cost in ("lexicographic", "constrained") or args.cost_tolerance is not None:
+            given = f"--cost {args.cost}" if args.cost in ("lexicographic", "constrained") else "--cost-tolerance"
+            raise UsageError(f"{given}: the model declares no cost to weigh",
+                             hint="add `cost EXPR` to the model, e.g. `cost u1^2` (docs/language.md)")
+        return None
+    if args.cost == "off":
+        return None
+    tolerance = (args.cost_tolerance if args.cost_tolerance is not None else
+                 model.cost_tolerance if model.cost_tolerance is not None else horizon * TIE_TOLERANCE)
+    if args.objective != "centre":
+        raise UsageError("the cost is weighed by the centre objective's synthesis only",
+                         hint="use --objective centre, or --cost off to maximise V_lo alone (J is still reported)")
+    if args.workers is not None or args.ray is not None:
+        raise UsageError("the cost is not weighed on a cluster yet",
+                         hint="drop --workers/--ray, or give --cost off")
+    return Constrained(tolerance) if args.cost == "constrained" else CostRule(tolerance)
 
 
 def _count(text: str) -> int:
@@ -613,6 +658,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         with reporter.phase("GP error fit"):
             model = fitted(model)  # once: every grid of the run below carries it
     p = spec.threshold.p
+    cost = cost_request(args, model, spec.horizon)
     if mode == "exhaustive":
         options: dict = {}
     else:
@@ -621,6 +667,8 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
                        lift_epochs=args.lift_epochs, learning_rate=args.learning_rate,
                        seed=args.seed, expert=expert, lipschitz_f=args.lipschitz)
         # auto: whether the exhaustive DP fits is asked again on each grid --refine tries (synthesis.py)
+    if cost is not None:
+        options["cost"] = cost
     first = [True]
 
     def warn_labels(problem) -> None:
@@ -671,6 +719,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
                "report": None if args.no_report else str(report_path), "junit": args.junit,
                "v_lo_avg": d.interval.v_lo_avg, "v_lo_min": d.interval.v_lo_min,
                "interval": to_json(d.interval), "margin": to_json(d.margin), "monte_carlo": to_json(d.monte_carlo),
+               "expected_cost": None if d.expected_cost is None else to_json(d.expected_cost),
                "alarms": [{"kind": k, "message": m} for k, m in monte_carlo_alarms(d)],
                "phase_seconds": dict(reporter.seconds_by_key), "total_seconds": time.perf_counter() - t_start}
     if args.junit:

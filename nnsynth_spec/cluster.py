@@ -33,6 +33,7 @@ from .diagnostics import ResourceError, UsageError
 from .montecarlo import Batch, simulate_batch
 
 RESTARTS = 3  # how often Ray restarts a worker that died, and the run retries its step
+RESTART_WAIT = 60.0  # seconds a step waits for its restarted worker before E609
 
 
 def _ray_errors() -> tuple[type[BaseException], ...]:
@@ -141,7 +142,10 @@ class Cluster:
     def _retry(self, i: int, redo: Callable[[int], Any], what: str, reload: bool) -> Any:
         import ray
 
-        for attempt in range(RESTARTS):
+        # a restart is a new process that imports torch: on a loaded machine it can take tens of seconds
+        deadline = time.monotonic() + RESTART_WAIT
+        attempt = 0
+        while True:
             try:
                 if reload:
                     assert self.loaded is not None, "actors() loads the problem first"
@@ -150,18 +154,21 @@ class Cluster:
                 self.restarts += 1
                 return part
             except _ray_errors():
-                time.sleep(0.5 * (attempt + 1))  # while Ray restarts it
-        raise ResourceError(f"a Ray worker died {what} and could not be restarted ({RESTARTS} tries)",
-                            code="E609", hint="check the cluster's nodes (ray status)")
+                attempt += 1
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(min(2.0, 0.5 * attempt))  # while Ray restarts it
+        raise ResourceError(f"a Ray worker died {what} and could not be restarted ({attempt} tries in "
+                            f"{RESTART_WAIT:.0f} s)", code="E609", hint="check the cluster's nodes (ray status)")
 
     def simulate(self, args: tuple, sizes: Sequence[int], *, seed: int, v_lo: np.ndarray | None,
-                 gp: Any, progress: Progress | None = None) -> list[Batch]:
+                 gp: Any, progress: Progress | None = None, j_bounds: Any = None) -> list[Batch]:
         """The Monte Carlo run's batches (``args``: simulate_batch's positional arguments) shared out
         among the workers in turn; the answers in batch order."""
         import ray
 
         actors = self._start()
-        shared = ray.put((args, v_lo, gp))
+        shared = ray.put((args, v_lo, gp, j_bounds))
 
         device = "cuda" if self.gpus else "cpu"
 
@@ -252,9 +259,9 @@ class ShardWorker:
 
     def simulate(self, shared: tuple, samples: int, seed: int, b: int, device: str) -> Batch:
         """Batch b of the Monte Carlo run (its own random stream: montecarlo.batch_rng)."""
-        (model, spec, automaton, layers, controller, mask), v_lo, gp = shared
+        (model, spec, automaton, layers, controller, mask), v_lo, gp, j_bounds = shared
         return simulate_batch(model, spec, automaton, layers, controller, mask, samples=samples, seed=seed, b=b,
-                              v_lo=v_lo, gp=gp, device=device)
+                              v_lo=v_lo, gp=gp, device=device, j_bounds=j_bounds)
 
 
 def _same(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> bool:

@@ -210,9 +210,27 @@ def render_run(s: dict) -> str:
         lines.append(f"  simulation  {mc['successes']} of {mc['samples']} closed-loop trajectories satisfy the spec: "
                      f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}] ({100 * mc['confidence']:.0f}% Clopper-Pearson), "
                      "consistent with V_lo")
+    cost = s.get("expected_cost")
+    if cost is not None:
+        lines += _cost_lines(cost)
     for alarm in s.get("alarms", []):
         lines.append(f"  ALARM       {alarm['message']}")
     return "\n".join(lines) + "\n"
+
+
+def _cost_lines(c: dict) -> list[str]:
+    """The expected cost J (docs/objectives.md, "Cost"): how it was weighed and what the controller spends."""
+    how = {"lexicographic": f"lexicographic: the best V within {c['tolerance']:.3g}, then the least J",
+           "constrained": f"constrained: the least J with V_avg >= p, Lagrangian weight {c['weight']:.4g} "
+                          f"after {len(c['probes'])} probes",
+           "off": "not weighed (--cost off)"}[c["method"]]
+    out = [f"  cost        J = E Σ c(x_t, u_t), c = {c['expression']}; {how}",
+           f"              J_avg {c['j_avg']:.6g} (abstraction), sound enclosure [{c['j_lo_avg']:.6g}, "
+           f"{c['j_hi_avg']:.6g}] over the init cells"]
+    if c["mc_mean"] is not None:
+        out.append(f"              Monte Carlo {c['mc_mean']:.6g} [{c['mc_ci_low']:.6g}, {c['mc_ci_high']:.6g}] "
+                   "(99% normal interval), within the enclosure")
+    return out
 
 
 def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
@@ -234,6 +252,10 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
         rows.append(("Monte Carlo 99%", f"[{mc['ci_low']:.4f}, {mc['ci_high']:.4f}]",
                      "BELOW V_lo" if "unsound" in alarms else "below V_avg" if "overclaims" in alarms
                      else "consistent", _seconds(mc["seconds"])))
+    cost = s.get("expected_cost")
+    if cost is not None:
+        rows.append(("J_avg (expected cost)", f"{cost['j_avg']:.6g}",
+                     f"enclosure [{cost['j_lo_avg']:.4g}, {cost['j_hi_avg']:.4g}]", _seconds(cost["seconds"])))
     rows.append(("verdict", s["verdict"].upper(), "", _seconds(s.get("total_seconds", 0.0))))
     rows.append(("certificate", s["certificate"], "", ""))
     if s.get("report"):

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from .diagnostics import Diagnostic, InternalError, ResourceError, UsageError, exit_code
-from .document import IntervalSection, MarginSection, MonteCarloSection, Refinement, json_schema
+from .document import CostSection, IntervalSection, MarginSection, MonteCarloSection, Refinement, json_schema
 
 RUN_SCHEMA, VERIFY_SCHEMA, DIAGNOSTIC_SCHEMA = "nnsynth-run", "nnsynth-verify", "nnsynth-diagnostic"
 JSON_SCHEMA_VERSION = 1
@@ -64,6 +64,10 @@ def _run() -> dict[str, Any]:
                           "additionalProperties": _NUM},
         "alarms": {"type": "array", "items": _obj({"kind": {"enum": ["unsound", "overclaims"]}, "message": _STR})},
         "total_seconds": _NUM,
+        "expected_cost": _null(json_schema(CostSection)), "j_avg": _null(_NUM), "cost_tolerance": _NUM,
+        "cost_weight": _NUM, "cost_sweep": _obj({"weight": _NUM, "p": _NUM, "met": _BOOL, "probes": {
+            "type": "array", "items": _obj({"weight": _NUM, "v_avg": _NUM, "j_avg": _NUM, "meets": _BOOL,
+                                            "seconds": _NUM})}}),
         "mode_choice": _obj({"requested": {"const": "auto"}, "chosen": {"enum": ["exhaustive", "guided"]},
                              "reason": _STR, "exhaustive_seconds": _null(_NUM), "guided_seconds": _null(_NUM)}),
     }
@@ -79,7 +83,8 @@ def _run() -> dict[str, Any]:
                           "learning_rate": _NUM, "seed": _INT, "hidden": {"type": "array", "items": _INT},
                           "lift_epochs": _INT, "expert": _null(_STR)}),
     }
-    return _obj({**common, **guided}, required=[k for k in common if k != "mode_choice"])
+    optional = ("mode_choice", "j_avg", "cost_tolerance", "cost_weight", "cost_sweep")  # a run's choice, a cost's rule
+    return _obj({**common, **guided}, required=[k for k in common if k not in optional])
 
 
 def _verify() -> dict[str, Any]:

@@ -26,7 +26,7 @@ from typing import Any, Callable, Final, Literal, Mapping, Union
 import numpy as np
 
 SCHEMA: Final = "nnsynth-certificate"
-SCHEMA_VERSION: Final = 4
+SCHEMA_VERSION: Final = 5
 FILE_NAMES = ("model", "spec", "controller", "expert", "error")
 SEED_LOW = -(1 << 63)
 
@@ -221,11 +221,44 @@ class MonteCarloSection:
 
 
 @dataclass(frozen=True)
+class CostProbe:
+    """One synthesis of the constrained sweep: its weight w and what its controller reached."""
+
+    weight: float = field(metadata=rule(lo=0))
+    v_avg: float = field(metadata=rule(lo=0, hi=1))
+    j_avg: float
+    meets: bool
+
+
+@dataclass(frozen=True)
+class CostSection:
+    """The controller's expected cost J (docs/objectives.md, "Cost"): the abstraction's J_avg, the
+    sound enclosure's means [J_lo avg, J_hi avg], and the Monte Carlo mean with its interval; how the
+    synthesis weighed it (the method, the tolerance on V, the sweep's weight and probes)."""
+
+    expression: str
+    method: Literal["lexicographic", "constrained", "off"]
+    tolerance: float | None = field(metadata=rule(lo=0, hi=1))
+    weight: float | None = field(metadata=rule(lo=0))
+    probes: tuple[CostProbe, ...]
+    j_avg: float
+    j_lo_avg: float
+    j_hi_avg: float
+    mc_mean: float | None
+    mc_ci_low: float | None
+    mc_ci_high: float | None
+    mc_j_lo_sample_mean: float | None
+    mc_j_hi_sample_mean: float | None
+    consistent: bool | None  # the Monte Carlo mean within the enclosure's (None: no run)
+    seconds: float = field(metadata=rule(lo=0))
+
+
+@dataclass(frozen=True)
 class Document:
-    """certificate.json, schema version 4 (docs/certificate.md)."""
+    """certificate.json, schema version 5 (docs/certificate.md)."""
 
     schema: Literal["nnsynth-certificate"]
-    schema_version: Literal[4]
+    schema_version: Literal[5]
     tool: Tool
     created: str = field(metadata=rule(check=_iso_time))
     files: dict[str, FileEntry] = field(metadata=rule(check=lambda v: next(
@@ -241,6 +274,7 @@ class Document:
     margin: MarginSection
     interval: IntervalSection
     monte_carlo: MonteCarloSection
+    expected_cost: CostSection | None  # null for a model without a cost
     certified: bool
     verdict: Literal["certified", "not certified"]
     reason: str

@@ -25,6 +25,7 @@ from . import limits
 from .abstraction import unravel
 from .bellman import (  # noqa: F401 - re-exported
     CentreStage,
+    CostRule,
     IntervalCache,
     IntervalMemo,
     IntervalPairs,
@@ -93,6 +94,12 @@ class SynthesisResult:
     weights: np.ndarray | None = None  # init grid cells per source on a non-uniform grid (V_avg's weights)
     kernel_path: str = "gather"  # how the centre expectations were computed: pair gathers or a contraction
     choice: Any = None  # --mode auto: the choice.Choice that picked this run
+    # with a cost (docs/objectives.md, "Cost"): how it was weighed, the expected cost-to-go J per init cell
+    # (the largest over its letters) and per layer (rows as ``values``)
+    cost_rule: CostRule | None = None
+    j_init: np.ndarray | None = None
+    cost_values: tuple[np.ndarray, ...] | None = None
+    cost_sweep: Any = None  # the constrained sweep that chose this controller (constrained.Sweep)
 
     @property
     def v_avg(self) -> float:
@@ -105,6 +112,15 @@ class SynthesisResult:
     @property
     def v_min(self) -> float:
         return float(self.v_init[self.init_mask].min()) if self.init_mask.any() else float("nan")
+
+    @property
+    def j_avg(self) -> float | None:
+        """The expected cost J of the controller in the abstraction: the mean of j_init over init (as V_avg)."""
+        if self.j_init is None or not self.init_mask.any():
+            return None
+        if self.weights is not None:
+            return float(np.dot(self.weights, self.j_init) / self.weights.sum())
+        return float(self.j_init[self.init_mask].mean())
 
     @property
     def v_max(self) -> float:
@@ -122,6 +138,9 @@ class SynthesisResult:
             "seconds": self.seconds, "timings": self.timings, "memory_estimate_bytes": self.memory_estimate,
             "device": self.device, "kernel_path": self.kernel_path,
             **({} if self.choice is None else {"mode_choice": self.choice.summary()}),
+            **({} if self.cost_rule is None else {"j_avg": self.j_avg, "cost_tolerance": self.cost_rule.tolerance,
+                                                  "cost_weight": self.cost_rule.weight}),
+            **({} if self.cost_sweep is None else {"cost_sweep": self.cost_sweep.summary()}),
         }
 
 
@@ -162,6 +181,8 @@ class _Run(Recursion):
             k, inside, kept = p.u_kernel(ids // p.n_actions, ids % p.n_actions)
         self.timings["kernel"] += time.perf_counter() - t0
         return k, inside, kept
+
+    cost: CostRule | None = None  # the cost's rule (docs/objectives.md, "Cost"); None: V alone
 
     def solve(self, candidates: torch.Tensor | None, mode: str, preferred: torch.Tensor | None = None,
               objective: str = "centre") -> SynthesisResult:
@@ -232,7 +253,8 @@ class _Run(Recursion):
         operator = "centre" if objective == "centre" else "interval"
         t_dp = time.perf_counter()
         values, controller, v_init = self.backward(
-            lambda t, stage: self._maximise(stage, candidates, t, K, preferred, objective), operator)
+            lambda t, stage: self._maximise(stage, candidates, t, K, preferred, objective), operator,
+            costs=self.cost is not None)
         self.timings["dp"] = time.perf_counter() - t_dp
         seconds = time.perf_counter() - t_start
         return SynthesisResult(
@@ -244,6 +266,8 @@ class _Run(Recursion):
             device=str(p.device), objective=objective,
             weights=None if p.abstraction.leaves is None else p.weights,
             kernel_path="contraction" if self.contract else "gather",
+            cost_rule=self.cost, j_init=getattr(self, "j_init", None) if self.cost is not None else None,
+            cost_values=getattr(self, "cost_values", None) if self.cost is not None else None,
         )
 
     def _pair_values(self, stage: Stage, lo: int, hi: int, acts: torch.Tensor, pair_cells: torch.Tensor,
@@ -316,7 +340,7 @@ class _Run(Recursion):
                 hi = mid - 1
         return lo
 
-    def _maximise_contracted(self, stage: Stage, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _maximise_contracted(self, stage: Stage, t: int) -> tuple[torch.Tensor, ...]:
         """The exhaustive centre step by contraction: every pair's expectation for one automaton
         state at a time, then the first maximum over the actions (the lowest index among ties)."""
         from .contraction import expected_values, mass_chunk, maximise, pair_masses
@@ -338,6 +362,8 @@ class _Run(Recursion):
                 self.max_outside = max(self.max_outside, outside)
             self.timings["kernel"] += time.perf_counter() - t0
         rest = A // total  # actions per point of the first input (C order: the first input varies slowest)
+        if self.cost is not None:
+            return self._choose_contracted(stage, (start, stop), rest)
         for s in range(S):
             best[s] = -math.inf
             for lo in range(start, stop, self._first_chunk):
@@ -357,9 +383,56 @@ class _Run(Recursion):
                 self.timings["maximum"] = self.timings.get("maximum", 0.0) + time.perf_counter() - t1
         return best, arg
 
+    def _choose_contracted(self, stage: Stage, first: tuple[int, int], rest: int
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The exhaustive centre step with a cost, by contraction: every pair's E V and E J for one
+        automaton state at a time (the stage's V rows, then its J rows), then :func:`choose_with_cost`
+        chunk by chunk of the first input. Lexicographic over several chunks: their best V first (a
+        pass of E V alone), so that every chunk admits by the step's best; the least J then wins, the
+        earliest chunk among equal J. Long: the two passes share their chunk loop's bookkeeping."""
+        from .contraction import expected_values
+
+        p = self.p
+        assert isinstance(stage, CentreStage) and self.cost is not None
+        N, S = p.n_cells, stage.S // 2
+        best = torch.empty((S, N), dtype=torch.float64, device=p.device)
+        arg = torch.empty((S, N), dtype=torch.int64, device=p.device)
+        j_best = torch.empty((S, N), dtype=torch.float64, device=p.device)
+        start, stop = first
+        chunks = [(lo, min(stop, lo + self._first_chunk)) for lo in range(start, stop, self._first_chunk)]
+        cells = torch.arange(N, device=p.device)
+        lagrangian = self.cost.weight > 0
+        for s in range(S):
+            top = None
+            if not lagrangian and len(chunks) > 1:  # the step's best V over every chunk
+                top = torch.full((N,), -math.inf, dtype=torch.float64, device=p.device)
+                for lo, hi in chunks:
+                    v = expected_values(p, stage.W[[s]], max_elements=1 << 62, first=(lo, hi))
+                    assert v is not None, "the contraction path was chosen for a problem it applies to"
+                    top = torch.maximum(top, v[0].max(dim=1).values)
+            for n, (lo, hi) in enumerate(chunks):
+                t1 = time.perf_counter()
+                both = expected_values(p, stage.W[[s, S + s]], max_elements=1 << 62, first=(lo, hi))
+                assert both is not None, "the contraction path was chosen for a problem it applies to"
+                acts = torch.arange(lo * rest, hi * rest, device=p.device)
+                c = p.step_costs(cells.repeat_interleave(acts.numel()), acts.repeat(N)).reshape(1, N, -1)
+                self.timings["contraction"] = self.timings.get("contraction", 0.0) + time.perf_counter() - t1
+                m, i, jm = choose_with_cost(both[:1], both[1:] + c, self.cost, p.spec.horizon,
+                                            best=None if top is None else top[None])
+                m, i, jm = m[0], lo * rest + i[0], jm[0]
+                if n == 0:
+                    best[s], arg[s], j_best[s] = m, i, jm
+                    continue
+                w = self.cost.weight
+                better = (m - w * jm > best[s] - w * j_best[s]) if lagrangian else (jm < j_best[s])
+                best[s] = torch.where(better, m, best[s])
+                j_best[s] = torch.where(better, jm, j_best[s])
+                arg[s] = torch.where(better, i, arg[s])
+        return best, arg, j_best
+
     def _maximise(self, stage: Stage, candidates: torch.Tensor | None, t: int, K: int,
                   preferred: torch.Tensor | None = None,
-                  objective: str = "centre") -> tuple[torch.Tensor, torch.Tensor]:
+                  objective: str = "centre") -> tuple[torch.Tensor, ...]:
         if self.contract:
             return self._maximise_contracted(stage, t)
         if objective == "robust" and self.prune:
@@ -367,9 +440,10 @@ class _Run(Recursion):
             return self._maximise_pruned(stage, candidates, t, K, preferred)
         p = self.p
         N, A = p.n_cells, p.n_actions
-        S = stage.S
+        S = stage.S if self.cost is None else stage.S // 2  # with a cost: V's rows, then J's
         best = torch.empty((S, N), dtype=torch.float64, device=p.device)
         arg = torch.empty((S, N), dtype=torch.int64, device=p.device)
+        j_best = torch.empty((S, N), dtype=torch.float64, device=p.device) if self.cost is not None else None
         cells_per_chunk = max(1, self._pair_chunk("centre" if objective == "centre" else "interval") // K)
         # the recursion runs backwards: the last layer with a live state comes first
         first_live = max(t for t in range(p.spec.horizon) if p.product.layers[t])
@@ -383,9 +457,20 @@ class _Run(Recursion):
                 acts = candidates[t, lo:hi].reshape(-1)
             pair_cells = cells.repeat_interleave(K)
             vals = self._pair_values(stage, lo, hi, acts, pair_cells, candidates, t, first_live,
-                                     objective).reshape(S, hi - lo, K)
-            m, i = vals.max(dim=2)  # the first maximum: the lowest candidate index among ties
+                                     objective).reshape(stage.S, hi - lo, K)
             block = acts.reshape(hi - lo, K)
+            if self.cost is not None:
+                at_pref = None
+                if preferred is not None:
+                    pref = preferred[t, :S, lo:hi]
+                    at_pref = (block[None, :, :] == pref[:, :, None]).to(torch.int8).argmax(dim=2)
+                j = vals[S:] + p.step_costs(pair_cells, acts).reshape(1, hi - lo, K)
+                m, i, jm = choose_with_cost(vals[:S], j, self.cost, p.spec.horizon, at_pref)
+                assert j_best is not None
+                best[:, lo:hi], j_best[:, lo:hi] = m, jm
+                arg[:, lo:hi] = block[torch.arange(hi - lo, device=p.device)[None, :], i]
+                continue
+            m, i = vals.max(dim=2)  # the first maximum: the lowest candidate index among ties
             if preferred is not None:
                 pref = preferred[t, :S, lo:hi]  # (S, cells): each among its cell's candidates
                 at = (block[None, :, :] == pref[:, :, None]).to(torch.int8).argmax(dim=2)
@@ -395,8 +480,9 @@ class _Run(Recursion):
                 m = torch.where(keep, v_pref, m)
             best[:, lo:hi] = m
             arg[:, lo:hi] = block[torch.arange(hi - lo, device=p.device)[None, :], i]
+        if j_best is not None:
+            return best, arg, j_best
         return best, arg
-
 
     def _maximise_pruned(self, stage: IntervalStage, candidates: torch.Tensor | None, t: int, K: int,
                          preferred: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -497,10 +583,40 @@ class _Run(Recursion):
 # Public entry points
 
 
+def choose_with_cost(v: torch.Tensor, j: torch.Tensor, rule: CostRule, horizon: int,
+                     preferred_at: torch.Tensor | None = None, best: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step's choice with a cost, over candidates (last axis) of V and J (each (S, cells, K)):
+    (V, index, J) of the chosen candidate. Lexicographic (``rule.weight`` 0): among the candidates
+    whose V is within the step's tolerance of the best (``best`` (S, cells) where the candidates are
+    a part of the step's: J is inf where none of them is admitted), the least J (the lowest index
+    among equal J). Lagrangian (weight w > 0): the largest V - w·J. A preferred candidate (the
+    network's proposal) is kept where it is as good as the choice up to TIE_TOLERANCE."""
+    if rule.weight > 0:
+        score = v - rule.weight * j
+        top, i = score.max(dim=2)
+        if preferred_at is not None:
+            keep = score.gather(2, preferred_at[:, :, None])[:, :, 0] >= top - TIE_TOLERANCE
+            i = torch.where(keep, preferred_at, i)
+    else:
+        top = v.max(dim=2).values if best is None else best
+        ok = v >= (top - rule.step_tolerance(horizon))[:, :, None]
+        least, i = torch.where(ok, j, torch.full_like(j, math.inf)).min(dim=2)
+        if preferred_at is not None:
+            j_pref = j.gather(2, preferred_at[:, :, None])[:, :, 0]
+            keep = ok.gather(2, preferred_at[:, :, None])[:, :, 0] & (
+                j_pref <= least + TIE_TOLERANCE * (1 + least.abs()))
+            i = torch.where(keep, preferred_at, i)
+    chosen_j = j.gather(2, i[:, :, None])[:, :, 0]
+    if rule.weight == 0 and best is not None:  # none of these candidates admitted: none may win a later merge
+        chosen_j = torch.where(ok.any(dim=2), chosen_j, torch.full_like(chosen_j, math.inf))
+    return v.gather(2, i[:, :, None])[:, :, 0], i, chosen_j
+
+
 def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates: np.ndarray | None = None,
                preferred: np.ndarray | None = None, device: str = "cpu", max_memory: int | None = None,
                progress: Progress | None = None, problem: Problem | None = None,
-               objective: str = "centre", cluster: Any = None) -> SynthesisResult:
+               objective: str = "centre", cluster: Any = None, cost: CostRule | None = None) -> SynthesisResult:
     """Synthesize a controller by the DP on the product.
 
     ``mode="exhaustive"`` searches every input grid point; ``mode="local"`` searches ``candidates``,
@@ -512,6 +628,8 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
     (docs/objectives.md). ``max_memory`` is the budget in bytes (default: half of the available
     memory). Pass a ``problem`` (from :class:`Problem`) to reuse its transition cache across calls,
     and a ``cluster`` (an open :class:`~nnsynth_spec.cluster.Cluster`) to shard each step over Ray.
+    ``cost`` (a :class:`CostRule`, for a model with a cost) weighs the expected cost-to-go J too
+    (docs/objectives.md, "Cost"); the result carries J.
     """
     if mode not in MODES:
         raise ValueError(f"synthesize: mode must be one of {', '.join(MODES)}, not {mode!r}")
@@ -540,15 +658,29 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
                              f"cells={problem.n_cells})")
         if not bool((cand[:, None, :, :] == pref[:, :, :, None]).any(dim=3).all()):
             raise ValueError("synthesize: every preferred action must be among its cell's candidates")
+    _check_cost_rule(model, cost, objective, cluster)
     if cluster is not None:  # each step's maximisation sharded over a Ray cluster (nnsynth_spec.cluster)
         from .sharded_synthesis import ShardedRun
 
         result = ShardedRun(problem, max_memory, progress, cluster).solve(cand, mode, pref, objective)
     else:
-        result = _Run(problem, max_memory, progress).solve(cand, mode, pref, objective)
+        run = _Run(problem, max_memory, progress)
+        run.cost = cost
+        result = run.solve(cand, mode, pref, objective)
     if cand is not None:
         result.candidates = cand.cpu().numpy()
     return result
+
+
+def _check_cost_rule(model: Model, cost: CostRule | None, objective: str, cluster: Any) -> None:
+    if cost is None:
+        return
+    if model.cost is None:
+        raise ValueError("synthesize: a cost rule needs a model with a cost")
+    if objective != "centre":
+        raise ValueError("synthesize: a cost is weighed by the centre objective's DP only")
+    if cluster is not None:
+        raise ValueError("synthesize: a cost is not yet weighed on a cluster")
 
 
 def window_candidates(input_counts: Sequence[int], centre: np.ndarray, size: int | Sequence[int]) -> np.ndarray:

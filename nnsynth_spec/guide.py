@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from .abstraction import regridded
-from .bellman import Problem
+from .bellman import CostRule, Problem
 from .datafile import read_columns
 from .engine import SynthesisResult, synthesize, window_candidates
 from .margin import Margin, margin
@@ -319,7 +319,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                      device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
                      problem: Problem | None = None, lipschitz_f: float | None = None,
                      objective: str = "centre", baseline: Sequence[np.ndarray] | None = None,
-                     cluster: Any = None) -> GuidedResult:
+                     cluster: Any = None, cost: CostRule | None = None) -> GuidedResult:
     """The NNSynth loop (Long: Algorithm 1 step by step, the bootstrap, then Project-by-Synth, Lift
     and Update per round, kept in one function so that it reads as the paper's listing). Settings
     default to the model's guide block, then to DEFAULTS. With the
@@ -330,7 +330,9 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     windows and the I x I windows around the actions of a ``baseline`` controller (default: this
     loop's own centre-objective run), so that its V_lo is at least the baseline's in every cell (the
     local DP's optimum over sets that contain the baseline's actions; up to H x TIE_TOLERANCE where
-    a proposal is kept on a near tie)."""
+    a proposal is kept on a near tie). With a ``cost`` rule every DP weighs the cost (the bootstrap's
+    too), and the round kept is the one of least J among those within the rule's tolerance of the
+    best V_avg (docs/objectives.md, "Cost")."""
     t_start = time.perf_counter()
     def pick(key: str, given: Any) -> Any:
         return given if given is not None else model.guide_setting(key)
@@ -376,7 +378,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         coarse_model, coarse_spec = coarsened(model, spec, factor)
         coarse_problem = Problem(coarse_model, coarse_spec, device)
         coarse = synthesize(coarse_model, coarse_spec, "exhaustive", device=device, max_memory=max_memory,
-                            problem=coarse_problem, progress=progress)
+                            problem=coarse_problem, progress=progress, cost=cost)
         t1 = time.perf_counter()
         lift(net, coarse_problem, coarse.controller, epochs=lift_e, seed=sd, progress=progress)
         lift_s = time.perf_counter() - t1
@@ -385,6 +387,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     train_s = time.perf_counter() - t0
 
     rounds: list[Round] = []
+    results: list[SynthesisResult] = []
     best: SynthesisResult | None = None
     best_round = 0
     stopped_by = "iterations"
@@ -413,11 +416,12 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         t1 = time.perf_counter()
         result = synthesize(model, spec, "local", candidates=cand, preferred=proposal, device=device,
                             max_memory=max_memory, problem=problem, progress=progress, objective=objective,
-                            cluster=cluster)
+                            cluster=cluster, cost=cost)
         t2 = time.perf_counter()
         rounds.append(Round(k, result.v_avg, t2 - t0, agreement, train_s, coverage, imitation_s, lift_s,
                             t1 - t0, t2 - t1))
         progress("round", k + 1, K)
+        results.append(result)
         if best is None or result.v_avg > best.v_avg:
             best, best_round = result, k
         if rule(result):
@@ -428,6 +432,10 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
             break
         previous = result.controller
     assert best is not None
+    if cost is not None and cost.weight == 0:  # the least J among the rounds within the tolerance of the best V
+        near = [k for k, r in enumerate(results) if r.v_avg >= best.v_avg - cost.tolerance]
+        best_round = min(near, key=lambda k: (float(results[k].j_avg or 0.0), k))
+        best = results[best_round]
     settings = {"local_actions": I, "iterations": K, "epochs": E_, "batch_size": B, "learning_rate": lr,
                 "seed": sd, "hidden": list(widths), "lift_epochs": lift_e,
                 "expert": None if expert_path is None else str(expert_path)}

@@ -194,6 +194,9 @@ class Model:
     cutoff: Truncation | None = None  # None: the default (Model.truncation)
     error: ErrorSource | None = None
     cost: E.Expr | None = None  # c(x, u), as declared
+    # ``cost ... tolerance T``: how much of V the lexicographic DP may give up for the cost (None: the default)
+    cost_tolerance: float | None = None
+    cost_span: Span | None = field(default=None, compare=False, repr=False)  # where the cost was declared
     guide: Mapping[str, Any] = field(default_factory=dict, hash=False)  # the guide settings (paths resolved)
     constants: tuple[ConstDecl, ...] = ()  # as declared; their values are constant_values
     source: Source | None = field(default=None, compare=False, repr=False)
@@ -319,6 +322,33 @@ class Model:
             return np.stack([fi(*args) for fi in fs], axis=-1)
 
         return f
+
+    def cost_numpy(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """``c(x, u)`` on arrays of shape (..., n) and (..., m), returning (...); the model must have a cost."""
+        assert self.cost is not None, "cost_numpy: the model declares no cost"
+        c = to_numpy(self.cost, self.variable_names, self.constant_values)
+        n = len(self.states)
+
+        def cost(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+            x, u = np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)
+            args = [x[..., i] for i in range(n)] + [u[..., j] for j in range(u.shape[-1])]
+            return np.broadcast_to(np.asarray(c(*args), dtype=np.float64), x.shape[:-1])
+
+        return cost
+
+    def cost_torch(self) -> Callable[[Any, Any], Any]:
+        """``c(x, u)`` on tensors of shape (..., n) and (..., m), returning (...)."""
+        import torch
+
+        assert self.cost is not None, "cost_torch: the model declares no cost"
+        c = to_torch(self.cost, self.variable_names, self.constant_values)
+        n = len(self.states)
+
+        def cost(x: Any, u: Any) -> Any:
+            args = [x[..., i] for i in range(n)] + [u[..., j] for j in range(u.shape[-1])]
+            return torch.broadcast_to(torch.as_tensor(c(*args), dtype=torch.float64, device=x.device), x.shape[:-1])
+
+        return cost
 
     def dynamics_torch(self) -> Callable[[Any, Any], Any]:
         """``f(x, u)`` on tensors of shape (..., n) and (..., m), returning (..., n)."""
@@ -648,6 +678,8 @@ def build_model(file: ModelFile) -> Model:
         error=None if blocks.error is None else ErrorSource(
             file.source.directory / blocks.error.path, blocks.error.path, blocks.error.span, blocks.error.path_span),
         cost=None if blocks.cost is None else blocks.cost.expr,
+        cost_tolerance=None if blocks.cost is None or blocks.cost.tolerance is None else blocks.cost.tolerance.value,
+        cost_span=None if blocks.cost is None else blocks.cost.span,
         guide={} if blocks.guide is None else _guide_settings(blocks.guide, file.source.directory),
         constants=tuple(constants), source=file.source, constant_values=constant_values,
         guide_written=blocks.guide, number_names=frozenset(in_numbers),
@@ -812,6 +844,8 @@ def _resolve_numbers(file: ModelFile, constants: list[ConstDecl], constant_value
                 d.grid, value=value(written, f"the {d.grid.kind} of {where}"), expr=None)
             d = dataclasses.replace(d, lo=value(lo, f"the lower bound of {where}"),
                                     hi=value(hi, f"the upper bound of {where}"), grid=grid, bound_exprs=None)
+        elif isinstance(d, CostDecl) and d.tolerance is not None and d.tolerance.expr is not None:
+            d = dataclasses.replace(d, tolerance=Number(value(d.tolerance, "the cost's tolerance"), d.tolerance.span))
         elif isinstance(d, ValuesDecl) and d.numbers is not None:
             d = dataclasses.replace(d, values=tuple(value(n, f"the {d.keyword} value") for n in d.numbers),
                                     numbers=None)
@@ -891,6 +925,11 @@ def _check_blocks(file: ModelFile, blocks: _Blocks, n_states: int, state_names: 
         _check_values(blocks.cutoff, n_states, out)
     if blocks.cost is not None:
         check_expression(blocks.cost.expr, expr_names, out, context="the cost")
+        tol = blocks.cost.tolerance
+        if tol is not None and not 0 <= tol.value < 1:
+            out.error(f"the cost's tolerance {tol.value:g} is not in [0, 1)", tol.span, code="E238",
+                      hint="the tolerance is how much satisfaction probability the cost may cost, e.g. "
+                           "`tolerance 0.01`; 0 keeps only the actions of the best value")
     model_dir = file.source.directory
     if blocks.error is not None:
         _check_data_file(model_dir, blocks.error.path, blocks.error.path_span,
@@ -938,6 +977,8 @@ def check_semantics(model: Model, out: Collector) -> None:
         check_expression(eq.expr, names, out, context=f"the equation of {eq.target}'")
     if model.cost is not None:
         check_expression(model.cost, names, out, context="the cost")
+    if model.cost_tolerance is not None and not 0 <= model.cost_tolerance < 1:
+        out.error(f"the cost's tolerance {model.cost_tolerance:g} is not in [0, 1)", None, code="E238")
     n = len(model.states)
     if len(model.noise.std) != n:
         out.error(f"noise lists one std per state: {n} states, {len(model.noise.std)} values", model.noise.span,
@@ -1045,7 +1086,8 @@ def format_model(model: Model, *, annotate: bool = False) -> str:
     if model.error is not None:
         lines.append(f'error gp "{model.error.written if model.error.written is not None else model.error.path}"')
     if model.cost is not None:
-        lines.append(f"cost {E.to_source(model.cost)}")
+        tolerance = "" if model.cost_tolerance is None else f" tolerance {_num(model.cost_tolerance)}"
+        lines.append(f"cost {E.to_source(model.cost)}{tolerance}")
     if model.guide_written is not None:  # as the file wrote it (a path relative to its folder)
         lines += ["", "guide {"] + [f"  {e.key} {_guide_value(e.value)}" for e in model.guide_written.entries] + ["}"]
     elif model.guide:

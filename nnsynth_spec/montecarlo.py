@@ -16,6 +16,7 @@ the interval bound's mean over the sampled initial cells (a soundness bug otherw
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
@@ -36,6 +37,9 @@ from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
 CONFIDENCE = 0.99
+# a cost's interval is the normal one at CONFIDENCE; the enclosure is contradicted only beyond this
+# many standard errors (a check that a correct bound fails once in 10^6 runs, not once in 100)
+COST_ALARM_SIGMAS = 5.0
 INIT_ROUNDS = 1000  # rounds of rejection sampling of init's points before E610
 
 
@@ -53,10 +57,23 @@ class MonteCarlo:
     ci_high: float
     v_lo_sample_mean: float | None  # the interval bound's mean over the sampled initial cells
     seconds: float
+    cost: "CostEstimate | None" = None  # with a cost: the trajectories' mean cost and its interval
 
     @property
     def rate(self) -> float:
         return self.successes / self.samples if self.samples else float("nan")
+
+
+@dataclass(frozen=True)
+class CostEstimate:
+    """The Monte Carlo estimate of the expected cost J: the mean of the trajectories' Σ c(x_t, u_t),
+    its normal confidence interval, and the enclosure [J_lo, J_hi]'s means over the same initial cells."""
+
+    mean: float
+    ci_low: float
+    ci_high: float
+    j_lo_sample_mean: float | None
+    j_hi_sample_mean: float | None
 
 
 def clopper_pearson(successes: int, samples: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
@@ -130,6 +147,7 @@ class Rollout:
     decided_before_leaving: np.ndarray
     start_cells: np.ndarray
     inputs: np.ndarray | None = None  # (n, H, m) the inputs applied (NaN once outside), when recorded
+    costs: np.ndarray | None = None  # (n,) Σ c(x_t, u_t) over the steps before the spec is decided (a cost)
 
     def satisfied(self, automaton: Automaton) -> np.ndarray:
         """Whether each trajectory satisfies the spec, by the automaton (Monte Carlo checks it against
@@ -164,6 +182,8 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
         x = np.asarray(x0, dtype=np.float64).reshape(samples, grid.dim)
     n = x.shape[0]
     inputs = np.full((n, H, len(model.inputs)), np.nan) if record_inputs else None
+    cost = model.cost_numpy() if model.cost is not None else None
+    costs = np.zeros(n) if cost is not None else None
     path = np.empty((n, H + 1, grid.dim))
     path[:, 0] = x
     start_cells = grid.locate(x)
@@ -182,6 +202,9 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
         u = actions[act]
         if inputs is not None:
             inputs[inside, t] = u[inside]
+        if costs is not None and cost is not None:  # spent while undecided, as the DP's J counts it
+            live = inside & np.isin(state, np.asarray(layers[t], dtype=np.int64))
+            costs[live] += cost(x[live], u[live])
         mean, sd = f(x, u), sigma
         if gp is not None:
             xu = torch.as_tensor(np.concatenate([x, u], axis=1), dtype=torch.float64, device=device)
@@ -196,7 +219,7 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
         masks[t + 1] = np.where(still, region_masks(spec, x), 0)
         state = np.where(still, _step_all(automaton, state, masks[t + 1]), state)
         progress("Monte Carlo step", t + 1, H)
-    return Rollout(path, masks, state, left_at, decided_before_leaving, start_cells, inputs)
+    return Rollout(path, masks, state, left_at, decided_before_leaving, start_cells, inputs, costs)
 
 
 def batch_sizes(samples: int, batch: int = MC_BATCH) -> list[int]:
@@ -218,12 +241,16 @@ class Batch:
     samples: int
     successes: int
     v_lo_sum: float | None
+    cost_sum: float | None = None  # with a cost: Σ and Σ² of the trajectories' costs,
+    cost_squares: float | None = None
+    j_sums: tuple[float, float] | None = None  # and the enclosure [J_lo, J_hi] summed over their initial cells
 
 
 def simulate_batch(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
                    controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int, b: int,
                    v_lo: np.ndarray | None = None, progress: Progress | None = None,
-                   gp: GPError | None = None, device: str = "cpu") -> Batch:
+                   gp: GPError | None = None, device: str = "cpu",
+                   j_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> Batch:
     """Batch b of :func:`simulate` (``samples`` trajectories from :func:`batch_rng`), each judged by
     the reference semantics; raise :class:`MonteCarloInconsistent` where the automaton disagrees.
     A cluster's worker runs this for its batches (nnsynth_spec.cluster)."""
@@ -248,30 +275,35 @@ def simulate_batch(model: Model, spec: Spec, automaton: Automaton, layers: Seque
         raise MonteCarloInconsistent(
             f"the automaton and the reference semantics disagree on {disagree.size} simulated trajectories")
     v_lo_sum = None if v_lo is None else float(np.sum(np.asarray(v_lo)[ro.start_cells]))
-    return Batch(n, int(success.sum()), v_lo_sum)
+    if ro.costs is None:
+        return Batch(n, int(success.sum()), v_lo_sum)
+    j_sums = None if j_bounds is None else (float(np.sum(np.asarray(j_bounds[0])[ro.start_cells])),
+                                            float(np.sum(np.asarray(j_bounds[1])[ro.start_cells])))
+    return Batch(n, int(success.sum()), v_lo_sum, float(ro.costs.sum()), float(np.square(ro.costs).sum()), j_sums)
 
 
 def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Sequence[int]],
              controller: Sequence[np.ndarray], init_mask: np.ndarray, *, samples: int, seed: int,
              v_lo: np.ndarray | None = None, progress: Progress | None = None,
              gp: GPError | None = None, device: str = "cpu", cluster: Any = None,
-             batch: int = MC_BATCH) -> MonteCarlo:
+             batch: int = MC_BATCH, j_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> MonteCarlo:
     """Run the closed loop from ``samples`` initial states, in batches of ``batch`` (batch b from
     :func:`batch_rng`; with a ``cluster``, the batches shared among its workers: the same figures);
     raise :class:`MonteCarloInconsistent` when the Clopper–Pearson upper end lies below the mean of
-    ``v_lo`` over the sampled initial cells."""
+    ``v_lo`` over the sampled initial cells. With a cost, the mean cost too, checked against the
+    enclosure ``j_bounds`` (J_lo, J_hi per cell) in the same way."""
     check_samples(samples)  # E606 before anything runs
     t0 = time.perf_counter()
     sizes = batch_sizes(samples, batch)
     args = (model, spec, automaton, layers, controller, init_mask)
     if cluster is not None:
-        batches = cluster.simulate(args, sizes, seed=seed, v_lo=v_lo, gp=gp, progress=progress)
+        batches = cluster.simulate(args, sizes, seed=seed, v_lo=v_lo, gp=gp, progress=progress, j_bounds=j_bounds)
     else:
         batches = []
         for b, size in enumerate(sizes):
             step = progress if len(sizes) == 1 else None  # one line per batch, not per step of each
             batches.append(simulate_batch(*args, samples=size, seed=seed, b=b, v_lo=v_lo, progress=step,
-                                          gp=gp, device=device))
+                                          gp=gp, device=device, j_bounds=j_bounds))
             if len(sizes) > 1 and progress is not None:
                 progress("Monte Carlo batch", b + 1, len(sizes))
     n = sum(x.samples for x in batches)
@@ -284,7 +316,31 @@ def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Se
             raise MonteCarloInconsistent(
                 f"Monte Carlo's {100 * CONFIDENCE:.0f}% interval [{low:.4f}, {high:.4f}] lies below the sound "
                 f"bound's mean {comparand:.4f} over the same initial cells: the bound is wrong")
-    return MonteCarlo(n, k, seed, CONFIDENCE, low, high, comparand, time.perf_counter() - t0)
+    return MonteCarlo(n, k, seed, CONFIDENCE, low, high, comparand, time.perf_counter() - t0, _cost_estimate(batches))
+
+
+def _cost_estimate(batches: Sequence[Batch]) -> CostEstimate | None:
+    """The mean cost of the batches and its interval, checked against the enclosure (raise when the
+    mean lies more than COST_ALARM_SIGMAS standard errors outside it: the enclosure is wrong)."""
+    if not batches or batches[0].cost_sum is None:
+        return None
+    n = sum(x.samples for x in batches)
+    total = sum(float(x.cost_sum or 0.0) for x in batches)
+    squares = sum(float(x.cost_squares or 0.0) for x in batches)
+    mean = total / n
+    sd = math.sqrt(max(0.0, squares / n - mean * mean) * n / max(1, n - 1))
+    se = sd / math.sqrt(n)
+    z = float(stats.norm.ppf(0.5 + CONFIDENCE / 2))
+    lo_mean = hi_mean = None
+    if batches[0].j_sums is not None:
+        lo_mean = sum(x.j_sums[0] for x in batches if x.j_sums is not None) / n
+        hi_mean = sum(x.j_sums[1] for x in batches if x.j_sums is not None) / n
+        slack = COST_ALARM_SIGMAS * se + 1e-9 * (1 + abs(mean))
+        if mean < lo_mean - slack or mean > hi_mean + slack:
+            raise MonteCarloInconsistent(
+                f"Monte Carlo's mean cost {mean:.6g} (standard error {se:.3g}) lies outside the sound "
+                f"enclosure [{lo_mean:.6g}, {hi_mean:.6g}] over the same initial cells: the enclosure is wrong")
+    return CostEstimate(mean, mean - z * se, mean + z * se, lo_mean, hi_mean)
 
 
 def dynamics_on(model: Model, device: str = "cpu", use_torch: bool | None = None

@@ -15,7 +15,7 @@ import html
 import io
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -432,6 +432,25 @@ def _automaton_figure(automaton: Automaton) -> Figure | None:
     return Figure("The specification's automaton", caption, _png(fig))
 
 
+def _cost_rows(c: Any) -> list[tuple[str, str]]:
+    """The expected_cost section as key/value rows (docs/objectives.md, "Cost")."""
+    how = {"lexicographic": f"lexicographic: the best V within {c.tolerance:.3g}, then the least J",
+           "constrained": f"constrained: the least J with V_avg >= p (Lagrangian weight {c.weight:.6g})",
+           "off": "not weighed by the synthesis (--cost off)"}[c.method]
+    rows = [("cost c(x, u)", c.expression), ("method", how),
+            ("J_avg (abstraction)", f"{c.j_avg:.6g}"),
+            ("sound enclosure (avg over init)", f"[{c.j_lo_avg:.6g}, {c.j_hi_avg:.6g}]")]
+    if c.mc_mean is not None:
+        rows.append(("Monte Carlo mean", f"{c.mc_mean:.6g} [{c.mc_ci_low:.6g}, {c.mc_ci_high:.6g}] (99%), "
+                                         f"enclosure over the sampled cells [{c.mc_j_lo_sample_mean:.6g}, "
+                                         f"{c.mc_j_hi_sample_mean:.6g}]"))
+    if c.probes:
+        rows.append(("sweep probes (w: V_avg, J_avg)", "; ".join(
+            f"{x.weight:.4g}: {x.v_avg:.4f}, {x.j_avg:.4g}{'' if x.meets else ' (below p)'}" for x in c.probes)))
+    rows.append(("seconds", f"{c.seconds:.2f}"))
+    return rows
+
+
 def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict[str, float] | None = None,
           trajectories: int = 30, seed: int = 0, figures: bool = True,
           roots: Sequence[Path] = ()) -> Report:
@@ -511,6 +530,11 @@ def build(path: Path | str, *, slice_dims: Sequence[str] | None = None, at: dict
                                                       f"at {100 * mc.confidence:.0f}%"),
                                          ("V_lo over the sampled cells", _fmt(mc.v_lo_sample_mean)),
                                          ("supports p", "yes" if mc.supports_threshold else "no")]))
+    if doc.expected_cost is not None:
+        c = doc.expected_cost
+        summary.append(("J_avg (expected cost)", f"{c.j_avg:.6g}, sound enclosure [{c.j_lo_avg:.6g}, {c.j_hi_avg:.6g}]"
+                        + ("" if c.mc_mean is None else f", Monte Carlo {c.mc_mean:.6g}")))
+        sections.append(("Expected cost", _cost_rows(c)))
     sections.append(("Provenance", [("tool", f"{doc.tool.name} {doc.tool.version}"),
                                     ("created", doc.created), ("certificate", str(path))]))
     report = Report(f"{model.name} / {Path(files['spec'].path).name}", doc.verdict, doc.certified,

@@ -134,6 +134,7 @@ class ErrorDecl:
 class CostDecl:
     expr: E.Expr
     span: Span | None = _span()
+    tolerance: Number | None = None  # ``cost EXPR tolerance T``: V's allowed loss to the cost
 
 
 GuideValue = Union[str, float, tuple[float, ...]]
@@ -672,7 +673,7 @@ class _ModelBuilder(_Builder):
 
     @v_args(meta=True)
     def cost(self, meta: Any, items: list) -> CostDecl:
-        return CostDecl(items[0], self._s(meta))
+        return CostDecl(items[0], self._s(meta), items[1] if len(items) > 1 else None)
 
     @v_args(meta=True)
     def guide(self, meta: Any, items: list) -> GuideBlock:

@@ -29,6 +29,10 @@ def synthesize(model: Model, spec: Spec, mode: str = "guided", **options: Any) -
     :class:`~nnsynth_spec.engine.SynthesisResult`. ``"auto"`` runs the one
     :func:`~nnsynth_spec.choice.choose` estimates cheaper (``exhaustive_fits=False``: the exhaustive
     DP does not fit the memory budget) and records the choice on the result (``choice``)."""
+    from .constrained import Constrained
+
+    if isinstance(options.get("cost"), Constrained):  # the Lagrangian sweep (docs/objectives.md, "Cost")
+        return _constrained(model, spec, mode, options)
     if mode == "auto":
         from .bellman import Problem
         from .choice import choose
@@ -52,6 +56,26 @@ def synthesize(model: Model, spec: Spec, mode: str = "guided", **options: Any) -
     if mode in ("exhaustive", "local"):
         return solve(model, spec, mode, **options)
     raise ValueError(f"synthesize: mode must be one of {', '.join(MODES)}, not {mode!r}")
+
+
+def _constrained(model: Model, spec: Spec, mode: str, options: dict[str, Any]) -> SynthesisResult | GuidedResult:
+    """The constrained form: a sweep of ``mode`` syntheses over the weight; the kept one carries it."""
+    from .bellman import Problem
+    from .constrained import sweep
+
+    request = options.pop("cost")
+    if options.get("problem") is None:  # every probe on one problem: its kernels computed once
+        options["problem"] = Problem(model, spec, options.get("device", "cpu"))
+    fits = options.pop("exhaustive_fits", None)
+
+    def run(rule: Any) -> SynthesisResult | GuidedResult:
+        extra = {} if fits is None else {"exhaustive_fits": fits}
+        return synthesize(model, spec, mode, **options, **extra, cost=rule)
+
+    found = sweep(run, spec.threshold.p, request.tolerance, everywhere=spec.threshold.everywhere, best=best_of)
+    best_of(found.result).cost_sweep = found
+    result: SynthesisResult | GuidedResult = found.result
+    return result
 
 
 def guided_settings(model: Model, options: dict[str, Any]) -> dict[str, Any]:

@@ -11,7 +11,18 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .document import Document, IntervalSection, MarginSection, ModelError, MonteCarloSection, System, from_json
+from . import expr as E
+from .document import (
+    CostProbe,
+    CostSection,
+    Document,
+    IntervalSection,
+    MarginSection,
+    ModelError,
+    MonteCarloSection,
+    System,
+    from_json,
+)
 from .margin import Margin
 from .model import Model
 from .montecarlo import CONFIDENCE as MC_CONFIDENCE
@@ -126,3 +137,19 @@ def monte_carlo_alarms(doc: Document) -> list[tuple[str, str]]:
                                   f"continuous system; V_lo ({doc.interval.v_lo_avg:.4f} avg) is what holds "
                                   "(docs/objectives.md)"))
     return out
+
+
+def cost_section(model: Model, method: str, tolerance: float | None, weight: float | None,
+                 probes: tuple[CostProbe, ...], j_avg: float, j_bounds: tuple[float, float], mc: Any,
+                 seconds: float) -> CostSection:
+    """The expected cost J as the certificate states it (``mc``: the Monte Carlo run, or None)."""
+    assert model.cost is not None, "cost_section: the model declares no cost"
+    est = None if mc is None else mc.cost
+    return CostSection(
+        expression=E.to_source(model.cost), method=method, tolerance=tolerance, weight=weight,  # type: ignore[arg-type]
+        probes=probes, j_avg=j_avg, j_lo_avg=j_bounds[0], j_hi_avg=j_bounds[1],
+        mc_mean=None if est is None else est.mean, mc_ci_low=None if est is None else est.ci_low,
+        mc_ci_high=None if est is None else est.ci_high,
+        mc_j_lo_sample_mean=None if est is None else est.j_lo_sample_mean,
+        mc_j_hi_sample_mean=None if est is None else est.j_hi_sample_mean,
+        consistent=None if est is None else True, seconds=seconds)

@@ -25,13 +25,15 @@ import numpy as np
 
 from .bound import evaluate, interval_bound
 from .bundle import open_bundle
-from .document import Document, Synthesis, Threshold, to_json
+from .cost import average, cost_to_go
+from .document import CostSection, Document, Synthesis, Threshold, to_json
 from .gp import fit as gp_fit
 from .gp import from_hyperparameters
 from .margin import margin
 from .montecarlo import CONFIDENCE, MonteCarloInconsistent, clopper_pearson, simulate
 from .product_abstraction import build_abstraction
 from .verdicts import (
+    cost_section,
     interval_section,
     margin_section,
     model_error_section,
@@ -206,7 +208,7 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
           f"is on (refine {refine}, {N} cells)")
     robust = doc.synthesis.objective == "robust"
     _check_synthesis(v, doc.synthesis, arrays.candidates, controller, A,
-                     doc.interval.v_lo_avg if robust else doc.v_avg)
+                     doc.interval.v_lo_avg if robust else doc.v_avg, doc.expected_cost)
 
     # V: the independent centre evaluation of the stored controller
     centre = evaluate(ab, controller, "centre", progress)
@@ -246,9 +248,16 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
                                   gp is not None)
     _compare(v, "interval", doc.interval, interval_s, EXACT_TOLERANCE)
 
+    enclosure = None
+    if (doc.expected_cost is None) != (model.cost is None):
+        v.add("expected_cost", False, "the model declares a cost but the certificate has no expected_cost section"
+              if doc.expected_cost is None else "the certificate has an expected_cost section but the model no cost")
+    elif model.cost is not None:
+        enclosure = cost_to_go(ab, controller, "interval", progress=progress)
     try:
         mc = simulate(model, spec, ab.automaton, ab.product.layers, controller, mask, samples=samples,
-                      seed=seed, v_lo=v_lo, gp=gp) if samples > 0 else None
+                      seed=seed, v_lo=v_lo, gp=gp,
+                      j_bounds=None if enclosure is None else enclosure.bounds) if samples > 0 else None
         derived_mc = monte_carlo_section(mc, samples, seed, p)
         if mc is not None:
             low, high = clopper_pearson(mc.successes, mc.samples, CONFIDENCE)
@@ -259,6 +268,9 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
                  f"[{derived_mc.ci_low:.4f}, {derived_mc.ci_high:.4f}] at {100 * CONFIDENCE:.0f}%")
     except MonteCarloInconsistent as exc:
         v.add("monte_carlo", False, str(exc))
+        mc = None
+    if enclosure is not None and doc.expected_cost is not None:
+        _check_cost(v, doc, ab, controller, enclosure, mc, mask)
 
     certified, reason = overall(margin_s, interval_s)
     v.certified = certified
@@ -267,6 +279,54 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
     _compare(v, "verdict", {"certified": doc.certified, "verdict": doc.verdict, "reason": doc.reason},
              derived_verdict, 0.0, f"{derived_verdict['verdict']}: {reason}", top_level=True)
     return v
+
+
+def _check_cost(v: Verification, doc: Document, ab: Any, controller: Sequence[np.ndarray], enclosure: Any,
+                mc: Any, mask: np.ndarray) -> None:
+    """The expected_cost section re-derived: J of the stored controller (centre), the enclosure's
+    means and the Monte Carlo estimate (the same run as monte_carlo's). How the synthesis weighed the
+    cost (rule, tolerance, weight, probes) is provenance, checked for consistency: a constrained
+    controller's weight is a probe that met p with the certificate's V_avg and J, the least J of those
+    that met it."""
+    stored = doc.expected_cost
+    assert stored is not None
+    weights = None if ab.leaves is None else ab.source_weights()
+    centre = cost_to_go(ab, controller, "centre")
+    derived = cost_section(ab.model, stored.method, stored.tolerance, stored.weight, stored.probes,
+                           average(centre.values, mask, weights),
+                           tuple(average(b, mask, weights) for b in enclosure.bounds), mc, 0.0)  # type: ignore[arg-type]
+    inside = derived.j_lo_avg - 1e-9 <= derived.j_avg <= derived.j_hi_avg + 1e-9
+    _compare(v, "expected_cost", stored, derived, VALUE_TOLERANCE,
+             f"J_avg {derived.j_avg:.6g} in [{derived.j_lo_avg:.6g}, {derived.j_hi_avg:.6g}]" + (
+                 "" if derived.mc_mean is None else
+                 f"; Monte Carlo {derived.mc_mean:.6g} [{derived.mc_ci_low:.6g}, {derived.mc_ci_high:.6g}]"))
+    v.add("cost enclosure", inside, "the abstraction's J_avg lies in the enclosure's means" if inside else
+          "the abstraction's J_avg lies outside [J_lo avg, J_hi avg]: a bug in nnsynth")
+    if stored.method == "constrained":
+        problems = _sweep_problems(stored, doc)
+        v.add("cost sweep", not problems, "; ".join(problems) or
+              f"weight {stored.weight:.6g}: the least J of the {sum(x.meets for x in stored.probes)} probes that met p")
+
+
+def _sweep_problems(stored: CostSection, doc: Document) -> list[str]:
+    kept = [x for x in stored.probes if x.weight == stored.weight]
+    meeting = [x for x in stored.probes if x.meets]
+    if not kept:
+        return [f"the weight {stored.weight!r} is none of the sweep's probes"]
+    x = kept[0]
+    out = []
+    p = doc.threshold.probability
+    if x.meets != (x.v_avg >= p):
+        out.append(f"the probe at weight {x.weight!r} says meets={x.meets} for V {x.v_avg!r} and p = {p:g}")
+    tried = doc.synthesis.refinement.tried
+    adaptive = bool(tried) and tried[-1].leaves is not None
+    same = _close(x.v_avg, doc.measured, VALUE_TOLERANCE) and _close(x.j_avg, stored.j_avg, VALUE_TOLERANCE)
+    if not adaptive and not same:
+        out.append(f"the kept probe's V {x.v_avg!r} and J {x.j_avg!r} are not the certificate's "
+                   f"({doc.measured!r}, {stored.j_avg!r})")
+    if meeting and min(m.j_avg for m in meeting) < x.j_avg - VALUE_TOLERANCE * max(1.0, abs(x.j_avg)):
+        out.append("a probe that met p has a lower J than the kept one")
+    return out
 
 
 def _needed(doc: Document) -> list[str]:
@@ -289,10 +349,12 @@ def _shown(path: Path) -> str:
 
 
 def _check_synthesis(v: Verification, synthesis: Synthesis, candidates: np.ndarray | None,
-                     controller: Sequence[np.ndarray], n_actions: int, v_avg: float) -> None:
+                     controller: Sequence[np.ndarray], n_actions: int, v_avg: float,
+                     cost: CostSection | None = None) -> None:
     """What the synthesis section claims, against the controller: the mode and its search (every
     action of a guided controller lies in the window the run says it searched; an exhaustive run
-    searched every input), and the best round's V_avg. Timings and settings are provenance."""
+    searched every input), and the best round's V_avg (with a lexicographic cost: a round's, within
+    the tolerance of the best). Timings and settings are provenance."""
     mode, per_cell, rounds = synthesis.mode, synthesis.actions_per_cell, synthesis.rounds
     tried = synthesis.refinement.tried
     adaptive = bool(tried) and tried[-1].leaves is not None
@@ -323,6 +385,11 @@ def _check_synthesis(v: Verification, synthesis: Synthesis, candidates: np.ndarr
             problems.append(f"{len(rounds)} rounds, more than the {iterations} iterations the settings allow")
         elif adaptive:
             pass  # the rounds' values are of the leaves, which verify does not rebuild: provenance
+        elif cost is not None and cost.method != "off":
+            kept = any(_close(r, v_avg, VALUE_TOLERANCE) for r in rounds)
+            if not kept or v_avg < max(rounds) - (cost.tolerance or 0.0) - VALUE_TOLERANCE:
+                problems.append(f"the certificate's V_avg {v_avg!r} is not a round's within the cost's tolerance "
+                                f"{cost.tolerance!r} of the best round's {max(rounds)!r}")
         elif not _close(max(rounds), v_avg, VALUE_TOLERANCE):
             which = "V_lo avg" if synthesis.objective == "robust" else "V_avg"
             problems.append(f"the best round's {which} {max(rounds)!r} is not the certificate's {which} {v_avg!r}")

@@ -46,9 +46,10 @@ def written(tmp_path, monkeypatch):
 def test_schema_has_the_documented_keys(written):
     path, cert, _, _ = written
     data = json.loads(path.read_text())
-    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 4
+    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 5
     assert {"v_avg", "margin", "interval", "monte_carlo", "verdict", "files", "tool", "system",
-            "synthesis", "threshold"} <= set(data)
+            "synthesis", "threshold", "expected_cost"} <= set(data)
+    assert data["expected_cost"] is None  # the model declares no cost
     assert {"lambda", "horizon", "measure", "lipschitz_f", "l_tau", "value", "holds"} <= set(data["margin"])
     assert {"v_lo_avg", "v_lo_min", "holds", "refine"} <= set(data["interval"])
     assert {"samples", "successes", "ci_low", "ci_high", "seed"} <= set(data["monte_carlo"])

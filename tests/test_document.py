@@ -56,7 +56,7 @@ def _problems(data) -> list[tuple[str, str]]:
 def test_a_written_certificate_is_a_document(document_json):
     path, data = document_json
     doc = from_json(data)
-    assert isinstance(doc, Document) and doc.schema_version == SCHEMA_VERSION == 4
+    assert isinstance(doc, Document) and doc.schema_version == SCHEMA_VERSION == 5
     assert to_json(doc) == data  # nothing lost, nothing added
     assert all(isinstance(level, RefinementLevel) for level in doc.synthesis.refinement.tried)
 
