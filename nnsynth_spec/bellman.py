@@ -354,6 +354,23 @@ def _padded_shape(win: Window, dims: Sequence[int]) -> list[int]:
     return [int(win.counts[i] + 2 * win.width[i]) for i in dims]
 
 
+def _padded(values: torch.Tensor, win: Window, dims: Sequence[int], lead: int) -> torch.Tensor:
+    """``values`` (``lead`` axes, then one axis per dimension of ``dims``) padded by the window's width
+    on both sides of each: zeros (a window cell past the grid's end is worth nothing), or along a
+    periodic dimension the values wrapped around (padded cell k is cell (k - width) mod n)."""
+    out = values
+    for a, i in enumerate(dims):
+        axis, n, w = lead + a, int(win.counts[i]), int(win.width[i])
+        if win.wraps(i):
+            out = out.index_select(axis, torch.remainder(torch.arange(-w, n + w, device=out.device), n))
+        else:
+            shape = list(out.shape)
+            shape[axis] = w
+            zeros = torch.zeros(shape, dtype=out.dtype, device=out.device)
+            out = torch.cat([zeros, out, zeros], dim=axis)
+    return out
+
+
 def _flat_offsets(widths: Sequence[int], strides: Sequence[int], device: torch.device) -> torch.Tensor:
     """Flat offsets of every cell of a window box (row-major over ``widths``)."""
     off = torch.zeros(1, dtype=torch.int64, device=device)
@@ -402,9 +419,7 @@ class CentreStage:
             xpad = _padded_shape(win, x)
             perm = grid.permute([0] + [1 + i for i in u] + [1 + i for i in x])
             nu = math.prod(counts[i] for i in u) if u else 1
-            padded = torch.zeros([S, nu] + xpad, dtype=values.dtype, device=values.device)
-            inner = tuple(slice(int(win.width[i]), int(win.width[i] + win.counts[i])) for i in x)
-            padded[(slice(None), slice(None)) + inner] = perm.reshape([S, nu] + [counts[i] for i in x])
+            padded = _padded(perm.reshape([S, nu] + [counts[i] for i in x]), win, x, 2)
             flat = padded.reshape(S, nu, -1)
             strides = _strides(xpad)
             offsets = _flat_offsets(xw, strides, values.device)
@@ -439,9 +454,7 @@ class CentreStage:
             return
         widths = [int(win.width[i]) for i in u]
         upad = _padded_shape(win, u)
-        padded = torch.zeros([S, ncell] + upad, dtype=self.grid.dtype, device=self.grid.device)
-        inner = tuple(slice(int(win.width[i]), int(win.width[i] + win.counts[i])) for i in u)
-        padded[(slice(None), slice(None)) + inner] = self.grid
+        padded = _padded(self.grid, win, u, 2)
         last = widths[-1]
         unfolded = padded.unfold(-1, last, 1)  # (..., PU_k - w_k + 1, w_k)
         self.upad, self.widths = upad, widths
@@ -762,17 +775,21 @@ def _write(into: IntervalPairs, at: int, k: IntervalPairs) -> None:
     into.fail_hi[at:at + n] = k.fail_hi
 
 
-def successor_cells(start: torch.Tensor, widths: Sequence[int], counts: Sequence[int]
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Flat cell numbers (B, Π W) of every window cell and whether it lies in the grid."""
+def successor_cells(start: torch.Tensor, widths: Sequence[int], counts: Sequence[int],
+                    periodic: Sequence[bool] = ()) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat cell numbers (B, Π W) of every window cell and whether it lies in the grid (along a
+    ``periodic`` dimension window cell j is cell j mod n, always in the grid)."""
     B = start.shape[0]
     dev = start.device
     flat = torch.zeros((B, 1), dtype=torch.int64, device=dev)
     ok = torch.ones((B, 1), dtype=torch.bool, device=dev)
     for i, (w, n) in enumerate(zip(widths, counts)):
         j = start[:, i:i + 1] + torch.arange(w, device=dev)[None, :]
-        flat = (flat[:, :, None] * n + j.clamp(max=n - 1)[:, None, :]).reshape(B, -1)
-        ok = (ok[:, :, None] & (j < n)[:, None, :]).reshape(B, -1)
+        wraps = bool(periodic) and periodic[i]
+        flat = (flat[:, :, None] * n + (torch.remainder(j, n) if wraps else j.clamp(max=n - 1))[:, None, :]
+                ).reshape(B, -1)
+        inside = torch.ones_like(j, dtype=torch.bool) if wraps else j < n
+        ok = (ok[:, :, None] & inside[:, None, :]).reshape(B, -1)
     return flat, ok
 
 
@@ -824,7 +841,7 @@ class IntervalStage:
         value never counts; the sums of the bounds are products of the per-dimension sums. Rows with
         no free mass, or whose window values are all equal, need no order (:func:`pessimistic`'s own
         first case); only the others are sorted."""
-        flat, _ = successor_cells(k.start, [p.shape[1] for p in k.lo], self.counts)
+        flat, _ = successor_cells(k.start, [p.shape[1] for p in k.lo], self.counts, problem.window.periodic)
         lo = _outer(k.lo, k.size, flat.device)
         W = self.W if rows is None else self.W[rows]
         out = torch.empty((W.shape[0], k.size), dtype=W.dtype, device=W.device)

@@ -75,8 +75,11 @@ def _dense(table: DimensionTable, problem: Problem) -> torch.Tensor:
     keys, width = table.prob.shape
     dense = torch.zeros((keys, n), dtype=torch.float64, device=problem.device)
     rows = torch.arange(keys, device=problem.device)
+    wraps = problem.window.wraps(table.dim)
     for k in range(width):
         col = table.start + k
+        if wraps:  # window cell j is cell j mod n (a window may go round more than once: accumulate)
+            col = torch.remainder(col, n)
         ok = (col >= 0) & (col < n)  # a window cell outside the box lands on value 0: left out
         dense.index_put_((rows[ok], col[ok]), table.prob[ok, k], accumulate=True)
     shape = [int(problem.window.counts[j]) for j in table.state_dims] + \

@@ -23,7 +23,7 @@ from .abstraction import UniformGrid
 from .automaton import Automaton, to_automaton
 from .bundle import LoadedCertificate
 from .model import Model
-from .montecarlo import region_masks, rollout
+from .montecarlo import region_masks, rollout, wrapped
 from .spec import Spec
 
 
@@ -50,7 +50,7 @@ class Controller:
         if point.shape != (len(self.model.states),):
             raise ValueError(f"a state of {self.model.name} has {len(self.model.states)} coordinates "
                              f"({', '.join(self.model.state_names)}), not {point.size}")
-        return point
+        return wrapped(self.model, point[None, :])[0]  # a periodic angle in its period
 
     def cell_of(self, x: Sequence[float] | np.ndarray) -> int:
         """The cell of the synthesis grid that holds the state ``x`` (C order over the states);

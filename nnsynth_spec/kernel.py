@@ -41,6 +41,11 @@ class Window:
     cutoff_kind: str = "probability"
     cutoff_probability: float | None = None
     base_sigma: np.ndarray | None = None  # the declared noise σ (without a GP's variance)
+    # per dimension: it wraps around (a window cell j is cell j mod n; no mass leaves the box along it)
+    periodic: tuple[bool, ...] = ()
+
+    def wraps(self, i: int) -> bool:
+        return bool(self.periodic) and self.periodic[i]
 
     @property
     def declared_radius(self) -> np.ndarray:
@@ -67,10 +72,13 @@ class Window:
         radius = np.minimum(radius, TRIM_SIGMAS * sigma)
         # a closed interval of length 2r meets at most floor(2r / step) + 2 cells
         # (in floats first: noise far wider than the box gives a width beyond any integer)
-        width = np.minimum(np.floor(2 * radius / step) + 2, counts).astype(np.int64)
+        periodic = np.array(model.periodic, dtype=bool)
+        # a periodic window may go round more than once (noise wider than the period): no cap there
+        width = np.where(periodic, np.floor(2 * radius / step) + 2,
+                         np.minimum(np.floor(2 * radius / step) + 2, counts)).astype(np.int64)
         return cls(lo, step, counts, sigma, radius, width, kind,
                    cut.probability if isinstance(cut, ProbabilityCutoff) else None,
-                   np.array(model.std, dtype=np.float64))
+                   np.array(model.std, dtype=np.float64), tuple(bool(x) for x in periodic))
 
     def radius_for(self, i: int, sigma: torch.Tensor) -> torch.Tensor:
         """The truncation radius along dimension i of pairs with standard deviations ``sigma``."""
@@ -117,6 +125,8 @@ def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int],
     for i in dims:
         m = mean[:, i]
         lo, step, n, w = float(win.lo[i]), float(win.step[i]), int(win.counts[i]), int(win.width[i])
+        if win.wraps(i):  # the mean in the canonical period: its window's cells j stand for j mod n
+            m = lo + torch.remainder(m - lo, n * step)
         r: float | torch.Tensor
         sd: float | torch.Tensor
         if sigma is None:
@@ -129,7 +139,7 @@ def window_probabilities(mean: torch.Tensor, win: Window, dims: Sequence[int],
         first = torch.where(lo + first * step > m - r, first - 1, first)
         first = torch.where(lo + (first + 1) * step <= m - r, first + 1, first)
         # the w cells from there hold every such cell (w never exceeds the grid); n: none in the grid
-        first = torch.clamp(first, 0, n).to(torch.int64)
+        first = (first if win.wraps(i) else torch.clamp(first, 0, n)).to(torch.int64)
         j = first[:, None] + torch.arange(w, device=mean.device)[None, :]
         left = lo + j.to(mean.dtype) * step
         right = lo + (j + 1).to(mean.dtype) * step
@@ -153,6 +163,9 @@ def mass_accounting(mean: torch.Tensor, win: Window, kernel: PairKernel,
         sd = float(win.sigma[i]) if sigma is None else sigma[:, i]
         hi = lo + n * float(win.step[i])
         m = mean[:, i]
+        if win.wraps(i):  # nothing leaves the box along a periodic dimension; every window cell is a cell
+            kept = kept * kernel.prob[k].sum(1)
+            continue
         inside = inside * _phi_diff((lo - m) / sd, (hi - m) / sd)
         j = kernel.start[:, k:k + 1] + torch.arange(kernel.prob[k].shape[1], device=mean.device)[None, :]
         in_grid = (j >= 0) & (j < n)
@@ -176,6 +189,7 @@ def window_size(win: Window, dims: Sequence[int]) -> int:
 
 _WIDEN_REL = 1e-12  # outward widening of computed probabilities: several ulps of CDF error and more
 _WIDEN_ABS = 1e-15
+_WRAP_CAP = 64  # turns of the period a periodic dimension's interval window may span
 
 
 @dataclass
@@ -240,18 +254,23 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
         else:
             sl, sh = s_lo[:, i], s_hi[:, i]
         r_min, r_max = win.radius_for(i, sl), win.radius_for(i, sh)
+        wraps = win.wraps(i)
+        if wraps:  # the means' box moved by whole periods so that it starts in the canonical one
+            shift = torch.floor((lo_m - L) / (n * step)) * (n * step)
+            lo_m, hi_m = lo_m - shift, hi_m - shift
         a, b = lo_m - r_max, hi_m + r_max
         first = torch.floor((a - L) / step)
         first = torch.where(L + first * step > a, first - 1, first)
         first = torch.where(L + (first + 1) * step <= a, first + 1, first)
-        first = torch.clamp(first, 0, n).to(torch.int64)
+        first = (first if wraps else torch.clamp(first, 0, n)).to(torch.int64)
         span = float((b - a).max()) if b.numel() else 0.0
         ratio = span / step
-        w = int(min(n, math.floor(ratio) + 2)) if math.isfinite(ratio) else n
+        cap = _WRAP_CAP * n if wraps else n
+        w = int(min(cap, math.floor(ratio) + 2)) if math.isfinite(ratio) else cap
         j = first[:, None] + torch.arange(w, device=m_lo.device)[None, :]
         left = L + j.to(m_lo.dtype) * step
         right = L + (j + 1).to(m_lo.dtype) * step
-        valid = (j < n) & (right > a[:, None]) & (left < b[:, None])
+        valid = ((j < n) | wraps) & (right > a[:, None]) & (left < b[:, None])
         corners = functools.reduce(torch.minimum, [
             _phi_diff((left - m[:, None]) / sd[:, None], (right - m[:, None]) / sd[:, None])
             for m in (lo_m, hi_m) for sd in (sl, sh)])
@@ -267,8 +286,15 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
                                                        for m in (lo_m, hi_m) for sd in (sl, sh)])
         centre = torch.minimum(torch.maximum(torch.full_like(lo_m, (L + H) / 2), lo_m), hi_m)
         box_upper = _cell_upper(torch.full_like(lo_m, L), torch.full_like(lo_m, H), centre, sl, sh)
-        in_lo.append((box_corners * (1 - _WIDEN_REL) - _WIDEN_ABS).clamp(min=0.0))
-        in_hi.append((box_upper * (1 + _WIDEN_REL) + _WIDEN_ABS).clamp(max=1.0))
+        if wraps:
+            # no mass leaves the box along a periodic dimension, unless the window was capped: then
+            # what lies beyond it is unaccounted for, and may all be failure (sound, and never seen)
+            covered = (b - a) / step + 2 <= w
+            in_lo.append(torch.where(covered, 1.0, 0.0).to(lo_m.dtype))
+            in_hi.append(torch.ones_like(lo_m))
+        else:
+            in_lo.append((box_corners * (1 - _WIDEN_REL) - _WIDEN_ABS).clamp(min=0.0))
+            in_hi.append((box_upper * (1 + _WIDEN_REL) + _WIDEN_ABS).clamp(max=1.0))
         starts.append(first)
         valids.append(valid)
         los.append(lo_p)

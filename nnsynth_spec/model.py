@@ -91,10 +91,16 @@ class StateAxis:
     name_span: Span | None = field(default=None, compare=False, repr=False)
     grid_span: Span | None = field(default=None, compare=False, repr=False)  # the grid's number
     written: GridSpec | None = field(default=None, compare=False, repr=False)  # as declared
+    # the dimension wraps around: hi is lo again (an angle); docs/language.md, "Periodic states"
+    periodic: bool = False
 
     @classmethod
-    def uniform(cls, name: str, lo: float, hi: float, cells: int) -> "StateAxis":
-        return cls(name, float(lo), float(hi), int(cells), (float(hi) - float(lo)) / int(cells))
+    def uniform(cls, name: str, lo: float, hi: float, cells: int, periodic: bool = False) -> "StateAxis":
+        return cls(name, float(lo), float(hi), int(cells), (float(hi) - float(lo)) / int(cells), periodic=periodic)
+
+    @property
+    def period(self) -> float:
+        return self.hi - self.lo
 
     @property
     def count(self) -> int:
@@ -278,6 +284,11 @@ class Model:
                                            if s.written is not None else None)
                        for s, c in zip(self.states, cells))
         return dataclasses.replace(self, states=states)
+
+    @property
+    def periodic(self) -> tuple[bool, ...]:
+        """Per state: whether it wraps around (docs/language.md, "Periodic states")."""
+        return tuple(s.periodic for s in self.states)
 
     def cell_edges(self, i: int) -> np.ndarray:
         """The cell boundaries of state ``i`` (cells + 1 values)."""
@@ -693,7 +704,7 @@ def build_model(file: ModelFile) -> Model:
 
 def _state_axis(v: VariableDecl) -> StateAxis:
     return StateAxis(v.name, v.lo, v.hi, grid_count(v), grid_step(v), v.span, v.name_span,
-                     v.grid.value_span or v.grid.span, v.grid)
+                     v.grid.value_span or v.grid.span, v.grid, periodic=v.periodic is not None)
 
 
 def _input_axis(v: VariableDecl) -> InputAxis:
@@ -762,6 +773,9 @@ def _check_variables(file: ModelFile, states: list[VariableDecl], inputs: list[V
                   hint="declare one: input u in [lo, hi] step s")
     for v in variables:
         _check_grid(v, out)
+        if v.role == "input" and v.periodic is not None:
+            out.error(f"input '{v.name}' is declared periodic: only a state can wrap around", v.periodic,
+                      code="E239", hint="drop `periodic` from the input; an input's grid is a set of points")
 
 
 def builtin_constants(constants: Sequence[ConstDecl], variables: Sequence[VariableDecl]) -> dict[str, float]:
@@ -1065,6 +1079,8 @@ def format_model(model: Model, *, annotate: bool = False) -> str:
             default = f"cells {a.count}" if role == "state" else f"points {a.count}"
             grid = f"{a.written.kind} {_num(a.written.value)}" if a.written is not None else default
             text = f"{role} {a.name} in [{_num(a.lo)}, {_num(a.hi)}] {grid}"
+            if getattr(a, "periodic", False):
+                text += " periodic"
             if annotate:
                 text += (f"    # {a.count} cells of width {a.step:.6g}" if role == "state"
                          else f"    # {a.count} points, spacing {a.step:.6g}")

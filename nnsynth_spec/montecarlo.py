@@ -179,7 +179,7 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
         assert init_mask is not None
         x = initial_states(model, spec, grid, init_mask, samples, rng)
     else:
-        x = np.asarray(x0, dtype=np.float64).reshape(samples, grid.dim)
+        x = wrapped(model, np.asarray(x0, dtype=np.float64).reshape(samples, grid.dim))
     n = x.shape[0]
     inputs = np.full((n, H, len(model.inputs)), np.nan) if record_inputs else None
     cost = model.cost_numpy() if model.cost is not None else None
@@ -210,7 +210,7 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
             xu = torch.as_tensor(np.concatenate([x, u], axis=1), dtype=torch.float64, device=device)
             mu, var = gp.predict(xu)
             mean, sd = mean + mu.cpu().numpy(), np.sqrt(sigma ** 2 + var.cpu().numpy())
-        x = np.where(inside[:, None], mean + sd * rng.standard_normal(x.shape), x)
+        x = np.where(inside[:, None], wrapped(model, mean + sd * rng.standard_normal(x.shape)), x)
         path[:, t + 1] = x
         out = inside & (grid.locate(x) < 0)
         left_at[out] = t + 1
@@ -220,6 +220,19 @@ def rollout(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Seq
         state = np.where(still, _step_all(automaton, state, masks[t + 1]), state)
         progress("Monte Carlo step", t + 1, H)
     return Rollout(path, masks, state, left_at, decided_before_leaving, start_cells, inputs, costs)
+
+
+def wrapped(model: Model, x: np.ndarray) -> np.ndarray:
+    """States with each periodic dimension reduced to its period [lo, hi) (docs/language.md,
+    "Periodic states"): an angle that turned past hi is lo again, and never leaves the box."""
+    if not any(model.periodic):
+        return x
+    x = x.copy()
+    for i, s in enumerate(model.states):
+        if s.periodic:
+            x[:, i] = s.lo + np.mod(x[:, i] - s.lo, s.period)
+            x[:, i] = np.where(x[:, i] >= s.hi, s.lo, x[:, i])  # mod's rounding can give hi itself
+    return x
 
 
 def batch_sizes(samples: int, batch: int = MC_BATCH) -> list[int]:

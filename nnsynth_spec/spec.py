@@ -303,9 +303,14 @@ def _regions(region_decls: list[RegionDecl], model: Model, out: Collector) -> li
                 if c.state not in state_kinds:
                     _unknown_state(c.state, c.state_span, states, inputs, model, out)
                 elif not c.lo < c.hi:
+                    wraps = any(s.name == c.state and s.periodic for s in model.states)
                     out.error(f"empty interval [{E.format_number(c.lo)}, {E.format_number(c.hi)}] for "
                               f"'{c.state}' in region '{r.name}'", c.span, code="E305",
-                              hint="the lower bound must be below the upper")
+                              hint=(f"'{c.state}' is periodic, but a region is one box: for an interval across "
+                                    f"its ends write two regions, e.g. {r.name}_a = {c.state} in "
+                                    f"[{E.format_number(c.lo)}, hi] and {r.name}_b = {c.state} in "
+                                    f"[lo, {E.format_number(c.hi)}], and ({r.name}_a | {r.name}_b) in the formula")
+                              if wraps else "the lower bound must be below the upper")
             else:
                 for side in (c.left, c.right):
                     check_expression(side, state_kinds, out, context=f"region '{r.name}'",

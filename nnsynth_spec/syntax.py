@@ -91,6 +91,7 @@ class VariableDecl:
     range_span: Span | None = _span()
     # the bounds written as constant expressions (lo, hi; None: a literal), until the model resolves them
     bound_exprs: tuple[Number, Number] | None = field(default=None, compare=False, repr=False)
+    periodic: Span | None = _span()  # where ``periodic`` was written (None: not periodic)
 
 
 @dataclass(frozen=True)
@@ -606,10 +607,11 @@ class _ModelBuilder(_Builder):
     def _variable(role: str) -> Callable[..., VariableDecl]:
         @v_args(meta=True)
         def rule(self: "_ModelBuilder", meta: Any, items: list) -> VariableDecl:
-            name, (lo, hi, range_span), grid = items
+            name, (lo, hi, range_span), grid = items[:3]
+            periodic = self._t(items[3]) if len(items) > 3 else None
             pending = (lo, hi) if lo.expr is not None or hi.expr is not None else None
             return VariableDecl(role, str(name), lo.value, hi.value, grid, self._s(meta),
-                                self._t(name), range_span, pending)
+                                self._t(name), range_span, pending, periodic)
         return rule
 
     state = _variable("state")

@@ -32,7 +32,11 @@ def coarse_robot():
     return model, spec_from_text((MODELS / "robot2d" / "reach-avoid.ltl").read_text(), model)
 
 
-CASES = {"line": lambda: (lambda m: (m, spec_from_text(LINE_SPEC, m)))(model_from_text(LINE)), "robot": coarse_robot}
+RING = ("model ring\nstate x in [0, 2] cells 4\nstate th in [0, 1] cells 5 periodic\ninput u in [-0.4, 0.4] points 3\n"
+        "dynamics { x' = x + 0.4 * cos(6.283185307179586 * th)\n th' = th + u }\nnoise gaussian std [0.2, 0.15]\n")
+RING_SPEC = "region goal = x in [1.5, 2]\nhorizon 4\nrequire F[0,4] goal\nprobability >= 0.5\n"
+CASES = {"line": lambda: (lambda m: (m, spec_from_text(LINE_SPEC, m)))(model_from_text(LINE)), "robot": coarse_robot,
+         "ring": lambda: (lambda m: (m, spec_from_text(RING_SPEC, m)))(model_from_text(RING))}  # a periodic angle
 
 
 def _storm_values(ex, tmp_path, fmt):
