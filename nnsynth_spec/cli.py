@@ -381,6 +381,12 @@ def _run_parser() -> argparse.ArgumentParser:
     g.add_argument("--expert", metavar="CSV", help="expert trajectories (traj,t,<states>,<inputs>)")
     g.add_argument("--lift-epochs", type=_count, metavar="E", help="the most epochs of a Lift (it ends earlier "
                    "once the network reproduces 99%% of the controller; default 100)")
+    g.add_argument("--update", choices=("imitation", "rl"), help="how Update trains the network: imitation of "
+                   "the expert data (default), or rl: policy-gradient steps on simulated trajectories, the cost "
+                   "in their return (no expert file needed; docs/guide.md)")
+    g.add_argument("--rl-steps", type=_positive, metavar="N", help="policy-gradient steps per Update (default 40)")
+    g.add_argument("--rl-samples", type=_positive, metavar="M",
+                   help="simulated trajectories per policy-gradient step (default 1000)")
     c = p.add_argument_group("certificate (docs/certificate.md)")
     c.add_argument("-o", "--out", metavar="DIR", help="where certificate.json and controller.npz go "
                    "(default: nnsynth-out/<model>-<spec>/)")
@@ -664,7 +670,8 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     else:
         options = dict(local_actions=args.local_actions, iterations=args.iterations,
                        epochs=args.epochs, hidden=args.hidden, batch_size=args.batch_size,
-                       lift_epochs=args.lift_epochs, learning_rate=args.learning_rate,
+                       lift_epochs=args.lift_epochs, learning_rate=args.learning_rate, update=args.update,
+                       rl_steps=args.rl_steps, rl_samples=args.rl_samples,
                        seed=args.seed, expert=expert, lipschitz_f=args.lipschitz)
         # auto: whether the exhaustive DP fits is asked again on each grid --refine tries (synthesis.py)
     if cost is not None:

@@ -81,7 +81,8 @@ def _run() -> dict[str, Any]:
         "lift_target_met": _BOOL,
         "settings": _obj({"local_actions": _INT, "iterations": _INT, "epochs": _INT, "batch_size": _INT,
                           "learning_rate": _NUM, "seed": _INT, "hidden": {"type": "array", "items": _INT},
-                          "lift_epochs": _INT, "expert": _null(_STR)}),
+                          "lift_epochs": _INT, "expert": _null(_STR), "update": {"enum": ["imitation", "rl"]},
+                          "rl_steps": _INT, "rl_samples": _INT}),
     }
     optional = ("mode_choice", "j_avg", "cost_tolerance", "cost_weight", "cost_sweep")  # a run's choice, a cost's rule
     return _obj({**common, **guided}, required=[k for k in common if k not in optional])

@@ -124,6 +124,9 @@ class GuidedSettings:
     hidden: tuple[int, ...] = field(metadata=rule(lo=1))
     lift_epochs: int = field(metadata=rule(lo=0))
     expert: str | None
+    update: Literal["imitation", "rl"]
+    rl_steps: int = field(metadata=rule(lo=1))
+    rl_samples: int = field(metadata=rule(lo=1))
 
 
 @dataclass(frozen=True)

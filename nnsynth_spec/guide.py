@@ -165,6 +165,114 @@ def snap(model: Model, u: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
+# The reinforcement-learning update (docs/guide.md, "Update by reinforcement learning")
+
+RL_COST_SHARE = 0.1  # the most a trajectory's cost takes off its return: satisfaction comes first
+RL_INIT_STEPS = 4  # without expert data, the first Update's steps: this many times rl_steps
+
+
+@dataclass(frozen=True)
+class PolicyGradient:
+    """What a REINFORCE update did: its steps, and the satisfied share and mean cost of the
+    trajectories of its first and last step (the network's own stochastic policy)."""
+
+    steps: int
+    satisfied_first: float
+    satisfied_last: float
+    cost_first: float | None
+    cost_last: float | None
+    seconds: float
+
+
+def reinforce(net: PolicyNet, problem: Problem, *, steps: int, samples: int, learning_rate: float, seed: int,
+              progress: Progress | None = None) -> PolicyGradient:
+    """Update by reinforcement learning (the paper's equation for ∇J): ``steps`` policy-gradient steps,
+    each on ``samples`` trajectories of the continuous model from uniform initial states, the actions
+    drawn from the network's softmax over each input's grid points (the live automaton state its
+    mode). The return-to-go of step t is 1{φ} - Σ_{τ >= t} c(x_τ, u_τ) / scale, the cost (counted while
+    the spec is undecided, as J counts it) scaled so that it takes at most RL_COST_SHARE off: the
+    controller must satisfy φ first. The estimator is REINFORCE with a baseline, the mean return of
+    the live trajectories at the same t, the advantages normalised; Adam. Long: the rollout and the
+    gradient share their per-step records."""
+    from .abstraction import UniformGrid
+    from .cost import cost_range
+    from .montecarlo import _step_all, initial_states, region_masks, wrapped
+
+    t_start = time.perf_counter()
+    model, spec = problem.model, problem.spec
+    ab = problem.abstraction
+    H, layers, automaton = spec.horizon, problem.product.layers, problem.automaton
+    grid = UniformGrid.of(model)
+    f = model.dynamics_numpy()
+    cost = model.cost_numpy() if model.cost is not None else None
+    scale = 1.0
+    if cost is not None:
+        c_lo, c_hi = cost_range(ab)
+        scale = max(abs(c_lo), abs(c_hi), 1e-300) * H / RL_COST_SHARE
+    sigma = np.asarray(model.std, dtype=np.float64)
+    points = [np.asarray(model.input_points(j)) for j in range(len(model.inputs))]
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(net.parameters(), lr=learning_rate)
+    history: list[tuple[float, float | None]] = []
+    for step in range(steps):
+        x = initial_states(model, spec, grid, ab.init_mask, samples, rng)
+        n = x.shape[0]
+        state = _step_all(automaton, np.full(n, automaton.initial), region_masks(spec, x))
+        inside = np.ones(n, dtype=bool)
+        accepted_before = np.zeros(n, dtype=bool)  # of the trajectories that left the box
+        logps: list[torch.Tensor] = []
+        rows: list[np.ndarray] = []
+        spent = np.zeros((H, n))
+        for t in range(H):
+            live_rows = np.isin(state, np.asarray(layers[t], dtype=np.int64)) & inside
+            idx = np.flatnonzero(live_rows)
+            u = np.zeros((n, len(points)))
+            if idx.size:
+                mode = np.searchsorted(np.asarray(layers[t]), state[idx]) if len(layers[t]) else np.zeros(idx.size)
+                blocks = net.logits(net.features(x[idx], np.full(idx.size, t), mode.astype(np.int64)))
+                logp = torch.zeros(idx.size, dtype=DTYPE)
+                for j, block in enumerate(blocks):
+                    dist = torch.log_softmax(block, dim=1)
+                    pick = torch.multinomial(dist.exp().detach(), 1, generator=gen)[:, 0]
+                    logp = logp + dist.gather(1, pick[:, None])[:, 0]
+                    u[idx, j] = points[j][pick.numpy()]
+                logps.append(logp)
+                rows.append(idx + t * n)
+                if cost is not None:
+                    spent[t, idx] = cost(x[idx], u[idx])
+            nxt = wrapped(model, f(x, u) + sigma * rng.standard_normal(x.shape))
+            x = np.where(inside[:, None], nxt, x)
+            out = inside & (grid.locate(x) < 0)
+            accepted_before[out] = state[out] == automaton.accept_sink
+            inside &= ~out
+            masks = np.where(inside, region_masks(spec, x), 0)
+            state = np.where(inside, _step_all(automaton, state, masks), state)
+        satisfied = np.where(inside, automaton.accepting[state].astype(bool), accepted_before).astype(np.float64)
+        to_go = np.cumsum(spent[::-1], axis=0)[::-1] / scale  # Σ_{τ >= t} c, scaled: (H, n)
+        returns = satisfied[None, :] - to_go
+        history.append((float(satisfied.mean()), float(spent.sum(0).mean()) if cost is not None else None))
+        if not logps:
+            break
+        flat = np.concatenate(rows)
+        g = returns.reshape(-1)[flat]
+        t_of = flat // n
+        baseline = np.zeros(H)
+        np.add.at(baseline, t_of, g)
+        baseline /= np.maximum(np.bincount(t_of, minlength=H), 1)
+        adv = g - baseline[t_of]
+        adv = adv / (adv.std() + 1e-8)
+        loss = -(torch.cat(logps) * torch.as_tensor(adv, dtype=DTYPE)).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if progress is not None:
+            progress("policy-gradient step", step + 1, steps)
+    first, last = history[0], history[-1]
+    return PolicyGradient(len(history), first[0], last[0], first[1], last[1], time.perf_counter() - t_start)
+
+
+# ---------------------------------------------------------------------------------------------
 # Expert data
 
 
@@ -319,7 +427,8 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
                      device: str = "cpu", max_memory: int | None = None, progress: Progress | None = None,
                      problem: Problem | None = None, lipschitz_f: float | None = None,
                      objective: str = "centre", baseline: Sequence[np.ndarray] | None = None,
-                     cluster: Any = None, cost: CostRule | None = None) -> GuidedResult:
+                     cluster: Any = None, cost: CostRule | None = None, update: str | None = None,
+                     rl_steps: int | None = None, rl_samples: int | None = None) -> GuidedResult:
     """The NNSynth loop (Long: Algorithm 1 step by step, the bootstrap, then Project-by-Synth, Lift
     and Update per round, kept in one function so that it reads as the paper's listing). Settings
     default to the model's guide block, then to DEFAULTS. With the
@@ -332,7 +441,10 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     local DP's optimum over sets that contain the baseline's actions; up to H x TIE_TOLERANCE where
     a proposal is kept on a near tie). With a ``cost`` rule every DP weighs the cost (the bootstrap's
     too), and the round kept is the one of least J among those within the rule's tolerance of the
-    best V_avg (docs/objectives.md, "Cost")."""
+    best V_avg (docs/objectives.md, "Cost"). ``update="rl"``: the Update is :func:`reinforce` (a
+    policy-gradient step on the simulated continuous model, the cost in its return) instead of the
+    imitation of expert data; without expert data the network starts from RL_INIT_STEPS times as many
+    steps of it instead of the coarse bootstrap (docs/guide.md, "Update by reinforcement learning")."""
     t_start = time.perf_counter()
     def pick(key: str, given: Any) -> Any:
         return given if given is not None else model.guide_setting(key)
@@ -343,6 +455,8 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     widths = tuple(pick("hidden", hidden))
     lift_e = int(pick("lift_epochs", lift_epochs))
     expert_path = pick("expert", expert)
+    how = str(pick("update", update))
+    n_rl, m_rl = int(pick("rl_steps", rl_steps)), int(pick("rl_samples", rl_samples))
     progress = progress or (lambda what, done, total: None)
 
     problem = problem or Problem(model, spec, device)
@@ -352,7 +466,7 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
             model, spec, local_actions=local_actions, iterations=iterations, epochs=epochs, hidden=hidden,
             batch_size=batch_size, learning_rate=learning_rate, seed=seed, expert=expert, lift_epochs=lift_epochs,
             device=device, max_memory=max_memory, progress=progress, problem=problem,
-            lipschitz_f=lipschitz_f).result.controller
+            lipschitz_f=lipschitz_f, update=update, rl_steps=rl_steps, rl_samples=rl_samples).result.controller
     torch.manual_seed(sd)
     H = spec.horizon
     net = PolicyNet(model, H, _widest_layer(problem), widths)
@@ -368,10 +482,26 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
     bootstrap = None
     t0 = time.perf_counter()
     imitation_s = lift_s = 0.0
+    rl_runs: list[PolicyGradient] = []
+
+    def rl_update(steps: int, seed: int) -> None:
+        rl_runs.append(reinforce(net, problem, steps=steps, samples=m_rl, learning_rate=lr, seed=seed,
+                                 progress=progress))
+
     if expert_path is not None:
         data = load_expert(Path(expert_path), model)
         imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd, progress=progress)
+        if how == "rl":
+            rl_update(n_rl, sd)
         imitation_s = time.perf_counter() - t0
+    elif how == "rl":  # Algorithm 1 with reinforcement learning: no expert data, no coarse solve
+        data = None
+        rl_update(RL_INIT_STEPS * n_rl, sd)
+        imitation_s = time.perf_counter() - t0
+        first = rl_runs[0]
+        bootstrap = (f"no expert data: the network was trained by reinforcement learning ({first.steps} policy-"
+                     f"gradient steps of {m_rl} simulated trajectories; satisfied share {first.satisfied_first:.3f}"
+                     f" -> {first.satisfied_last:.3f})")
     else:
         data = None
         factor = _bootstrap_factor(model)
@@ -399,7 +529,9 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
             assert previous is not None  # set by the round before
             agreement = lift(net, problem, previous, epochs=lift_e, seed=sd + k, progress=progress)
             lift_s = time.perf_counter() - t0
-            if data is not None:
+            if how == "rl":
+                rl_update(n_rl, sd + k)
+            elif data is not None:
                 imitate(net, model, data, epochs=E_, batch_size=B, learning_rate=lr, seed=sd + k, progress=progress)
             train_s = time.perf_counter() - t0
             imitation_s = train_s - lift_s
@@ -438,7 +570,8 @@ def guided_synthesis(model: Model, spec: Spec, *, local_actions: int | None = No
         best = results[best_round]
     settings = {"local_actions": I, "iterations": K, "epochs": E_, "batch_size": B, "learning_rate": lr,
                 "seed": sd, "hidden": list(widths), "lift_epochs": lift_e,
-                "expert": None if expert_path is None else str(expert_path)}
+                "expert": None if expert_path is None else str(expert_path),
+                "update": how, "rl_steps": n_rl, "rl_samples": m_rl}
     return GuidedResult(best, rounds, best_round, mg, stopped_by, bootstrap, time.perf_counter() - t_start, settings)
 
 

@@ -38,6 +38,7 @@ from .syntax import (
     Number,
     ValuesDecl,
     VariableDecl,
+    Word,
     parse_model_source,
 )
 
@@ -165,7 +166,9 @@ class ErrorSource:
 GUIDE_DEFAULTS: Mapping[str, Any] = {
     "hidden": (128, 128), "epochs": 50, "batch_size": 512, "local_actions": 10, "iterations": 5,
     "learning_rate": 3e-3, "seed": 0, "lift_epochs": 100,
+    "update": "imitation", "rl_steps": 40, "rl_samples": 1000,
 }
+UPDATES = ("imitation", "rl")  # the guide's Update: imitation of expert data, or reinforcement learning
 MAX_NOISE_STD = 1e100  # a standard deviation whose square and sums stay finite
 MIN_RELATIVE_WIDTH, MIN_WIDTH = 1e-9, 1e-200  # a range's width, relative to its bounds and absolute
 GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
@@ -183,6 +186,9 @@ GUIDE_KEYS: Mapping[str, tuple[str, str]] = {
     "learning_rate": ("float", "a positive number, e.g. 1e-3"),
     "seed": ("seed", "a whole number >= 0"),
     "lift_epochs": ("int", "a positive whole number: the most epochs of a Lift"),
+    "update": ("word", "imitation or rl: how Update trains the network (rl: policy gradient on simulated runs)"),
+    "rl_steps": ("int", "a positive whole number of policy-gradient steps per Update"),
+    "rl_samples": ("int", "a positive whole number of simulated trajectories per policy-gradient step"),
 }
 
 
@@ -639,7 +645,8 @@ def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Co
         kind, description = GUIDE_KEYS[e.key]
         v = e.value
         ok = {
-            "path": isinstance(v, str),
+            "path": isinstance(v, str) and not isinstance(v, Word),
+            "word": isinstance(v, str) and str(v) in UPDATES,
             "int": isinstance(v, float) and v == int(v) and v >= 1,
             "seed": isinstance(v, float) and v == int(v) and v >= 0,
             "float": isinstance(v, float) and v > 0 and math.isfinite(v),
@@ -733,6 +740,8 @@ def _guide_settings(block: GuideBlock, folder: Path) -> dict[str, Any]:
             out[e.key] = int(e.value)  # type: ignore[arg-type]
         elif kind == "ints":
             out[e.key] = tuple(int(v) for v in e.value)  # type: ignore[union-attr]
+        elif kind == "word":
+            out[e.key] = str(e.value)
         else:
             out[e.key] = float(e.value)  # type: ignore[arg-type]
     return out
@@ -1062,6 +1071,8 @@ def _values(decl: ValuesDecl) -> str:
 
 
 def _guide_value(v: Any) -> str:
+    if isinstance(v, Word) or v in UPDATES:
+        return str(v)
     if isinstance(v, str):
         return f'"{v}"'
     if isinstance(v, tuple):

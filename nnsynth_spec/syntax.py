@@ -138,6 +138,10 @@ class CostDecl:
     tolerance: Number | None = None  # ``cost EXPR tolerance T``: V's allowed loss to the cost
 
 
+class Word(str):
+    """A guide value written as a bare word (``update rl``), not a quoted string."""
+
+
 GuideValue = Union[str, float, tuple[float, ...]]
 
 
@@ -689,6 +693,10 @@ class _ModelBuilder(_Builder):
     @v_args(meta=True)
     def guide_string(self, meta: Any, items: list) -> tuple[GuideValue, Span | None]:
         return (str(items[0])[1:-1], self._s(meta))
+
+    @v_args(meta=True)
+    def guide_word(self, meta: Any, items: list) -> tuple[GuideValue, Span | None]:
+        return (Word(str(items[0])), self._s(meta))
 
     @v_args(meta=True)
     def guide_number(self, meta: Any, items: list) -> tuple[GuideValue, Span | None]:

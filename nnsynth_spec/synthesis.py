@@ -18,7 +18,8 @@ from .spec import Spec
 
 MODES = ("auto", "guided", "exhaustive", "local")
 GUIDED_OPTIONS = ("local_actions", "iterations", "epochs", "hidden", "batch_size", "learning_rate", "seed",
-                  "expert", "lift_epochs", "stopping_rule", "lipschitz_f", "baseline")  # cluster goes to both
+                  "expert", "lift_epochs", "stopping_rule", "lipschitz_f", "baseline", "update", "rl_steps",
+                  "rl_samples")  # cluster and cost go to both
 
 
 def synthesize(model: Model, spec: Spec, mode: str = "guided", **options: Any) -> SynthesisResult | GuidedResult:

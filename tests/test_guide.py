@@ -186,3 +186,60 @@ def test_robot_lift_memorises_the_controller_and_stays_near_the_optimum():
     assert lifts and min(lifts) >= LIFT_TARGET
     assert g.summary()["lift_target_met"]
     assert g.v_avg >= 0.9940 - 0.02
+
+
+RL_PLANE = """model plane
+state x1 in [0, 6] cells 12
+state x2 in [0, 6] cells 12
+input u1 in [-1, 1] points 5
+input u2 in [-1, 1] points 5
+dynamics { x1' = x1 + u1
+  x2' = x2 + u2 }
+noise gaussian std 0.3
+cost u1^2 + u2^2
+guide {
+  update rl
+  rl_steps 30
+  rl_samples 400
+  local_actions 3
+  iterations 3
+  hidden [32, 32]
+}
+"""
+RL_SPEC = ("region goal = x1 in [4, 5] & x2 in [4, 5]\nregion obst = x1 in [2, 3] & x2 in [0, 3]\n"
+           "horizon 6\ninit !goal & !obst\nrequire !obst U[0,6] goal\nprobability >= 0.6\n")
+
+
+def test_the_rl_update_learns_to_satisfy_the_spec_without_expert_data():
+    from nnsynth_spec.bellman import Problem
+    from nnsynth_spec.engine import synthesize
+    from nnsynth_spec.guide import PolicyNet, reinforce
+
+    model = model_from_text(RL_PLANE)
+    spec = spec_from_text(RL_SPEC, model)
+    problem = Problem(model, spec)
+    import torch
+
+    torch.manual_seed(0)
+    net = PolicyNet(model, spec.horizon, 1, (32, 32))
+    pg = reinforce(net, problem, steps=60, samples=400, learning_rate=3e-3, seed=0)
+    assert pg.steps == 60 and pg.satisfied_last > pg.satisfied_first + 0.2
+    assert pg.cost_first is not None and pg.cost_last is not None
+    # the loop with it: no expert file, no coarse solve, within 0.02 of the exhaustive optimum
+    guided = guided_synthesis(model, spec)
+    assert guided.settings["update"] == "rl" and guided.settings["expert"] is None
+    assert guided.bootstrap is not None and "reinforcement learning" in guided.bootstrap
+    exhaustive = synthesize(model, spec, "exhaustive", problem=problem)
+    assert guided.v_avg >= exhaustive.v_avg - 0.02
+
+
+def test_update_is_a_word_of_the_guide_block():
+    model = model_from_text(RL_PLANE)
+    assert model.guide_setting("update") == "rl" and model.guide_setting("rl_steps") == 30
+    assert "  update rl" in __import__("nnsynth_spec.model", fromlist=["format_model"]).format_model(model)
+    with pytest.raises(Diagnostic) as info:
+        model_from_text(RL_PLANE.replace("update rl", "update gradient"))
+    assert info.value.code == "E251" and "imitation or rl" in info.value.message
+    with pytest.raises(Diagnostic) as bare:
+        model_from_text(RL_PLANE.replace("update rl", 'expert data'))
+    assert bare.value.code == "E251"  # a path is quoted
