@@ -289,7 +289,7 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
         if wraps:
             # no mass leaves the box along a periodic dimension, unless the window was capped: then
             # what lies beyond it is unaccounted for, and may all be failure (sound, and never seen)
-            covered = (b - a) / step + 2 <= w
+            covered = torch.floor((b - a) / step) + 2 <= w  # the w cells from ``first`` hold [a, b]
             in_lo.append(torch.where(covered, 1.0, 0.0).to(lo_m.dtype))
             in_hi.append(torch.ones_like(lo_m))
         else:

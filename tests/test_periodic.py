@@ -144,3 +144,16 @@ def test_periodic_in_the_language():
     with pytest.raises(Diagnostic) as bad:
         model_from_text(PLANE.replace("cells 12 periodic", "periodic cells 12"))
     assert bad.value.code == "E101"
+
+
+def test_a_periodic_dimension_only_adds_to_the_bound():
+    # the same model without `periodic` loses the mass beyond the heading's ends; with it nothing is
+    # lost there, so its bound is at least as high in every cell (and as positive where that one is)
+    model = model_from_text(PLANE)
+    flat = model_from_text(PLANE.replace(" periodic", ""))
+    spec = spec_from_text(PLANE_SPEC, model)
+    flat_spec = spec_from_text(PLANE_SPEC, flat)
+    result = synthesize(flat, flat_spec, "exhaustive")
+    v_lo, _ = interval_bound(build_abstraction(model, spec), result.controller)
+    v_flat, _ = interval_bound(build_abstraction(flat, flat_spec), result.controller)
+    assert np.all(v_lo >= v_flat - 1e-12) and v_flat.max() > 0.3
