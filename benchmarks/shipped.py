@@ -17,6 +17,7 @@ BENCHMARKS = {
     "traffic5d": ("models/traffic5d/traffic5d.nnm", "models/traffic5d/safety.ltl"),
     "thruster3d": ("models/thruster3d/thruster3d.nnm", "models/thruster3d/reach-avoid.ltl"),
     "double-integrator": ("models/double-integrator/double-integrator.nnm", "models/double-integrator/reach-avoid.ltl"),
+    "unicycle": ("models/unicycle/unicycle.nnm", "models/unicycle/reach-avoid.ltl"),
 }
 
 

@@ -18,8 +18,8 @@ ray = pytest.importorskip("ray")
 # every shipped model and spec
 CASES = [("robot2d", "reach-avoid.ltl"), ("double-integrator", "reach-avoid.ltl"), ("duffing", "stay.ltl"),
          ("robot2d-gp", "reach-avoid.ltl"), ("room5d", "safety.ltl"), ("robot2d-paper", "reach-avoid.ltl"),
-         ("traffic5d", "safety.ltl"), ("thruster3d", "reach-avoid.ltl")]
-LARGE = {"traffic5d", "thruster3d"}  # their local searches take long: exhaustive only, and the bound
+         ("traffic5d", "safety.ltl"), ("thruster3d", "reach-avoid.ltl"), ("unicycle", "reach-avoid.ltl")]
+LARGE = {"traffic5d", "thruster3d", "unicycle"}  # their local searches take long: exhaustive only, and the bound
 
 
 def test_the_cases_are_every_shipped_model():

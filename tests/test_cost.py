@@ -165,20 +165,23 @@ def test_monte_carlo_pays_until_the_spec_is_decided():
                  seed=1, j_bounds=(enc.j_lo + 5, enc.j_hi + 5))
 
 
-def _plane(cost: str = "u1^2 + 0.2 * u2^2"):
-    model = model_from_text(f"""model plane
+# a 12 x 12 plane with a wall: the small reach-avoid problem of these tests (and test_guide's RL test)
+PLANE = """model plane
 state x1 in [0, 6] cells 12
 state x2 in [0, 6] cells 12
 input u1 in [-1, 1] points 5
 input u2 in [-1, 1] points 5
-dynamics {{ x1' = x1 + u1
-  x2' = x2 + u2 }}
+dynamics { x1' = x1 + u1
+  x2' = x2 + u2 }
 noise gaussian std 0.3
-cost {cost}
-""")
-    spec = spec_from_text("region goal = x1 in [4, 5] & x2 in [4, 5]\nregion obst = x1 in [2, 3] & x2 in [0, 3]\n"
-                          "horizon 6\ninit !goal & !obst\nrequire !obst U[0,6] goal\nprobability >= 0.6\n", model)
-    return model, spec
+"""
+PLANE_SPEC = ("region goal = x1 in [4, 5] & x2 in [4, 5]\nregion obst = x1 in [2, 3] & x2 in [0, 3]\n"
+              "horizon 6\ninit !goal & !obst\nrequire !obst U[0,6] goal\nprobability >= {p}\n")
+
+
+def _plane(cost: str = "u1^2 + 0.2 * u2^2"):
+    model = model_from_text(PLANE + f"cost {cost}\n")
+    return model, spec_from_text(PLANE_SPEC.format(p=0.6), model)
 
 
 @pytest.mark.parametrize("weight", [0.0, 0.05])
@@ -229,18 +232,7 @@ def test_averages_follow_v_avg():
     assert math.isclose(average(np.array([1.0, 3.0]), np.array([True, True]), np.array([3.0, 1.0])), 1.5)
 
 
-PLANE_COST = """model plane
-state x1 in [0, 6] cells 12
-state x2 in [0, 6] cells 12
-input u1 in [-1, 1] points 5
-input u2 in [-1, 1] points 5
-dynamics { x1' = x1 + u1
-  x2' = x2 + u2 }
-noise gaussian std 0.3
-cost u1^2 + 0.2 * u2^2 tolerance 0.01
-"""
-PLANE_SPEC = ("region goal = x1 in [4, 5] & x2 in [4, 5]\nregion obst = x1 in [2, 3] & x2 in [0, 3]\n"
-              "horizon 6\ninit !goal & !obst\nrequire !obst U[0,6] goal\nprobability >= {p}\n")
+PLANE_COST = PLANE + "cost u1^2 + 0.2 * u2^2 tolerance 0.01\n"
 
 
 def _run(tmp_path, *extra: str, p: float = 0.6) -> tuple[int, dict, str]:

@@ -12,6 +12,7 @@ from nnsynth_spec.guide import guided_synthesis, load_expert, snap
 from nnsynth_spec.margin import margin
 
 from .conftest import MODELS
+from .test_cost import PLANE, PLANE_SPEC
 
 LINE = """model line
 state x in [0, 4] step 1
@@ -188,15 +189,7 @@ def test_robot_lift_memorises_the_controller_and_stays_near_the_optimum():
     assert g.v_avg >= 0.9940 - 0.02
 
 
-RL_PLANE = """model plane
-state x1 in [0, 6] cells 12
-state x2 in [0, 6] cells 12
-input u1 in [-1, 1] points 5
-input u2 in [-1, 1] points 5
-dynamics { x1' = x1 + u1
-  x2' = x2 + u2 }
-noise gaussian std 0.3
-cost u1^2 + u2^2
+RL_PLANE = PLANE + """cost u1^2 + u2^2
 guide {
   update rl
   rl_steps 30
@@ -206,8 +199,7 @@ guide {
   hidden [32, 32]
 }
 """
-RL_SPEC = ("region goal = x1 in [4, 5] & x2 in [4, 5]\nregion obst = x1 in [2, 3] & x2 in [0, 3]\n"
-           "horizon 6\ninit !goal & !obst\nrequire !obst U[0,6] goal\nprobability >= 0.6\n")
+RL_SPEC = PLANE_SPEC.format(p=0.6)
 
 
 def test_the_rl_update_learns_to_satisfy_the_spec_without_expert_data():
