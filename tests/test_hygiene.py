@@ -39,7 +39,8 @@ def test_the_checker_shares_no_synthesis_code():
     # synthesis: neither it nor what it reads imports the synthesis, or the run's certify
     banned = re.compile(r"from \.(engine|guide|synthesis|certificate|refinement)\b"
                         r"|import nnsynth_spec\.(engine|guide|synthesis|certificate|refinement)")
-    for name in ("bound.py", "montecarlo.py", "verdicts.py", "document.py", "bundle.py", "verify.py", "cluster.py"):
+    for name in ("bound.py", "montecarlo.py", "verdicts.py", "document.py", "bundle.py", "verify.py", "cluster.py",
+                 "cost.py"):
         text = (PACKAGE / name).read_text(encoding="utf-8")
         assert not banned.search(text), name
 
