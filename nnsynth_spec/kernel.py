@@ -233,6 +233,38 @@ def _cell_upper(left: torch.Tensor, right: torch.Tensor, m_star: torch.Tensor, s
     return torch.where(inside, inside_value, outside_value)
 
 
+def _meeting_cells(a: torch.Tensor, b: torch.Tensor, L: float, step: float, n: int, wraps: bool
+                   ) -> tuple[torch.Tensor, int, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The window of the cells whose interior meets [a, b] (per row): its first cell, its width w (the
+    widest row's, at most the grid; a periodic dimension's up to _WRAP_CAP turns), each cell's edges,
+    and whether the cell lies in the grid (always, periodic) and meets the row's interval."""
+    first = torch.floor((a - L) / step)
+    first = torch.where(L + first * step > a, first - 1, first)
+    first = torch.where(L + (first + 1) * step <= a, first + 1, first)
+    first = (first if wraps else torch.clamp(first, 0, n)).to(torch.int64)
+    span = float((b - a).max()) if b.numel() else 0.0
+    ratio = span / step
+    cap = _WRAP_CAP * n if wraps else n
+    w = int(min(cap, math.floor(ratio) + 2)) if math.isfinite(ratio) else cap
+    j = first[:, None] + torch.arange(w, device=a.device)[None, :]
+    left = L + j.to(a.dtype) * step
+    right = L + (j + 1).to(a.dtype) * step
+    valid = ((j < n) | wraps) & (right > a[:, None]) & (left < b[:, None])
+    return first, w, left, right, valid
+
+
+def _box_mass(lo_m: torch.Tensor, hi_m: torch.Tensor, sl: torch.Tensor, sh: torch.Tensor, L: float, H: float
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The least and the greatest mass inside [L, H] along a dimension, for means in [lo_m, hi_m] and
+    standard deviations in [sl, sh], widened outward."""
+    corners = functools.reduce(torch.minimum, [_phi_diff((L - m) / sd, (H - m) / sd)
+                                               for m in (lo_m, hi_m) for sd in (sl, sh)])
+    centre = torch.minimum(torch.maximum(torch.full_like(lo_m, (L + H) / 2), lo_m), hi_m)
+    upper = _cell_upper(torch.full_like(lo_m, L), torch.full_like(lo_m, H), centre, sl, sh)
+    return ((corners * (1 - _WIDEN_REL) - _WIDEN_ABS).clamp(min=0.0),
+            (upper * (1 + _WIDEN_REL) + _WIDEN_ABS).clamp(max=1.0))
+
+
 def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: Window,
                                   s_lo: torch.Tensor | None = None, s_hi: torch.Tensor | None = None
                                   ) -> IntervalKernel:
@@ -259,18 +291,7 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
             shift = torch.floor((lo_m - L) / (n * step)) * (n * step)
             lo_m, hi_m = lo_m - shift, hi_m - shift
         a, b = lo_m - r_max, hi_m + r_max
-        first = torch.floor((a - L) / step)
-        first = torch.where(L + first * step > a, first - 1, first)
-        first = torch.where(L + (first + 1) * step <= a, first + 1, first)
-        first = (first if wraps else torch.clamp(first, 0, n)).to(torch.int64)
-        span = float((b - a).max()) if b.numel() else 0.0
-        ratio = span / step
-        cap = _WRAP_CAP * n if wraps else n
-        w = int(min(cap, math.floor(ratio) + 2)) if math.isfinite(ratio) else cap
-        j = first[:, None] + torch.arange(w, device=m_lo.device)[None, :]
-        left = L + j.to(m_lo.dtype) * step
-        right = L + (j + 1).to(m_lo.dtype) * step
-        valid = ((j < n) | wraps) & (right > a[:, None]) & (left < b[:, None])
+        first, w, left, right, valid = _meeting_cells(a, b, L, step, n, wraps)
         corners = functools.reduce(torch.minimum, [
             _phi_diff((left - m[:, None]) / sd[:, None], (right - m[:, None]) / sd[:, None])
             for m in (lo_m, hi_m) for sd in (sl, sh)])
@@ -281,11 +302,6 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
         zero = torch.zeros((), dtype=m_lo.dtype, device=m_lo.device)
         lo_p = torch.where(valid & held, corners * (1 - _WIDEN_REL) - _WIDEN_ABS, zero).clamp_(min=0.0)
         hi_p = torch.where(valid, upper * (1 + _WIDEN_REL) + _WIDEN_ABS, zero).clamp_(max=1.0)
-        H = L + n * step
-        box_corners = functools.reduce(torch.minimum, [_phi_diff((L - m) / sd, (H - m) / sd)
-                                                       for m in (lo_m, hi_m) for sd in (sl, sh)])
-        centre = torch.minimum(torch.maximum(torch.full_like(lo_m, (L + H) / 2), lo_m), hi_m)
-        box_upper = _cell_upper(torch.full_like(lo_m, L), torch.full_like(lo_m, H), centre, sl, sh)
         if wraps:
             # no mass leaves the box along a periodic dimension, unless the window was capped: then
             # what lies beyond it is unaccounted for, and may all be failure (sound, and never seen)
@@ -293,8 +309,9 @@ def interval_window_probabilities(m_lo: torch.Tensor, m_hi: torch.Tensor, win: W
             in_lo.append(torch.where(covered, 1.0, 0.0).to(lo_m.dtype))
             in_hi.append(torch.ones_like(lo_m))
         else:
-            in_lo.append((box_corners * (1 - _WIDEN_REL) - _WIDEN_ABS).clamp(min=0.0))
-            in_hi.append((box_upper * (1 + _WIDEN_REL) + _WIDEN_ABS).clamp(max=1.0))
+            box_lo, box_hi = _box_mass(lo_m, hi_m, sl, sh, L, L + n * step)
+            in_lo.append(box_lo)
+            in_hi.append(box_hi)
         starts.append(first)
         valids.append(valid)
         los.append(lo_p)

@@ -51,7 +51,7 @@ def test_wheel_installed_in_a_fresh_venv_parses_from_another_folder(tmp_path):
     assert "require !obst U[0,16] goal" in proc.stdout
     # the shipped models come with the wheel: examples copies them out of the installed package
     proc = _run([str(venv / "bin" / "nnsynth-check"), "examples", "ex"], cwd=elsewhere, env=env)
-    assert "8 models copied" in proc.stdout
+    assert f"{sum(1 for m in MODELS.iterdir() if m.is_dir())} models copied" in proc.stdout
     copied = elsewhere / "ex" / "robot2d" / "expert.csv"
     assert copied.read_bytes() == (MODELS / "robot2d" / "expert.csv").read_bytes()
     proc = _run([str(venv / "bin" / "nnsynth-check"), "parse", "ex/room5d/room5d.nnm"], cwd=elsewhere, env=env)
