@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from .bellman import IntervalStage, Problem, Recursion, _costliest, _per_source
+from .bellman import IntervalStage, Problem, Recursion, _adversarial, _costliest, _per_source
 from .interval import Interval, enclose
 from .product_abstraction import ProductAbstraction
 
@@ -91,10 +91,6 @@ def cost_range(ab: ProductAbstraction) -> tuple[float, float]:
     return float(np.min(iv.lo)), float(np.max(iv.hi))
 
 
-def _least_over_letters(j_next: torch.Tensor, table: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
-    return j_next[table, owner[:, None]].min(dim=1).values
-
-
 def cost_to_go(ab: ProductAbstraction, controller: Sequence[np.ndarray], kind: str = "centre", *,
                problem: Problem | None = None, max_memory: int | None = None, device: str = "cpu",
                progress: Progress | None = None, memo: dict | None = None) -> CostEvaluation:
@@ -130,7 +126,7 @@ def cost_to_go(ab: ProductAbstraction, controller: Sequence[np.ndarray], kind: s
             else:
                 steps = H - 1 - t  # what the failure mass may still spend
                 top, bottom = steps * max(c_max, 0.0), steps * min(c_min, 0.0)
-                w_lo = torch.stack([_least_over_letters(lo_next, p.tables[(t, s)], p.owner) for s in layer])
+                w_lo = torch.stack([_adversarial(lo_next, p.tables[(t, s)], p.owner) for s in layer])
                 # the ordering algorithm minimises with failure worth 0: shift so that failure is the
                 # extreme the bound needs (top for J_hi, bottom for J_lo)
                 e_hi = top - run.fixed_values(IntervalStage(p, (top - w_hi).clamp(min=0.0), "interval"), psi,
@@ -149,5 +145,5 @@ def cost_to_go(ab: ProductAbstraction, controller: Sequence[np.ndarray], kind: s
     j_hi_init = _per_source(p, _costliest(hi_next, p.initial_table, p.owner), "amax").cpu().numpy()
     if kind == "centre":
         return CostEvaluation("centre", j_init=j_hi_init)
-    j_lo_init = _per_source(p, _least_over_letters(lo_next, p.initial_table, p.owner)).cpu().numpy()
+    j_lo_init = _per_source(p, _adversarial(lo_next, p.initial_table, p.owner)).cpu().numpy()
     return CostEvaluation("interval", j_lo=j_lo_init, j_hi=j_hi_init)
