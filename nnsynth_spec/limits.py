@@ -292,7 +292,7 @@ def _window_widths(model: "Model", counts: Sequence[int]) -> list[int]:
         radius = min(radius, TRIM_SIGMAS * sigma)
         step = (s.hi - s.lo) / c
         width = math.floor(2 * radius / step * (1 + 1e-12)) + 2 if math.isfinite(2 * radius / step) else c
-        out.append(int(min(width, c)))
+        out.append(int(width if s.periodic else min(width, c)))  # a periodic window may go round
     return out
 
 
