@@ -149,6 +149,7 @@ class SynthesisResult:
 
 
 CONTRACTION_BYTES = 512 << 20  # the most the contraction path's intermediates hold
+COST_TABLE_BYTES = 64 << 20  # the most the table of every pair's cost holds
 
 
 class _Run(Recursion):
@@ -415,7 +416,7 @@ class _Run(Recursion):
                 both = expected_values(p, stage.W[[s, S + s]], max_elements=1 << 62, first=(lo, hi))
                 assert both is not None, "the contraction path was chosen for a problem it applies to"
                 acts = torch.arange(lo * rest, hi * rest, device=p.device)
-                c = p.step_costs(cells.repeat_interleave(acts.numel()), acts.repeat(N)).reshape(1, N, -1)
+                c = self._costs(cells.repeat_interleave(acts.numel()), acts.repeat(N)).reshape(1, N, -1)
                 self.timings["contraction"] = self.timings.get("contraction", 0.0) + time.perf_counter() - t1
                 m, i, jm = choose_with_cost(both[:1], both[1:] + c, self.cost, p.spec.horizon,
                                             best=None if top is None else top[None])
@@ -429,6 +430,19 @@ class _Run(Recursion):
                 j_best[s] = torch.where(better, jm, j_best[s])
                 arg[s] = torch.where(better, i, arg[s])
         return best, arg, j_best
+
+    def _costs(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """c(ct(q), u) of pairs: read from a table of every pair, built at the first step, where it
+        fits COST_TABLE_BYTES (the same at every step: evaluating it again was most of a lexicographic
+        DP's extra time on robot2d); else evaluated."""
+        p = self.p
+        if p.n_cells * p.n_actions * 8 > COST_TABLE_BYTES:
+            return p.step_costs(cells, actions)
+        if getattr(self, "_cost_table", None) is None:
+            every = torch.arange(p.n_cells, device=p.device)
+            self._cost_table = p.step_costs(every.repeat_interleave(p.n_actions),
+                                            torch.arange(p.n_actions, device=p.device).repeat(p.n_cells))
+        return self._cost_table[cells * p.n_actions + actions]
 
     def _maximise(self, stage: Stage, candidates: torch.Tensor | None, t: int, K: int,
                   preferred: torch.Tensor | None = None,
@@ -464,7 +478,7 @@ class _Run(Recursion):
                 if preferred is not None:
                     pref = preferred[t, :S, lo:hi]
                     at_pref = (block[None, :, :] == pref[:, :, None]).to(torch.int8).argmax(dim=2)
-                j = vals[S:] + p.step_costs(pair_cells, acts).reshape(1, hi - lo, K)
+                j = vals[S:] + self._costs(pair_cells, acts).reshape(1, hi - lo, K)
                 m, i, jm = choose_with_cost(vals[:S], j, self.cost, p.spec.horizon, at_pref)
                 assert j_best is not None
                 best[:, lo:hi], j_best[:, lo:hi] = m, jm

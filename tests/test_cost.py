@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from nnsynth_spec import model_from_text, spec_from_text
+from nnsynth_spec import engine, model_from_text, spec_from_text
 from nnsynth_spec.bellman import CostRule, Problem
 from nnsynth_spec.constrained import sweep
 from nnsynth_spec.cost import average, cost_to_go
@@ -193,6 +193,7 @@ def test_the_contraction_and_the_gather_paths_choose_alike(monkeypatch, weight):
     monkeypatch.setattr(_Run, "_contraction_chunk", lambda self: 2)  # several chunks of the first input
     chunked = synthesize(model, spec, "exhaustive", cost=rule)
     monkeypatch.setattr(_Run, "_contraction_fits", lambda self: False)
+    monkeypatch.setattr(engine, "COST_TABLE_BYTES", 0)  # and the costs evaluated pair by pair, not tabled
     gathered = synthesize(model, spec, "exhaustive", cost=rule)
     assert gathered.kernel_path == "gather"
     for other in (chunked, gathered):
