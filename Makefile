@@ -9,6 +9,9 @@ BIN := $(VENV)/bin
 # The CPU build of torch is installed first so that the range in pyproject.toml (torch>=2.2) is
 # already satisfied and pip does not pull a multi-GB CUDA build. Override TORCH to choose another.
 TORCH ?= torch==2.13.0
+# The extras installed with nnsynth: the test tools and Ray (--workers). `make test VENV=.venv-bare
+# EXTRAS=dev` runs the suite without any optional extra, as .ci/run does once.
+EXTRAS ?= dev,ray
 STAMP := $(VENV)/.installed
 
 .PHONY: setup demo test lint clean
@@ -18,7 +21,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check "$(TORCH)"
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e ".[dev,ray]"
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -6,6 +6,8 @@
     python benchmarks/fuzz.py --max-minutes 20         # stop starting runs after 20 minutes, report
     python benchmarks/fuzz.py --only 1234              # re-run one case (same seed): prints its runs
     python benchmarks/fuzz.py --reduce /tmp/fuzz-failures/01234-internal  # shrink a failing case
+    python benchmarks/fuzz.py --valid --count 1000 --seed 34 --workers 1  # valid pairs, end to end
+    python benchmarks/fuzz.py --valid --seed 34 --only 17                 # re-run one valid pair
 
 The seed files are a tiny valid model (16 cells, 6 inputs), a model with constants and functions, one
 with a guide block, and specifications of every kind (reach-avoid, safety, sequencing, init,
@@ -22,12 +24,26 @@ past the memory limit (killed), exits 2 without an ``error[E...]`` code or witho
 the error concerns the file's text, or quotes a line that is not line LINE of the file split at
 "\\n" (a trailing "\\r" dropped). Each failing case goes to --failures DIR (the files, each run's
 standard error, and meta.json) so that it can be reproduced.
+
+``--valid`` runs another campaign: valid tiny pairs instead of mutants (make_valid_case: 1-3 states,
+some periodic, both grid forms, 1-2 inputs, constants, dynamics over every function of the language
+with constant and varying arguments, std or variance noise, both cutoffs, optional cost with or without
+a tolerance, GP error data, a guide block and expert data; regions of boxes and affine constraints,
+init, horizon, formulas of every operator, bounded and unbounded, depth 0 too, everywhere or not;
+at most 64 cells, 9 inputs, horizon 6), each run as ``MODEL SPEC --mc 200 --refine 1 --out TMP
+--max-memory 512M`` with a varied --mode, --objective, --cost, report or --no-report, then ``verify
+TMP/certificate.json --json``. A pair fails when the run exits other than 0, 1, 2, prints a traceback
+or "internal error", exits 2 without a coded, located diagnostic or on a file it wrote itself, exits 0
+or 1 without a certificate, or when verify does not pass the certificate with the run's verdict (its
+checks all ok, certified iff the run exited 0, verify's exit the run's). The limit is per pair (run and
+verify, 20 s by default). Failures go to --failures DIR as above, with the run's and verify's output.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import platform
@@ -555,7 +571,7 @@ def make_case(seed: int, index: int) -> Case:
 # Workers: one process each, nnsynth imported once; the parent kills a run over the limit.
 
 
-def _worker(conn, home: str) -> None:
+def _worker(conn, home: str, valid: bool = False) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the campaign stops its workers itself
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ["NO_COLOR"] = "1"
@@ -590,6 +606,12 @@ def _worker(conn, home: str) -> None:
         main(["parse", str(warm / "s.ltl"), "--model", str(warm / "m.nnm")], out=io.StringIO(), err=io.StringIO())
         main([str(warm / "m.nnm"), str(warm / "s.ltl"), "--exhaustive", "--mc", "200", "--refine", "1",
               "--no-report", "--quiet", "--out", str(warm / "out")], out=io.StringIO(), err=io.StringIO())
+        if valid:  # and what a valid pair does besides: the guided loop, the report, verify
+            (warm / "g.nnm").write_text(MODEL_SEEDS["guide"])
+            (warm / "expert.csv").write_text(EXPERT_CSV)
+            main([str(warm / "g.nnm"), str(warm / "s.ltl"), "--mode", "guided", "--mc", "200", "--refine", "1",
+                  "--quiet", "--out", str(warm / "out")], out=io.StringIO(), err=io.StringIO())
+            main(["verify", str(warm / "out" / "certificate.json")], out=io.StringIO(), err=io.StringIO())
     import nnsynth_spec
 
     conn.send(("ready", str(Path(nnsynth_spec.__file__).parent)))
@@ -597,7 +619,7 @@ def _worker(conn, home: str) -> None:
         job = conn.recv()
         if job is None:
             return
-        files, argv, out_dir = job
+        files, argv, out_dir, *after = job  # after: verify's argv, for a valid pair (--valid)
         for name, data in files.items():
             Path(name).write_bytes(data)
         shutil.rmtree(out_dir, ignore_errors=True)
@@ -609,9 +631,13 @@ def _worker(conn, home: str) -> None:
         except BaseException:  # noqa: BLE001 - an exception escaping main is a finding
             rc = None
             err.write("escaped main(): " + traceback.format_exc())
+        extra = ()
+        if after:  # a valid pair: what the run wrote, then verify on its certificate
+            run_seconds = time.perf_counter() - t0
+            extra = (dict(run_verify_after(main, rc, out_dir, after[0], out.getvalue()), run_seconds=run_seconds),)
         seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         shutil.rmtree(out_dir, ignore_errors=True)
-        conn.send(("done", rc, seconds, cpu, err.getvalue()[:8_000_000], stray.getvalue()[-20_000:]))
+        conn.send(("done", rc, seconds, cpu, err.getvalue()[:8_000_000], stray.getvalue()[-20_000:], *extra))
 
 
 def _cpu(pid: int) -> float:
@@ -636,9 +662,10 @@ def _rss(pid: int) -> int:
 
 
 class Slot:
-    def __init__(self, number: int, root: Path) -> None:
+    def __init__(self, number: int, root: Path, valid: bool = False) -> None:
         self.home = root / f"w{number}"
         self.home.mkdir(parents=True, exist_ok=True)
+        self.valid = valid
         self.jobs_done = 0
         self.failed_starts = 0
         self.start()
@@ -646,7 +673,7 @@ class Slot:
     def start(self) -> None:
         ctx = mp.get_context("fork")
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker, args=(child, str(self.home)), daemon=True)
+        self.proc = ctx.Process(target=_worker, args=(child, str(self.home), self.valid), daemon=True)
         self.proc.start()
         child.close()
         self.ready = False
@@ -680,6 +707,7 @@ class Run:
     killed: str | None = None  # "time" or "memory"
     problems: list[str] = field(default_factory=list)
     signature: str | None = None
+    extra: dict = field(default_factory=dict)  # a valid pair's: its standard output, what it wrote, verify's run
 
 
 MODEL_NAME, SPEC_NAME = "case.nnm", "case.ltl"
@@ -824,8 +852,8 @@ def write_failure(folder: Path, case: Case, runs: list[Run]) -> Path:
 class Pool:
     """Worker processes that run one job each at a time, under a time and a memory limit."""
 
-    def __init__(self, workers: int, root: Path, limit: float, max_rss: int) -> None:
-        self.slots = [Slot(i, root) for i in range(workers)]
+    def __init__(self, workers: int, root: Path, limit: float, max_rss: int, valid: bool = False) -> None:
+        self.slots = [Slot(i, root, valid) for i in range(workers)]
         self.limit, self.max_rss = limit, max_rss
         self.package = "?"
 
@@ -873,11 +901,12 @@ class Pool:
                         s.ready, s.failed_starts = True, 0
                         self.package = msg[1]
                         continue
-                    _, rc, seconds, cpu, err, stray = msg
+                    _, rc, seconds, cpu, err, stray, *extra = msg
                     key, stage, _, retried = s.job
                     s.job = None
                     s.jobs_done += 1
-                    on_result(key, Run(key, stage, rc, seconds, cpu, retried, err, stray))
+                    on_result(key, Run(key, stage, rc, seconds, cpu, retried, err, stray,
+                                       extra=extra[0] if extra else {}))
                     if _rss(s.proc.pid) > self.max_rss // 2 or s.jobs_done >= 400:
                         s.restart()  # recycle a worker that grew
                 elif s.job is not None:
@@ -1086,12 +1115,832 @@ def reduce_case(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------
+# Valid pairs (--valid): tiny models and specs that are correct by construction, run end to end
+# (the synthesis, the certificate, then verify on it). Each generator takes the case's rng.
+
+VALID_FUNCTIONS = ["sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "min", "max", "clip", "atan2", "mod"]
+STATE_NAMES = [["x1", "x2", "x3"], ["p", "v", "th"], ["x", "y", "z"], ["pos", "vel", "ang"], ["s_1", "s_2", "s_3"]]
+INPUT_NAMES = [["u1", "u2"], ["a", "w"], ["f", "tq"], ["u", "v2"]]
+REGION_NAMES = ["goal", "obst", "safe", "zone", "home", "w1", "mid", "b2"]
+GP_NAME, VALID_EXPERT_NAME = "error.csv", "expert.csv"
+
+
+def _fmt(v: float) -> str:
+    """A float as a short decimal literal (never '-0', never an exponent a region bound cannot take)."""
+    s = f"{v:.10g}"
+    if "e" in s:
+        s = f"{v:.12f}".rstrip("0").rstrip(".")
+    return "0" if s in ("-0", "") else s
+
+
+@dataclass
+class Axis:
+    name: str
+    lo: float
+    hi: float
+    n: int  # cells of a state, points of an input
+    periodic: bool = False
+
+    @property
+    def width(self) -> float:  # a state's cell width
+        return (self.hi - self.lo) / self.n
+
+    def edge(self, k: int) -> float:
+        return self.lo + k * self.width
+
+
+class _Gen:
+    """The random pieces of one valid pair; every draw goes through self.rng (case i: --seed and i)."""
+
+    def __init__(self, rng: random.Random) -> None:
+        self.rng = rng
+        self.states: list[Axis] = []
+        self.inputs: list[Axis] = []
+        self.consts: dict[str, float] = {}  # name -> value (all positive: usable as divisors)
+        self.functions: set[str] = set()
+
+    # --- expressions (dynamics, cost) ------------------------------------------------------
+    def atom(self) -> str:
+        r = self.rng.random()
+        names = [a.name for a in self.states + self.inputs]
+        if r < 0.55:
+            return self.rng.choice(names)
+        if r < 0.7 and self.consts:
+            return self.rng.choice(list(self.consts))
+        return self.rng.choice(["0.5", "2", "1.5", "0.25", "3", ".5", "1e-1", "0.75", "1"])
+
+    def constant(self) -> str:
+        """A constant argument: a number, a declared constant, or a function of numbers."""
+        r = self.rng.random()
+        if r < 0.5:
+            return self.rng.choice(["0.5", "2", "1", "0.3", "1.5", "10", "0.25"])
+        if r < 0.75 and self.consts:
+            return self.rng.choice(list(self.consts))
+        return self.rng.choice(["pi / 4", "sqrt(2)", "log(3)", "exp(-1)", "mod(7, 3)", "atan2(1, 2)", "tanh(1)",
+                                "abs(-0.5)", "min(1, 2)", "max(0.2, 0.1)", "clip(3, 0, 1)", "cos(0)", "tan(0.5)",
+                                "sin(1)", "2 ^ -1"])
+
+    def arg(self, depth: int) -> str:
+        """A function argument: varying (an expression of states and inputs) or constant."""
+        return self.constant() if self.rng.random() < 0.3 else self.expr(depth)
+
+    def bounded(self, depth: int) -> str:
+        """An expression of magnitude at most about 1.6."""
+        a = self.arg(depth)
+        return self.use(self.rng.choice([f"tanh({a})", f"sin({a})", f"cos({a})", f"0.5 * tanh({a})",
+                                         f"atan2({a}, {self.arg(depth)}) / 2", f"clip({a}, -1, 1)",
+                                         "0.5", "-0.25"]))
+
+    def positive(self, depth: int) -> str:
+        """An expression bounded away from 0 from above (a divisor, the argument of log)."""
+        c = self.rng.random()
+        if c < 0.25:
+            return self.rng.choice(["2", "3", "0.5", "1.5", "4"] + [k for k, v in self.consts.items() if v > 0.1])
+        if c < 0.45:  # an input shifted above 0: mod(10, u1 + 3) and the like
+            u = self.rng.choice(self.inputs)
+            return f"{u.name} + {_fmt(abs(u.lo) + abs(u.hi) + 1)}"
+        a = self.arg(depth)
+        return self.use(self.rng.choice([f"abs({a}) + 1", f"2 + cos({a})", f"3 + tanh({a})", f"1 + ({a}) ^ 2",
+                                         f"exp(tanh({a}))", f"2 + sin({a})", f"sqrt(1 + ({a}) ^ 2)"]))
+
+    def use(self, text: str) -> str:
+        self.functions.update(f for f in VALID_FUNCTIONS if f + "(" in text)
+        return text
+
+    def expr(self, depth: int) -> str:
+        rng = self.rng
+        if depth <= 0 or rng.random() < 0.25:
+            return self.atom()
+        d = depth - 1
+        kind = rng.choice(VALID_FUNCTIONS * 2 + ["+", "-", "*", "/", "^", "neg", "+", "*"])
+        if kind in ("sin", "cos", "tanh", "abs"):
+            out = f"{kind}({self.arg(d)})"
+        elif kind == "tan":
+            out = "tan(" + rng.choice([f"0.5 * {self.bounded(d)}", "0.3", "-1.2", f"0.9 * tanh({self.arg(d)})"]) + ")"
+        elif kind == "exp":
+            out = "exp(" + rng.choice([f"-abs({self.arg(d)})", f"0.5 * {self.bounded(d)}", f"-({self.arg(d)}) ^ 2",
+                                       "-0.5", "1"]) + ")"
+        elif kind == "log":
+            out = f"log({self.positive(d)})"
+        elif kind == "sqrt":
+            out = "sqrt(" + rng.choice([f"abs({self.arg(d)})", self.positive(d), f"({self.arg(d)}) ^ 2", "2"]) + ")"
+        elif kind == "atan2":
+            out = f"atan2({self.arg(d)}, {self.arg(d)})"
+        elif kind == "mod":
+            first = rng.choice(["10", "7.5", self.constant(), self.arg(d), self.arg(d)])
+            out = f"mod({first}, {self.positive(d)})"
+        elif kind in ("min", "max"):
+            out = f"{kind}({self.arg(d)}, {self.arg(d)})"
+        elif kind == "clip":
+            lo, hi = rng.choice([("-1", "1"), ("0", "2"), ("-0.5", "0.5")]) if rng.random() < 0.6 else (
+                self.arg(d), self.arg(d))
+            out = f"clip({self.arg(d)}, {lo}, {hi})"
+        elif kind == "/":
+            out = f"({self.expr(d)}) / ({self.positive(d)})"
+        elif kind == "^":
+            out = rng.choice([f"({self.expr(d)}) ^ 2", f"({self.atom()}) ^ 3", f"2 ^ {self.bounded(d)}",
+                              f"(abs({self.arg(d)}) + 1) ^ 0.5", f"({self.positive(d)}) ^ ({self.bounded(d)})",
+                              "1.5 ^ 2"])
+        elif kind == "neg":
+            out = f"-{self.atom()}" if rng.random() < 0.5 else f"-({self.expr(d)})"
+        else:
+            out = f"{self.expr(d)} {kind} {self.expr(d)}"
+        return self.use(out)
+
+    # --- the model ----------------------------------------------------------------------
+    def state_axes(self) -> list[str]:
+        rng = self.rng
+        n = rng.choice([1, 1, 2, 2, 2, 3])
+        names = rng.choice(STATE_NAMES)[:n]
+        if n == 1:
+            cells = [rng.choice([2, 3, 4, 5, 6, 8, 10, 12, 16])]
+        elif n == 2:
+            c1 = rng.choice([2, 3, 4, 5, 6, 8])
+            cells = [c1, rng.choice([c for c in (2, 3, 4, 5, 6, 8) if c1 * c <= 64])]
+        else:
+            cells = [rng.choice([2, 3, 4]) for _ in range(3)]
+        lines = []
+        for name, k in zip(names, cells):
+            if rng.random() < 0.2:  # an angle, or another wrapping dimension
+                form = rng.choice(["pi", "2pi", "deg", "unit"])
+                if form == "deg" and 360 % k == 0:
+                    axis = Axis(name, 0.0, 360.0, k, True)
+                    lines.append(f"state {name} in [0, 360] step {360 // k} periodic")
+                elif form == "2pi":
+                    axis = Axis(name, 0.0, 2 * math.pi, k, True)
+                    lines.append(f"state {name} in [0, 2 * pi] cells {k} periodic")
+                elif form == "unit":
+                    axis = Axis(name, -1.0, 1.0, k, True)
+                    lines.append(f"state {name} in [-1, 1] cells {k} periodic")
+                else:
+                    axis = Axis(name, -math.pi, math.pi, k, True)
+                    lines.append(f"state {name} in [-pi, pi] cells {k} periodic")
+            elif rng.random() < 0.5:
+                step = rng.choice([0.25, 0.5, 1, 2])
+                lo = rng.choice([-2, -1, 0, 0, 0.5, 1, -0.5])
+                hi = lo + k * step
+                axis = Axis(name, lo, hi, k)
+                grid = f"step {_fmt(step)}" if rng.random() < 0.8 else f"step {_fmt(hi - lo)} / {k}"
+                lines.append(f"state {name} in [{_fmt(lo)}, {_fmt(hi)}] {grid}")
+            else:
+                lo = rng.choice([-3, -1, 0, 0, 0.5, -2.5])
+                hi = lo + rng.choice([1, 2, 3, 4, 2.5, 5])
+                axis = Axis(name, lo, hi, k)
+                count = str(k) if rng.random() < 0.85 else f"2 * {k // 2}" if k % 2 == 0 else f"{k} + 0"
+                lines.append(f"state {name} in [{_fmt(lo)}, {_fmt(hi)}] cells {count}")
+            self.states.append(axis)
+        return lines
+
+    def input_axes(self) -> list[str]:
+        rng = self.rng
+        n = rng.choice([1, 1, 2])
+        names = rng.choice(INPUT_NAMES)[:n]
+        points = [rng.choice([2, 3, 4, 5, 6, 7, 9])] if n == 1 else rng.choice([[2, 2], [2, 3], [3, 3], [3, 2],
+                                                                               [2, 4], [4, 2]])
+        lines = []
+        for name, k in zip(names, points):
+            lo, hi = rng.choice([(-1, 1), (-2, 2), (0, 1), (-0.5, 0.5), (0, 2), (-1, 0)])
+            self.inputs.append(Axis(name, lo, hi, k))
+            step = (hi - lo) / (k - 1)
+            if rng.random() < 0.5:
+                grid = f"points {k}"
+            elif _fmt(step) == f"{step:.3g}":
+                grid = f"step {_fmt(step)}"
+            else:
+                grid = f"step {_fmt(hi - lo)} / {k - 1}"
+            lines.append(f"input {name} in [{_fmt(lo)}, {_fmt(hi)}] {grid}")
+        return lines
+
+    def constants(self) -> list[str]:
+        lines = []
+        for k in range(self.rng.choice([0, 0, 1, 2, 3])):
+            name = ["gain", "k", "dt", "c0"][k]
+            if k and self.rng.random() < 0.5:  # a constant of an earlier constant and functions of numbers
+                prev = list(self.consts)[-1]
+                text, value = self.rng.choice([
+                    (f"sqrt(2) * {prev} / 2", math.sqrt(2) * self.consts[prev] / 2),
+                    (f"{prev} + mod(7, 3) * 0.1", self.consts[prev] + 0.1),
+                    (f"clip({prev}, 0.1, 1) + pi / 10", min(max(self.consts[prev], 0.1), 1) + math.pi / 10),
+                    (f"abs(-{prev}) * exp(0)", self.consts[prev]),
+                    (f"max({prev}, 0.2) ^ 2", max(self.consts[prev], 0.2) ** 2)])
+            else:
+                text, value = self.rng.choice([("0.5", 0.5), ("2", 2.0), ("1e-1", 0.1), ("pi / 8", math.pi / 8),
+                                               ("log(2)", math.log(2)), ("atan2(1, 1)", math.pi / 4),
+                                               ("tanh(1) + tan(0.2)", math.tanh(1) + math.tan(0.2))])
+            self.consts[name] = value
+            lines.append(f"const {name} = {text}" + self.rng.choice(["", "", "   # a constant"]))
+        return lines
+
+    def dynamics(self) -> list[str]:
+        rng = self.rng
+        eqs = []
+        unused = [u.name for u in self.inputs]
+        for i, s in enumerate(self.states):
+            scale = _fmt(rng.choice([0.25, 0.5, 1]) * s.width)
+            parts = [s.name] if rng.random() < 0.85 else []
+            last = i == len(self.states) - 1
+            mine = [u for u in unused if last or rng.random() < 0.6]  # every input used (W201 otherwise)
+            for u in mine:
+                unused.remove(u)
+                coef = rng.choice([scale, scale, self.rng.choice(list(self.consts)) if self.consts else scale])
+                parts.append(f"{coef} * {u}")
+            if not mine and rng.random() < 0.5:
+                parts.append(f"{scale} * {rng.choice(self.inputs).name}")
+            if rng.random() < 0.85 or not parts:
+                parts.append(f"{_fmt(rng.choice([0.1, 0.2, 0.5]) * s.width)} * ({self.expr(rng.choice([1, 2, 3]))})")
+            eqs.append(f"  {s.name}' = " + " + ".join(parts))
+        return ["dynamics {", *eqs, "}"]
+
+    def noise(self) -> list[str]:
+        rng = self.rng
+        stds = [rng.choice([0.3, 0.5, 0.8, 1.0]) * s.width for s in self.states]
+        if rng.random() < 0.5:
+            stds = [stds[0]] * len(stds)
+        kind = rng.choice(["std", "variance"])
+        values = [v if kind == "std" else v * v for v in stds]
+        if len(set(values)) == 1 and rng.random() < 0.6:
+            text = _fmt(values[0]) if rng.random() < 0.8 else f"sqrt({_fmt(values[0] ** 2)})"
+        else:
+            text = "[" + ", ".join(_fmt(v) for v in values) + "]"
+        lines = [f"noise gaussian {kind} {text}"]
+        c = rng.random()
+        if c < 0.35:
+            lines.append(f"cutoff probability {rng.choice(['1e-3', '1e-2', '0.05', '1e-6', '0.001'])}")
+        elif c < 0.7:
+            radii = [rng.choice([2, 3, 4]) * v for v in stds]
+            lines.append("cutoff radius " + (_fmt(max(radii)) if rng.random() < 0.5 else
+                                             "[" + ", ".join(_fmt(r) for r in radii) + "]"))
+        return lines
+
+    def cost(self) -> list[str]:
+        rng = self.rng
+        terms = []
+        for _ in range(rng.choice([1, 1, 2, 3])):
+            c = rng.random()
+            if c < 0.35:
+                terms.append(f"{rng.choice(self.inputs).name}^2")
+            elif c < 0.55:
+                s = rng.choice(self.states)
+                terms.append(f"abs({s.name} - {_fmt((s.lo + s.hi) / 2)})")
+            elif c < 0.65:
+                terms.append(rng.choice(["1", "0.5"]))  # a constant cost (the same from every cell)
+            else:
+                terms.append(f"0.1 * {self.expr(2)}")
+        line = "cost " + " + ".join(terms)
+        if rng.random() < 0.4:
+            line += f" tolerance {rng.choice(['0', '0.01', '0.1', '0.5', '1e-6'])}"
+        return [line]
+
+    def gp_csv(self) -> bytes:
+        rng = self.rng
+        cols = [a.name for a in self.states + self.inputs] + [f"g_{s.name}" for s in self.states]
+        rows = [",".join(cols)]
+        for _ in range(rng.choice([6, 8, 12, 16])):
+            z = [rng.uniform(a.lo, a.hi) for a in self.states + self.inputs]
+            g = [0.1 * s.width * math.sin(z[i] * 3 / (s.hi - s.lo)) + rng.gauss(0, 0.01 * s.width)
+                 for i, s in enumerate(self.states)]
+            rows.append(",".join(f"{v:.5f}" for v in z + g))
+        return ("\n".join(rows) + "\n").encode()
+
+    def expert_csv(self) -> bytes:
+        rng = self.rng
+        rows = ["traj,t," + ",".join(a.name for a in self.states + self.inputs)]
+        for traj in range(rng.choice([1, 2, 3])):
+            x = [rng.uniform(s.lo, s.hi) for s in self.states]
+            for t in range(rng.choice([3, 4, 5])):
+                u = [a.lo + rng.randrange(a.n) * (a.hi - a.lo) / (a.n - 1) for a in self.inputs]
+                rows.append(f"{traj},{t}," + ",".join(f"{v:.4f}" for v in x + u))
+                x = [min(max(v + rng.uniform(-0.5, 0.5) * s.width, s.lo), s.hi) for v, s in zip(x, self.states)]
+        return ("\n".join(rows) + "\n").encode()
+
+    def guide(self, with_expert: bool) -> tuple[list[str], set[str]]:
+        rng = self.rng
+        entries = {}
+        if with_expert:
+            entries["expert"] = f'"{VALID_EXPERT_NAME}"'
+        for key, values in [("hidden", ["[4, 4]", "[8]", "[4]", "[6, 3]"]), ("epochs", ["1", "2", "3"]),
+                            ("batch_size", ["4", "8", "16"]), ("local_actions", ["1", "2", "3"]),
+                            ("iterations", ["1", "2"]), ("learning_rate", ["1e-3", "3e-3", "0.01"]),
+                            ("seed", ["0", "1", "7"]), ("lift_epochs", ["2", "5"]),
+                            ("update", ["imitation", "rl"]), ("rl_steps", ["2", "3"]), ("rl_samples", ["16", "32"])]:
+            if rng.random() < 0.7:
+                entries[key] = rng.choice(values)
+        return ["guide {", *(f"  {k} {v}" for k, v in entries.items()), "}"], set(entries)
+
+    # --- the spec -----------------------------------------------------------------------
+    def region(self, name: str) -> str:
+        rng = self.rng
+        constraints = []
+        c = rng.random()
+        if c < 0.65 or len(self.states) == 1 and c < 0.8:  # a box over some states
+            for s in rng.sample(self.states, rng.randint(1, len(self.states))):
+                span = rng.randint(1, max(1, s.n // 2))
+                i = rng.randrange(s.n - span + 1)
+                lo, hi = s.edge(i), s.edge(i + span)
+                if rng.random() < 0.2:  # not aligned with the cells (W303)
+                    lo, hi = lo + s.width / 3, hi - s.width / 4
+                digits = 4 if s.periodic else 10
+                lo_t, hi_t = _fmt(round(lo, digits)), _fmt(round(hi, digits))
+                if float(lo_t) < float(hi_t):
+                    constraints.append(f"{s.name} in [{lo_t}, {hi_t}]")
+        if not constraints or rng.random() < 0.35:  # an affine constraint through an interior point
+            dims = rng.sample(self.states, rng.randint(1, min(2, len(self.states))))
+            coefs = [rng.choice([1, -1, 2, 0.5, -0.5]) for _ in dims]
+            point = [rng.uniform(s.lo + 0.3 * (s.hi - s.lo), s.hi - 0.3 * (s.hi - s.lo)) for s in dims]
+            bound = sum(a * p for a, p in zip(coefs, point))
+            op = rng.choice(["<=", ">=", "<", ">"])
+            lhs = " + ".join(f"{_fmt(a)} * {s.name}" if rng.random() < 0.7 else f"{s.name} * {_fmt(a)}"
+                             for a, s in zip(coefs, dims)).replace("+ -", "- ")
+            form = rng.random()
+            if form < 0.15:
+                text = f"{lhs} - {_fmt(round(bound, 4))} {op} 0"
+            elif form < 0.25:  # the bound on the left (a function of numbers, folded), the comparison flipped
+                flipped = {"<=": ">=", ">=": "<=", "<": ">", ">": "<"}[op]
+                text = f"{_fmt(round(bound / math.sqrt(2), 4))} * sqrt(2) {flipped} {lhs}"
+            else:
+                text = f"{lhs} {op} {_fmt(round(bound, 4))}"
+            constraints.append(text)
+        return f"region {name} = " + rng.choice([" & ", " && "]).join(constraints)
+
+    def formula(self, atoms: list[str], budget: int, unbounded: bool, size: int) -> tuple[str, int, bool]:
+        """(text, bounded depth, uses an unbounded operator); the depth at most budget."""
+        rng = self.rng
+        if size <= 1 or rng.random() < 0.2:
+            leaf = rng.choice(atoms * 4 + ["true", "false"])
+            return leaf, 0, False
+        ops = ["!", "&", "|", "->", "<->"] + ["X", "F", "G", "U", "R", "W"] * 2
+        op = rng.choice(ops)
+        if op == "X" and budget == 0:  # F[0,0], U[0,0] ... still fit
+            op = rng.choice(["!", "&", "|", "->", "<->"])
+        if op == "!":
+            f, d, u = self.formula(atoms, budget, unbounded, size - 1)
+            return rng.choice(["!", "~"]) + self._wrap(f), d, u
+        if op in ("&", "|", "->", "<->"):
+            f, d1, u1 = self.formula(atoms, budget, unbounded, size // 2)
+            g, d2, u2 = self.formula(atoms, budget, unbounded, size - size // 2)
+            spelled = {"&": ["&", "&&"], "|": ["|", "||"], "->": ["->", "=>"], "<->": ["<->", "<=>"]}[op]
+            return f"{self._wrap(f)} {rng.choice(spelled)} {self._wrap(g)}", max(d1, d2), u1 or u2
+        free = unbounded and rng.random() < 0.4 and op != "X"
+        if op == "X":
+            k = rng.randint(1, min(budget, 3))
+            f, d, u = self.formula(atoms, budget - k, unbounded, size - 1)
+            head = "X " * k if rng.random() < 0.5 else (f"X[{k}] " if k > 1 or rng.random() < 0.5 else "X[!] ")
+            return head + self._wrap(f), d + k, u
+        if free:
+            bounds, b = "", 0
+        else:
+            b = rng.randint(0, budget)
+            a = rng.randint(0, b)
+            bounds = rng.choice([f"[{a},{b}]", f"[{a}:{b}]", f"[{a}, {b}]"]) if a or rng.random() < 0.7 else f"<={b}"
+        if op in ("F", "G"):
+            f, d, u = self.formula(atoms, budget - b, unbounded, size - 1)
+            return f"{op}{bounds} {self._wrap(f)}", d + b, u or free
+        f, d1, u1 = self.formula(atoms, budget - b, unbounded, size // 2)
+        g, d2, u2 = self.formula(atoms, budget - b, unbounded, size - size // 2)
+        return f"{self._wrap(f)} {op}{bounds} {self._wrap(g)}", max(d1, d2) + b, u1 or u2 or free
+
+    @staticmethod
+    def _wrap(f: str) -> str:
+        return f if re.fullmatch(r"[A-Za-z_0-9]+", f) else f"({f})"
+
+
+@dataclass
+class ValidCase:
+    index: int
+    model: bytes
+    spec: bytes
+    data: dict[str, bytes]  # files beside the model: the GP error data, the expert trajectories
+    options: list[str]  # the run's options besides --mc 200 --refine 1 --out DIR --max-memory 512M
+    features: list[str]  # what the pair covers (counted in the summary)
+
+    @property
+    def label(self) -> str:
+        return " ".join(self.features)
+
+
+def make_valid_case(seed: int, index: int) -> ValidCase:
+    """A valid tiny model and spec (at most 64 cells, 9 inputs, horizon 6) and how to run them;
+    deterministic in (seed, index)."""
+    rng = random.Random(f"nnsynth-fuzz-valid:{seed}:{index}")
+    g = _Gen(rng)
+    features = []
+    consts = g.constants()
+    states = g.state_axes()
+    inputs = g.input_axes()
+    blocks = [states, inputs, g.dynamics(), g.noise()]
+    features.append(f"{len(g.states)}d")
+    features += ["periodic"] * any(s.periodic for s in g.states)
+    features.append("step" if any(" step " in line and line.startswith("state") for line in states) else "cells")
+    features += ["cells"] * (features[-1] == "step" and any(" cells " in line for line in states))
+    features.append(f"{len(g.inputs)}u")
+    features += ["consts"] * bool(consts)
+    noise = blocks[-1]
+    features.append("variance" if "variance" in noise[0] else "std")
+    features += ["cutoff-probability"] * any("cutoff probability" in line for line in noise)
+    features += ["cutoff-radius"] * any("cutoff radius" in line for line in noise)
+    data: dict[str, bytes] = {}
+    cost = rng.random() < 0.4
+    if cost:
+        blocks.append(g.cost())
+        features.append("cost" + ("-tolerance" if "tolerance" in blocks[-1][0] else ""))
+    if rng.random() < 0.2:
+        blocks.append([f'error gp "{GP_NAME}"'])
+        data[GP_NAME] = g.gp_csv()
+        features.append("gp")
+    expert = rng.random() < 0.35
+    if expert:
+        data[VALID_EXPERT_NAME] = g.expert_csv()
+    guide_keys: set[str] = set()
+    if rng.random() < 0.4:
+        block, guide_keys = g.guide(expert and rng.random() < 0.8)
+        blocks.append(block)
+        features.append("guide")
+    if rng.random() < 0.25:
+        rng.shuffle(blocks)
+    header = rng.choice(["", "# a generated valid model\n"]) + f"model m{index}\n"
+    model = header + "\n".join(consts + [line for b in blocks for line in b]) + "\n"
+    features += sorted(g.functions)
+
+    # the spec
+    names = rng.sample(REGION_NAMES, rng.choice([1, 1, 2, 2, 3]))
+    items = [[g.region(r) for r in names]]
+    horizon = 0 if rng.random() < 0.05 else rng.randint(1, 6)
+    depth0 = rng.random() < 0.12
+    if depth0:
+        text = rng.choice([names[0], "true", "false", f"!{names[0]}", " & ".join(names), f"{names[0]} -> {names[-1]}",
+                           " | ".join(names)])
+        depth, unbounded = 0, False
+        features.append("depth-0")
+    else:
+        text, depth, unbounded = g.formula(names, horizon, rng.random() < 0.5, rng.choice([2, 3, 4, 5, 6]))
+    features += [f"op:{op}" for op in ("F", "G", "X", "U", "R", "W") if re.search(rf"\b{op}\b|\b{op}[\[<]", text)]
+    features += ["unbounded"] * unbounded
+    if unbounded or rng.random() < 0.6:  # else the horizon is the formula's depth
+        items.append([f"horizon {horizon}"])
+        features.append("horizon")
+    if rng.random() < 0.5:
+        r = names
+        items.append(["init " + rng.choice([f"!{r[0]}", r[0], " | ".join(r), " & ".join(f"!{x}" for x in r), "true",
+                                            f"!({' & '.join(r)})"])])
+        features.append("init")
+    items.append([f"require {text}"])
+    p = rng.choice(["0", "0.05", "0.2", "0.5", ".5", "0.7", "0.9", "0.99", "1", "5e-1"])
+    everywhere = rng.random() < 0.3
+    items.append([f"probability >= {p}" + " everywhere" * everywhere])
+    features += ["everywhere"] * everywhere
+    if rng.random() < 0.25:
+        rng.shuffle(items)
+    spec = "\n".join(line for item in items for line in item) + "\n"
+
+    # how to run it
+    options = []
+    mode = rng.choice(["exhaustive", "exhaustive", "auto", "auto", "guided", "guided", "-e"])
+    options += ["-e"] if mode == "-e" else ["--mode", mode]
+    features.append("mode:" + ("exhaustive" if mode == "-e" else mode))
+    if mode in ("guided", "auto"):  # small networks and few rounds, whatever the guide block leaves out
+        small = {"hidden": ["--hidden", "4,4"], "epochs": ["--epochs", "2"], "iterations": ["--iterations", "1"],
+                 "lift_epochs": ["--lift-epochs", "5"], "local_actions": ["--local-actions", "2"],
+                 "batch_size": ["--batch-size", "16"], "rl_steps": ["--rl-steps", "2"],
+                 "rl_samples": ["--rl-samples", "16"]}
+        for key, opt in small.items():
+            if key not in guide_keys:
+                options += opt
+        if expert and "expert" not in guide_keys and rng.random() < 0.7:
+            options += ["--expert", VALID_EXPERT_NAME]
+        if rng.random() < 0.2:
+            options += ["--update", rng.choice(["imitation", "rl"])]
+    if rng.random() < 0.25:
+        options += ["--objective", "robust"]
+        features.append("robust")
+        if cost:
+            options += ["--cost", "off"]  # the robust objective weighs no cost (E011 otherwise)
+    elif cost:
+        c = rng.random()
+        if c < 0.35:
+            options += ["--cost", "constrained"]
+            features.append("cost-constrained")
+        elif c < 0.45:
+            options += ["--cost", "off"]
+        elif c < 0.55:
+            options += ["--cost-tolerance", "0.05"]
+    if rng.random() < 0.5:
+        options.append("--no-report")
+    else:
+        features.append("report")
+    options += rng.choice([[], [], ["--quiet"], ["--json"], ["-q"]])
+    if rng.random() < 0.2:
+        options += ["--mc-seed", str(rng.randrange(100))]
+    return ValidCase(index, model.encode(), spec.encode(), data, options, features)
+
+
+VALID_FIXED = ["--mc", "200", "--refine", "1", "--max-memory", FULL_RUN_MEMORY]
+
+
+def valid_job(case: ValidCase, home: Path) -> tuple:
+    """The worker's job for a valid pair: the files, the run's argv, its --out, verify's argv."""
+    model, spec, out_dir = str(home / MODEL_NAME), str(home / SPEC_NAME), str(home / "out")
+    files = {model: case.model, spec: case.spec, **{str(home / k): v for k, v in case.data.items()}}
+    for stale in (GP_NAME, VALID_EXPERT_NAME):  # a file of an earlier case must not stand in for a missing one
+        if stale not in case.data and (home / stale).exists():
+            (home / stale).unlink()
+    run = [model, spec, *VALID_FIXED, "--out", out_dir, *case.options]
+    return files, run, out_dir, ["verify", str(Path(out_dir) / "certificate.json"), "--json"]
+
+
+def run_verify_after(main, run_rc: int | None, out_dir: str, verify_argv: list[str] | None, stdout: str) -> dict:
+    """In the worker, after a valid pair's run: what it wrote, and verify on its certificate."""
+    import contextlib
+    import io
+    import traceback
+
+    cert = Path(out_dir) / "certificate.json"
+    extra = {"out": stdout[-200_000:], "written": sorted(p.name for p in Path(out_dir).glob("*"))
+             if Path(out_dir).is_dir() else []}
+    if verify_argv is None or run_rc not in (0, 1) or not cert.is_file():
+        return extra
+    out, err, stray = io.StringIO(), io.StringIO(), io.StringIO()
+    t0 = time.perf_counter()
+    try:
+        with contextlib.redirect_stdout(stray), contextlib.redirect_stderr(stray):
+            rc = main(verify_argv, out=out, err=err)
+    except BaseException:  # noqa: BLE001 - an exception escaping main is a finding
+        rc = None
+        err.write("escaped main(): " + traceback.format_exc())
+    extra.update(verify_rc=rc, verify_out=out.getvalue()[-200_000:], verify_err=err.getvalue()[-200_000:],
+                 verify_stray=stray.getvalue()[-20_000:], verify_seconds=time.perf_counter() - t0)
+    return extra
+
+
+def check_valid(run: Run, case: ValidCase, files: dict[str, bytes], limit: float) -> None:
+    """The oracle of a valid pair: run.problems and run.signature (None when the pair is fine)."""
+    extra = run.extra
+    out = extra.get("out", "")
+    if "Traceback" in out or "internal error" in out:  # check_run looks at standard error only
+        run.err += "\n--- standard output ---\n" + out
+    check_run(run, files, limit)
+    if run.rc == 2 and not run.killed:  # an error located in what the run wrote itself is no input error
+        m = next((m for m in map(HEADER.fullmatch, run.err.split("\n")) if m and m["sev"] == "error"), None)
+        if m and Path(m["path"]).parent.name == "out":
+            run.problems.append(f"exit 2 on a file the run wrote: {m['code']} {Path(m['path']).name}: {m['msg'][:200]}")
+            run.signature = run.signature or f"exit 2 on the run's own {Path(m['path']).name}: {m['code']} " + _norm(
+                m["msg"].split(": ", 1)[-1], 60)
+    if run.killed or run.rc not in (0, 1):
+        return
+    if "certificate.json" not in extra.get("written", []):
+        run.problems.append(f"exit {run.rc} without a certificate")
+        run.signature = run.signature or f"exit {run.rc} without a certificate"
+        return
+    if "--json" in case.options:
+        try:
+            summary = json.loads(out)
+            if summary.get("certified") != (run.rc == 0):
+                run.problems.append(f"--json says certified {summary.get('certified')} on exit {run.rc}")
+                run.signature = run.signature or "the run's JSON verdict differs from its exit code"
+        except ValueError:
+            run.problems.append("--json printed no JSON object")
+            run.signature = run.signature or "--json printed no JSON object"
+    v_rc, v_err = extra.get("verify_rc"), extra.get("verify_err", "")
+    if v_rc is None or v_rc == 3 or "Traceback" in v_err or "internal error" in v_err:
+        run.problems.append("verify: internal error")
+        m = re.search(r"internal error: (.*)", v_err)
+        last = m.group(1) if m else (v_err.strip().splitlines() or ["?"])[-1]
+        run.signature = run.signature or f"verify: internal error: {_norm(last)}"
+        return
+    if v_rc == 2:
+        first = next((line for line in v_err.split("\n") if "error[" in line), v_err.strip()[:200])
+        run.problems.append(f"verify refused an honest certificate (exit 2): {first}")
+        run.signature = run.signature or f"verify exit 2 on an honest certificate: {_norm(first, 70)}"
+        return
+    try:
+        report = json.loads(extra.get("verify_out", ""))
+    except ValueError:
+        run.problems.append("verify --json printed no JSON object")
+        run.signature = run.signature or "verify --json printed no JSON object"
+        return
+    failed = [c["name"] for c in report.get("checks", []) if not c.get("ok")]
+    if not report.get("ok") or failed:
+        details = "; ".join(f"{c['name']}: {c.get('detail', '')}" for c in report.get("checks", []) if not c.get("ok"))
+        run.problems.append(f"verify refused an honest certificate: {details[:500]}")
+        run.signature = run.signature or "verify refused an honest certificate: failed " + ", ".join(
+            re.sub(r"\d+", "N", n) for n in dict.fromkeys(failed))
+    elif report.get("certified") != (run.rc == 0) or v_rc != run.rc:
+        run.problems.append(f"verify says certified {report.get('certified')} (exit {v_rc}); the run exited {run.rc}")
+        run.signature = run.signature or "verify's verdict differs from the run's"
+
+
+def run_valid_pair(case: ValidCase, home: Path, limit: float = 60.0) -> Run:
+    """One valid pair in this process, through the campaign's oracle: the run, verify on its certificate,
+    check_valid (tests/test_fuzz.py runs a few this way; the campaign runs them in its workers)."""
+    import io
+
+    from nnsynth_spec.cli import main
+
+    files, argv, out_dir, verify_argv = valid_job(case, home)
+    for name, data in files.items():
+        Path(name).write_bytes(data)
+    shutil.rmtree(out_dir, ignore_errors=True)
+    out, err = io.StringIO(), io.StringIO()
+    t0, c0 = time.perf_counter(), time.process_time()
+    rc = main(argv, out=out, err=err)
+    extra = run_verify_after(main, rc, out_dir, verify_argv, out.getvalue())
+    run = Run(case.index, "pair", rc, time.perf_counter() - t0, time.process_time() - c0, err=err.getvalue(),
+              extra=extra)
+    check_valid(run, case, {files_path: data for files_path, data in files.items() if files_path in argv}, limit)
+    return run
+
+def write_valid_failure(folder: Path, case: ValidCase, run: Run, seed: int) -> Path:
+    kind = "-".join(sorted({p.split(":")[0].split(" (")[0].replace(" ", "_") for p in run.problems}))
+    d = folder / f"{case.index:05d}-{kind[:60]}"
+    d.mkdir(parents=True, exist_ok=True)
+    (d / MODEL_NAME).write_bytes(case.model)
+    (d / SPEC_NAME).write_bytes(case.spec)
+    for name, data in case.data.items():
+        (d / name).write_bytes(data)
+    x = run.extra
+    (d / "run.err.txt").write_text(run.err + ("\n--- stray output ---\n" + run.stray if run.stray else ""),
+                                   encoding="utf-8", errors="backslashreplace")
+    (d / "run.out.txt").write_text(x.get("out", ""), encoding="utf-8", errors="backslashreplace")
+    if "verify_rc" in x:
+        (d / "verify.out.txt").write_text(x.get("verify_out", ""), encoding="utf-8", errors="backslashreplace")
+        (d / "verify.err.txt").write_text(x.get("verify_err", "") + x.get("verify_stray", ""), encoding="utf-8",
+                                          errors="backslashreplace")
+    meta = {"mode": "valid", "seed": seed, "case": case.index, "features": case.features,
+            "exit": run.rc, "verify_exit": x.get("verify_rc"), "seconds": round(run.seconds, 3),
+            "cpu": round(run.cpu, 3), "retried": run.retried, "killed": run.killed, "problems": run.problems,
+            "signature": run.signature,
+            "reproduce": [f"python benchmarks/fuzz.py --valid --seed {seed} --only {case.index}",
+                          " ".join(["nnsynth-check", MODEL_NAME, SPEC_NAME, *VALID_FIXED, "--out", "out",
+                                    *case.options]),
+                          "nnsynth-check verify out/certificate.json --json"]}
+    (d / "meta.json").write_text(json.dumps(meta, indent=2))
+    return d
+
+
+def _exit2_cause(err: str) -> str:
+    """The first error of an exit 2, its code and message with numbers and quotes folded."""
+    for line in err.split("\n"):
+        m = HEADER.fullmatch(line) or UNLOCATED.fullmatch(line)
+        if m and m["sev"] == "error":
+            return f"{m['code']} {_norm(m['msg'], 70)}"
+    return "?"
+
+
+def valid_campaign(args) -> int:
+    stopping = []
+
+    def stop_signal(*_):
+        if stopping:
+            raise SystemExit(143)
+        stopping.append("signal")
+
+    signal.signal(signal.SIGTERM, stop_signal)
+    signal.signal(signal.SIGINT, stop_signal)
+    root = Path(tempfile.mkdtemp(prefix="nnsynth-fuzz-valid-"))
+    failures_dir = Path(args.failures)
+    if failures_dir.exists() and not args.only:
+        shutil.rmtree(failures_dir)
+    failures_dir.mkdir(parents=True, exist_ok=True)
+    indices = [int(i) for i in args.only.split(",")] if args.only else range(args.count)
+    cases: dict[int, ValidCase] = {}
+    runs: list[Run] = []
+    signatures: Counter = Counter()
+    examples: dict[str, tuple[int, Path]] = {}
+    exit2: Counter = Counter()
+    exit2_example: dict[str, int] = {}
+    coverage: Counter = Counter()
+    t_start = time.perf_counter()
+    progress_every = max(1, len(indices) // 20)
+
+    def job_list():
+        for i in indices:
+            case = make_valid_case(args.seed, i)
+            cases[i] = case
+            yield i, "pair", (lambda home, case=case: valid_job(case, home))
+
+    def on_result(i: int, run: Run) -> None:
+        case = cases.pop(i)
+        home_files = {}
+        for s in pool.slots:
+            home_files[str(s.home / MODEL_NAME)] = case.model
+            home_files[str(s.home / SPEC_NAME)] = case.spec
+        check_valid(run, case, home_files, args.limit)
+        run.extra["label"] = case.label
+        runs.append(run)
+        coverage.update(case.features)
+        if run.rc == 2 and not run.killed:
+            cause = _exit2_cause(run.err)
+            exit2[cause] += 1
+            exit2_example.setdefault(cause, i)
+        if args.only:
+            print(f"--- case {i} ({case.label})\n--- {MODEL_NAME} ---\n{case.model.decode()}--- {SPEC_NAME} ---\n"
+                  f"{case.spec.decode()}--- nnsynth-check {MODEL_NAME} {SPEC_NAME} {' '.join(VALID_FIXED)} "
+                  f"--out out {' '.join(case.options)}: exit {run.rc}, {run.seconds:.2f} s, killed {run.killed}, "
+                  f"verify exit {run.extra.get('verify_rc')}, problems {run.problems}\n{run.err}"
+                  f"{run.extra.get('verify_err', '')}")
+        if run.problems:
+            d = write_valid_failure(failures_dir, case, run, args.seed)
+            signatures[run.signature] += 1
+            size = len(case.model) + len(case.spec)
+            if run.signature not in examples or size < examples[run.signature][0]:
+                examples[run.signature] = (size, d)
+        if not args.only and len(runs) % progress_every == 0:
+            print(f"# {len(runs)} pairs, {sum(1 for r in runs if r.problems)} failing, "
+                  f"{time.perf_counter() - t_start:.0f} s", file=sys.stderr, flush=True)
+
+    def stop() -> bool:
+        if args.max_minutes and time.perf_counter() - t_start > 60 * args.max_minutes and not stopping:
+            stopping.append(f"--max-minutes {args.max_minutes:g}")
+        return bool(stopping)
+
+    pool = Pool(args.workers, root, args.limit, args.max_rss, valid=True)
+    try:
+        pool.run_all(job_list(), on_result, stop)
+    finally:
+        pool.close()
+        shutil.rmtree(root, ignore_errors=True)
+    wall = time.perf_counter() - t_start
+    args.package = pool.package
+    if stopping:
+        print(f"# stopped early ({stopping[0]}): {len(runs)} of {len(indices)} pairs done\n")
+    print_valid_table(args, runs, signatures, examples, exit2, exit2_example, coverage, wall)
+    return 1 if signatures else 0
+
+
+def print_valid_table(args, runs, signatures, examples, exit2, exit2_example, coverage, wall) -> None:
+    n = len(runs)
+    print(f"# fuzz campaign --valid on {platform.node()}: {platform.machine()}, {args.workers} workers, seed "
+          f"{args.seed}, {n} valid pairs, limit {args.limit:g} s per pair (run + verify), {wall:.0f} s wall; "
+          f"nnsynth_spec from {args.package}\n")
+    verified = [r for r in runs if "verify_rc" in r.extra]
+
+    def count(pred, rs=runs):
+        k = sum(1 for r in rs if pred(r))
+        return f"{k}" + (f" ({100 * k / len(rs):.1f} %)" if rs and k else "")
+
+    rows = [("pairs", count(lambda r: True), count(lambda r: True, verified))]
+    for code in (0, 1, 2, 3):
+        rows.append((f"exit {code}", count(lambda r, c=code: r.rc == c and not r.killed),
+                     count(lambda r, c=code: r.extra.get("verify_rc") == c, verified)))
+    rows += [
+        ("other exit / escaped", count(lambda r: r.rc not in (0, 1, 2, 3) and not r.killed),
+         count(lambda r: r.extra.get("verify_rc") not in (0, 1, 2, 3), verified)),
+        ("internal errors (exit 3, traceback, 'internal error')",
+         count(lambda r: "internal error" in r.problems), count(lambda r: "verify: internal error" in r.problems,
+                                                                verified)),
+        (f"over {args.limit:g} s (killed)", count(lambda r: r.killed == "time"), ""),
+        ("over the memory limit (killed)", count(lambda r: r.killed == "memory"), ""),
+        ("exit 2 without a code or a position", count(lambda r: any(p.startswith("exit 2 without")
+                                                                    for p in r.problems)), ""),
+        ("exit 2 on a file the run wrote (its certificate)",
+         count(lambda r: any(p.startswith("exit 2 on a file") for p in r.problems)), ""),
+        ("wrong quoted lines", count(lambda r: any(p.startswith("wrong quoted") for p in r.problems)), ""),
+        ("exit 0/1 without a certificate", count(lambda r: any("without a certificate" in p for p in r.problems)), ""),
+        ("honest certificates refused (verify exit 2 or a failed check)", "",
+         count(lambda r: any(p.startswith("verify refused") for p in r.problems), verified)),
+        ("verdict differs from the exit code (run: its --json; verify: the run's)",
+         count(lambda r: any(p.startswith("--json") for p in r.problems)),
+         count(lambda r: any(p.startswith("verify says") for p in r.problems), verified)),
+        ("certified (run exit 0, verify certified)", count(lambda r: r.rc == 0 and not r.problems), ""),
+    ]
+    print("| | run | verify |")
+    print("|---|---|---|")
+    for name, a, b in rows:
+        print(f"| {name} | {a} | {b} |")
+    pair = [r.seconds for r in runs if not r.killed]
+    vsec = [r.extra["verify_seconds"] for r in verified if "verify_seconds" in r.extra]
+    print(f"| mean seconds per pair (run + verify) | {sum(pair) / max(1, len(pair)):.2f} | "
+          f"{sum(vsec) / max(1, len(vsec)):.2f} (verify alone) |")
+    print(f"| max seconds per pair | {max(pair, default=0):.2f} | {max(vsec, default=0):.2f} |")
+    print(f"| max CPU seconds per pair | {max((r.cpu for r in runs), default=0):.2f} | |")
+    slow = max(runs, key=lambda r: r.seconds, default=None)
+    if slow is not None:
+        print(f"| slowest pair | case {slow.case}: {slow.seconds:.2f} s ({slow.extra.get('label', '')}) | |")
+    failing = sum(1 for r in runs if r.problems)
+    print(f"\nfailing pairs: {failing} of {n} (written to {args.failures}); exit 2 (refused as input): "
+          f"{sum(exit2.values())} of {n} ({100 * sum(exit2.values()) / max(1, n):.1f} %)\n")
+    if exit2:
+        print("| exit 2: first error | pairs | first case |")
+        print("|---|---|---|")
+        for cause, k in exit2.most_common():
+            print(f"| {cause.replace('|', '/')} | {k} | {exit2_example[cause]} |")
+        print()
+    if signatures:
+        print("| failure class | pairs | smallest example |")
+        print("|---|---|---|")
+        for sig, k in signatures.most_common():
+            print(f"| {sig.replace('|', '/')} | {k} | {examples[sig][1]} |")
+        print()
+    print("coverage (pairs per feature): " + ", ".join(f"{f} {k}" for f, k in sorted(coverage.items())))
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--count", type=int, default=20_000, help="mutated files (default 20000)")
+    p.add_argument("--count", type=int, default=None, help="mutated files (default 20000; --valid: pairs, 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the generation (default 0)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    p.add_argument("--limit", type=float, default=10.0, help="wall-clock seconds per run (default 10)")
+    p.add_argument("--limit", type=float, default=None,
+                   help="wall-clock seconds per run (default 10; --valid: per pair, run and verify, 20)")
     p.add_argument("--max-rss", type=float, default=4.0, help="GiB a worker may use before it is killed (default 4)")
     p.add_argument("--failures", default="/tmp/fuzz-failures",
                    help="where failing cases go (default /tmp/fuzz-failures)")
@@ -1100,11 +1949,21 @@ def main() -> int:
     p.add_argument("--only", metavar="I,J", help="run only these case numbers and print their runs")
     p.add_argument("--reduce", metavar="DIR", help="shrink the failing case in DIR (writes reduced-case.*)")
     p.add_argument("--reduce-seconds", type=float, default=120, help="time budget of --reduce")
+    p.add_argument("--valid", action="store_true",
+                   help="valid tiny model and spec pairs, each run end to end and its certificate verified, "
+                        "instead of mutated files (default count 1000, limit 20 s per pair)")
     args = p.parse_args()
+    if args.count is None:
+        args.count = 1_000 if args.valid else 20_000
+    if args.limit is None:
+        args.limit = 20.0 if args.valid else 10.0
     args.max_rss = int(args.max_rss * (1 << 30))
     if args.reduce:
+        if json.loads((Path(args.reduce) / "meta.json").read_text()).get("mode") == "valid":
+            print("--reduce shrinks mutated files; a valid pair's reproducer is its meta.json 'reproduce'")
+            return 2
         return reduce_case(args)
-    return campaign(args)
+    return valid_campaign(args) if args.valid else campaign(args)
 
 
 if __name__ == "__main__":

@@ -19,8 +19,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import stormpy  # noqa: E402
-
 from nnsynth_spec import model_from_text, spec_from_text  # noqa: E402
 from nnsynth_spec.engine import Problem, evaluate_policy, synthesize  # noqa: E402
 from nnsynth_spec.export import build, write  # noqa: E402
@@ -39,7 +37,17 @@ def cases():
         (ROOT / "models/robot2d/reach-avoid.ltl").read_text(), m)
 
 
+def _stormpy():
+    """stormpy, the optional extra nnsynth[storm], imported where it is used."""
+    try:
+        import stormpy
+    except ImportError:
+        sys.exit("benchmarks/storm.py needs stormpy, the optional extra: pip install 'nnsynth[storm]'")
+    return stormpy
+
+
 def main() -> None:
+    stormpy = _stormpy()
     print(f"# Storm {stormpy.__version__} against nnsynth on {platform.node()} ({platform.machine()})\n")
     print("| model | what | states | choices | transitions | our DP s | export s | format | Storm build s | "
           "Storm check s | max difference |")

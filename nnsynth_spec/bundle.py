@@ -25,7 +25,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from .diagnostics import InputFileError, Source, Span
-from .document import SCHEMA, SCHEMA_VERSION, ControllerArrays, Document, DocumentError, from_json
+from .document import SCHEMA, SCHEMA_VERSION, ControllerArrays, Document, DocumentError, from_json, json_int
 from .files import sha256
 from .model import Model, load_model
 from .spec import Spec, load_spec
@@ -74,15 +74,24 @@ def _depth(value: Any) -> int:
 
 
 def key_span(source: Source, key: str) -> Span | None:
-    """Where ``"key":`` first appears in the text (the last name of a key path), for messages
-    about that key."""
-    name = re.split(r"[.\[]", key.split(".")[-1])[0]
-    m = re.search(r'"' + re.escape(name) + r'"\s*:', source.text)
-    if m is None:
-        return None
+    """Where the key path ``key`` ("interval.refine", "synthesis.refinement.tried[1].v_lo") appears in
+    the text, for messages about that key: each name searched after the one before it (a list index
+    ``[k]`` skips to the (k+1)-th object's next name), since a short name such as ``refine`` also
+    appears in other sections. None when it is not found."""
+    at, m = 0, None
+    skip = 0
+    for part in key.split("."):
+        name, _, index = part.partition("[")
+        for _ in range(skip + 1):
+            m = re.compile(r'"' + re.escape(name) + r'"\s*:').search(source.text, at)
+            if m is None:
+                return None
+            at = m.end()
+        skip = int(index.rstrip("]")) if index.rstrip("]").isdigit() else 0
+    assert m is not None
     line = source.text.count("\n", 0, m.start()) + 1
     col = m.start() - (source.text.rfind("\n", 0, m.start()) + 1) + 1
-    return Span(source, line, col, line, col + len(name) + 2)
+    return Span(source, line, col, line, col + len(m.group(0).split(":")[0].rstrip()))
 
 
 def read_document(path: Path | str) -> tuple[Document, Source]:
@@ -93,7 +102,9 @@ def read_document(path: Path | str) -> tuple[Document, Source]:
     nested = InputFileError("the certificate is nested too deeply to be one", code="E501",
                             hint="verify reads the certificate.json that nnsynth-check writes")
     try:
-        data = json.loads(source.text, object_pairs_hook=_no_duplicates, parse_constant=_no_constant)
+        # (json_int: an integer past 64 bits is refused at its key by from_json, E504)
+        data = json.loads(source.text, object_pairs_hook=_no_duplicates, parse_constant=_no_constant,
+                          parse_int=json_int)
     except json.JSONDecodeError as exc:
         span = Span(source, exc.lineno, exc.colno, exc.lineno, exc.colno + 1)
         raise InputFileError(f"the certificate is not valid JSON: {exc.msg}", span, code="E501",
@@ -130,33 +141,63 @@ def default_roots(certificate: Path | str) -> tuple[Path, ...]:
     return (Path(certificate).resolve().parent, Path.cwd().resolve())
 
 
+FILE_RULES_HINT = ("a certificate names its files relative to its own folder; outside its folder tree and the "
+                   "current directory's only files named like their kind (.nnm, .ltl, .npz, .csv) are read; "
+                   "pass --root DIR to allow another tree")
+
+
 def resolve_file(folder: Path, given: str, name: str, roots: Sequence[Path]) -> Path:
     """The path ``given`` (a certificate's file entry ``name``), when it may be read: relative to the
     certificate's folder; once links are resolved, inside one of ``roots`` or a file of its kind by
     name (a model ``.nnm``, a spec ``.ltl``, a controller ``.npz``, data ``.csv``); and a regular file
     (never a device, a pipe or a folder). Otherwise an InputFileError (E505) that says which rule it
     breaks; E001 when it is missing."""
-    hint = ("a certificate names its files relative to its own folder; outside its folder tree and the "
-            "current directory's only files named like their kind (.nnm, .ltl, .npz, .csv) are read; pass "
-            "--root DIR to allow another tree")
     if Path(given).is_absolute() or "\x00" in given:
         raise InputFileError(f"the certificate's {name} file {given!r} is an absolute path", code="E505",
-                             hint=hint)
-    target = Path(os.path.realpath(folder / given))
+                             hint=FILE_RULES_HINT)
+    return allowed_file(folder / given, f"the certificate's {name} file {given!r}", name, roots)
+
+
+def allowed_file(path: Path, what: str, name: str, roots: Sequence[Path]) -> Path:
+    """``path`` resolved, when the file rules let verify read it (see :func:`resolve_file`; ``what``
+    names it in messages); an InputFileError otherwise (E505; E001 when it is missing)."""
+    target = Path(os.path.realpath(path))
     inside = any(target == r or r in target.parents for r in roots)
     if not inside and target.suffix != SUFFIXES.get(name):
-        raise InputFileError(f"the certificate's {name} file {given!r} lies outside the allowed folders "
-                             f"({', '.join(str(r) for r in roots)}) and is not a {SUFFIXES.get(name, name)} file",
-                             code="E505", hint=hint)
+        raise InputFileError(f"{what} lies outside the allowed folders ({', '.join(str(r) for r in roots)}) "
+                             f"and is not a {SUFFIXES.get(name, name)} file", code="E505", hint=FILE_RULES_HINT)
     try:
         mode = target.stat().st_mode
     except OSError:
-        raise InputFileError(f"the certificate's {name} file {folder / given} is missing", code="E001",
+        raise InputFileError(f"{what} ({path}) is missing", code="E001",
                              hint="the certificate needs the files it names") from None
     if not stat.S_ISREG(mode):
-        raise InputFileError(f"the certificate's {name} file {given!r} is not a regular file", code="E505",
-                             hint=hint)
+        raise InputFileError(f"{what} is not a regular file", code="E505", hint=FILE_RULES_HINT)
     return target
+
+
+def model_data_files(model_path: Path) -> dict[str, tuple[Path, str]]:
+    """The data files a model file names (``error`` for ``error gp "..."``, ``expert`` for a guide's
+    ``expert "..."``), as name -> (path against the model's folder, as written), read from its syntax
+    alone, so that a checker can apply its file rules before the model's checks open them. A model
+    that does not parse names none here (loading it reports why)."""
+    from .diagnostics import Diagnostic
+    from .syntax import ErrorDecl, GuideBlock, parse_model_source
+
+    try:
+        parsed = parse_model_source(Source.read(model_path))
+    except Diagnostic:
+        return {}
+    folder = parsed.source.directory
+    out: dict[str, tuple[Path, str]] = {}
+    for d in parsed.declarations:
+        if isinstance(d, ErrorDecl):
+            out.setdefault("error", (folder / d.path, d.path))
+        elif isinstance(d, GuideBlock):
+            for e in d.entries:
+                if e.key == "expert" and isinstance(e.value, str):
+                    out.setdefault("expert", (folder / str(e.value), str(e.value)))
+    return out
 
 
 def _array_header(z: zipfile.ZipFile, name: str) -> tuple[tuple[int, ...], np.dtype]:
@@ -216,6 +257,7 @@ class Bundle:
     files: Mapping[str, Path]
     changed: Mapping[str, str]
     missing: tuple[str, ...]
+    roots: tuple[Path, ...] = ()
 
     def key_span(self, key: str) -> Span | None:
         return key_span(self.source, key)
@@ -231,8 +273,17 @@ class Bundle:
         return self.files[name]
 
     def inputs(self) -> tuple[Model, Spec]:
-        """The model and the spec, as their files declare them (the model file's grid)."""
-        model = load_model(self.file("model"))
+        """The model and the spec, as their files declare them (the model file's grid). The data files
+        the model names are held to the file rules before its checks open them (E505): a model may
+        name any path, and a certificate's checker reads only what the rules allow."""
+        model_path = self.file("model")
+        for name, (path, written) in model_data_files(model_path).items():
+            try:
+                allowed_file(path, f"the model's {name} file {written!r}", name, self.roots)
+            except InputFileError as exc:
+                if exc.code != "E001":
+                    raise  # (a missing one: the model's own check reports it, at its line)
+        model = load_model(model_path)
         return model, load_spec(self.file("spec"), model)
 
     def synthesis_grid(self, model: Model, spec: Spec) -> tuple[Model, Spec]:
@@ -275,7 +326,7 @@ def open_bundle(path: Path | str, roots: Sequence[Path | str] | None = None,
         digest = sha256(found)
         if digest != entry.sha256:
             changed[name] = digest
-    return Bundle(path, document, source, files, changed, tuple(missing))
+    return Bundle(path, document, source, files, changed, tuple(missing), allowed)
 
 
 @dataclass(frozen=True)
@@ -327,7 +378,7 @@ def load(path: Path | str, roots: Sequence[Path | str] = (), *, strict: bool = T
     model, spec = bundle.inputs()
     # the caps of the synthesis grid, its labels, the controller's arrays and any drawn
     # trajectories before any of them exists (E601-E607)
-    check_refine(model, bundle.document.interval.refine, bundle.key_span("refine"), option="interval.refine",
+    check_refine(model, bundle.document.interval.refine, bundle.key_span("interval.refine"), option="interval.refine",
                  hint=EDITED_HINT)
     model, spec = bundle.synthesis_grid(model, spec)
     plan_report(model, spec, default_memory_budget(), trajectories=trajectories)

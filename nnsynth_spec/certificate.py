@@ -26,8 +26,10 @@ from typing import Any, Callable, Literal, Mapping, cast
 
 import numpy as np
 
+from . import reads
 from .bound import evaluate, interval_bound
 from .cost import average, cost_to_go
+from .diagnostics import InputFileError
 from .document import (
     SCHEMA,
     SCHEMA_VERSION,
@@ -46,7 +48,8 @@ from .document import (
     pack_controller,
     to_json,
 )
-from .files import atomic_write, sha256
+from .environment import writing
+from .files import atomic_write, discard, sha256
 from .guide import GuidedResult
 from .margin import margin
 from .montecarlo import simulate
@@ -128,9 +131,9 @@ def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, 
     if tuple(best.layers) != tuple(ab.product.layers):
         raise ValueError("certify: the result's product layers differ from the model's and the spec's")
     mask = np.asarray(best.init_mask, dtype=bool)
-    # V, the abstraction's value of the controller: a robust synthesis maximised V_lo instead
-    v_init = np.asarray(best.v_init if best.objective == "centre" else
-                        evaluate(ab, best.controller, "centre").v_init, dtype=np.float64)
+    # V, the abstraction's value of the controller, by the policy evaluation verify repeats (bit for bit:
+    # the synthesis's own V sums in another order, and a robust synthesis maximised V_lo instead)
+    v_init = np.asarray(evaluate(ab, best.controller, "centre").v_init, dtype=np.float64)
     v = float(v_init[mask].min() if everywhere else v_init[mask].mean())
 
     t0 = time.perf_counter()
@@ -145,7 +148,9 @@ def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, 
         v_lo, plain, bound_seconds = outcome.bound.v_lo, outcome.bound.plain, outcome.bound.seconds
     if np.any(plain > v_lo + 1e-15):
         raise AssertionError("certify: the plain bound exceeds the ordering algorithm's: a bug in nnsynth")
-    interval_s = interval_section(v_lo, plain, mask, p, everywhere, outcome.refine, bound_seconds, ab.gp is not None)
+    interval_s = dataclasses.replace(
+        interval_section(v_lo, plain, mask, p, everywhere, outcome.refine, bound_seconds, ab.gp is not None),
+        device="cpu" if str(device).split(":")[0] == "cpu" else str(device))  # the refinement's bound: the same
 
     t0 = time.perf_counter()
     enclosure = None if model.cost is None else cost_to_go(ab, best.controller, "interval", device=device,
@@ -157,7 +162,7 @@ def certify(outcome: Outcome, *, samples: int = DEFAULT_SAMPLES, seed: int = 0, 
                   cluster=cluster, j_bounds=j_bounds) if samples > 0 else None
     expected_cost = None if model.cost is None else _cost_section(ab, best, mask, mc, enclosure, cost_seconds)
     certified, reason = overall(margin_s, interval_s)
-    psi, live = pack_controller(best.controller, best.layers)
+    psi, live = pack_controller(best.controller, best.layers, len(mask))
     document = Document(
         schema=SCHEMA, schema_version=SCHEMA_VERSION, tool=Tool("nnsynth", __version__),
         created=datetime.now(timezone.utc).isoformat(timespec="seconds"), files={},
@@ -206,22 +211,38 @@ def _relative(target: Path, folder: Path) -> str:
         return str(target.resolve())
 
 
+def _read_digest(path: Path) -> str:
+    """The sha256 of the bytes the run read from ``path`` (:mod:`nnsynth_spec.reads`), once the file
+    is checked to hold them still; E020 when it changed during the run."""
+    now = sha256(path)
+    ledger = reads.current()
+    digest = now if ledger is None else ledger.digest(path, now)
+    if digest is None:
+        raise InputFileError(f"{path} changed while the run was using it (its sha256 is no longer that of "
+                             "the bytes the run read): no certificate is written", code="E020",
+                             hint="let a run finish before editing its inputs, then run it again")
+    return digest
+
+
 def write(cert: Certificate, folder: Path | str, model_path: Path | str, spec_path: Path | str,
           extra_files: dict[str, Path] | None = None) -> Path:
     """Write controller.npz, then certificate.json (with the files' sha256), into ``folder``; returns
     the certificate's path. A reader never sees a half-written file under either name."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    # the inputs first: one changed during the run (E020) leaves the folder as it was
+    files = {"model": Path(model_path), "spec": Path(spec_path), **cert.inputs, **(extra_files or {})}
+    entries = {name: FileEntry(_relative(p, folder), _read_digest(p)) for name, p in files.items()}
     out = folder / CERTIFICATE_FILE
     # an earlier certificate here would name the controller about to be replaced: it goes first, so
     # that an interruption leaves no certificate rather than a wrong one
-    out.unlink(missing_ok=True)
+    discard(out)  # a regular file (through a link too); a device or pipe there is left as it is
     ctrl = folder / CONTROLLER_FILE
     arrays = cert.arrays.as_dict()
-    atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **arrays), binary=True)  # type: ignore[arg-type]
-    files = {"model": Path(model_path), "spec": Path(spec_path), **cert.inputs, **(extra_files or {})}
-    entries = {name: FileEntry(_relative(p, folder), sha256(p)) for name, p in files.items()}
+    with writing(ctrl):  # a full disk, a read-only folder: E010 naming the file (environment.py)
+        atomic_write(ctrl, lambda fh: np.savez_compressed(fh, **arrays), binary=True)  # type: ignore[arg-type]
     entries["controller"] = FileEntry(CONTROLLER_FILE, sha256(ctrl))
     data = to_json(dataclasses.replace(cert.document, files=entries))
-    atomic_write(out, lambda fh: fh.write(json.dumps(data, indent=2, allow_nan=False) + "\n"), binary=False)
+    with writing(out):
+        atomic_write(out, lambda fh: fh.write(json.dumps(data, indent=2, allow_nan=False) + "\n"), binary=False)
     return out

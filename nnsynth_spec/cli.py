@@ -16,7 +16,7 @@ import time
 import traceback
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, Callable, NoReturn, Sequence, TextIO, cast
 
 from . import __version__
 from .abstraction import Labelling, UniformGrid, label_cells
@@ -32,11 +32,13 @@ from .diagnostics import (
     ResourceError,
     UsageError,
     exit_code,
+    printable,
     split_lines,
     too_deep,
 )
+from .environment import Guarded, OutputClosed, environment_error, silence, writing
 from .formula import to_source as format_formula
-from .limits import DEFAULT_MAX_CELLS
+from .limits import DEFAULT_MAX_CELLS, GUIDE_CAPS, MAX_SEED
 from .model import Model, ProbabilityCutoff, RadiusCutoff, format_model, load_model
 from .product import Product
 from .spec import Spec, format_spec, load_spec
@@ -102,7 +104,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     ver.add_argument("certificate", metavar="CERT", help="a certificate.json written by nnsynth-check")
     ver.add_argument("--json", action="store_true", help="print the checks as JSON")
-    ver.add_argument("--junit", metavar="FILE", help="also write the checks as JUnit XML (one case per check)")
+    ver.add_argument("--junit", metavar="FILE", type=_file_name,
+                     help="also write the checks as JUnit XML (one case per check)")
     ver.add_argument("--root", action="append", default=[], metavar="DIR",
                      help="a folder whose files the certificate may name, besides its own folder's tree and "
                           "the current directory's (repeatable)")
@@ -126,7 +129,7 @@ def _parser() -> argparse.ArgumentParser:
                     "certificate), or --markdown (default: on standard output).",
     )
     rep.add_argument("certificate", metavar="CERT", help="a certificate.json written by nnsynth-check")
-    rep.add_argument("-o", "--output", metavar="FILE", help="where to write the report")
+    rep.add_argument("-o", "--output", metavar="FILE", help="where to write the report (-: standard output)")
     rep.add_argument("--markdown", action="store_true", help="Markdown (text tables, no plots) instead of HTML")
     rep.add_argument("--slice", metavar="A,B", help="the one or two states the plots show (default: the first two)")
     rep.add_argument("--at", metavar="NAME=VALUE,...", help="where the other states are held (default: their "
@@ -145,7 +148,7 @@ def _parser() -> argparse.ArgumentParser:
     exp.add_argument("spec", metavar="SPEC")
     exp.add_argument("--format", choices=("drn", "prism"), default="drn")
     exp.add_argument("-o", "--output", metavar="FILE", required=True,
-                     help="the DRN file, or the stem of the .tra and .lab files")
+                     help="the DRN file (-: standard output), or the stem of the .tra and .lab files")
     exp.add_argument("--controller", metavar="CERT", help="a certificate of this model and spec")
     exp.add_argument("--actions", choices=("all", "guided", "controller"),
                      help="every input grid point (default without --controller), the guided run's windows, "
@@ -314,7 +317,7 @@ def render_model(model: Model, path: Path) -> str:
         case RadiusCutoff(radii=radii):
             trunc = "cutoff radius " + ", ".join(f"{v:.6g}" for v in radii)
     default = " (the default)" if model.cutoff is None else ""
-    head = [f"# {path}: valid model '{model.name}'",
+    head = [printable(f"# {path}: valid model '{model.name}'"),
             f"# grid: {grid_summary(model)}",
             f"# noise: Gaussian, std per state [{sigma}]; {trunc}{default}", ""]
     return "\n".join(head) + format_model(model, annotate=True)
@@ -325,7 +328,7 @@ def render_spec(spec: Spec, model: Model, path: Path, model_path: Path) -> str:
     depth_text = "unbounded" if depth is None else str(depth)
     where = "from every init cell" if spec.threshold.everywhere else "on the average over init"
     init = "all cells" if spec.init is None else "the cells satisfying init"
-    head = [f"# {path}: valid specification for model '{model.name}' ({model_path})",
+    head = [printable(f"# {path}: valid specification for model '{model.name}' ({model_path})"),
             f"# model grid: {grid_summary(model)}",
             f"# horizon {spec.horizon}{'' if spec.horizon_declared else ' (the formula depth)'}: "
             f"the trace is x_0 .. x_{spec.horizon}; bounded depth of the formula: {depth_text}",
@@ -370,22 +373,23 @@ def _run_parser() -> argparse.ArgumentParser:
                    help="how much of V the cost may take, in [0, 1) (default: the model's `cost ... tolerance`, "
                         "else H x 1e-9, the engine's tie tolerance)")
     g = p.add_argument_group("guided synthesis (defaults: the model's guide block)")
-    g.add_argument("--local-actions", type=_positive, metavar="I", help="grid points per input dimension around "
-                   "the network's action")
-    g.add_argument("--iterations", type=_positive, metavar="K", help="the most lift/update/project rounds")
-    g.add_argument("--epochs", type=_positive, help="expert epochs per Update")
+    g.add_argument("--local-actions", type=_guide("local_actions"), metavar="I",
+                   help="grid points per input dimension around the network's action")
+    g.add_argument("--iterations", type=_guide("iterations"), metavar="K", help="the most lift/update/project rounds")
+    g.add_argument("--epochs", type=_guide("epochs"), help="expert epochs per Update")
     g.add_argument("--hidden", type=_widths, metavar="W,W", help="hidden layer widths, e.g. 128,128")
-    g.add_argument("--batch-size", type=_positive, metavar="B", help="training batch size")
+    g.add_argument("--batch-size", type=_guide("batch_size"), metavar="B", help="training batch size")
     g.add_argument("--learning-rate", type=_positive_float, metavar="LR")
     g.add_argument("--seed", type=_seed, help="seed of the network's initialisation and training")
     g.add_argument("--expert", metavar="CSV", help="expert trajectories (traj,t,<states>,<inputs>)")
-    g.add_argument("--lift-epochs", type=_count, metavar="E", help="the most epochs of a Lift (it ends earlier "
-                   "once the network reproduces 99%% of the controller; default 100)")
+    g.add_argument("--lift-epochs", type=_guide("lift_epochs", least=0), metavar="E", help="the most epochs of a "
+                   "Lift (it ends earlier once the network reproduces 99%% of the controller; default 100)")
     g.add_argument("--update", choices=("imitation", "rl"), help="how Update trains the network: imitation of "
                    "the expert data (default), or rl: policy-gradient steps on simulated trajectories, the cost "
                    "in their return (no expert file needed; docs/guide.md)")
-    g.add_argument("--rl-steps", type=_positive, metavar="N", help="policy-gradient steps per Update (default 40)")
-    g.add_argument("--rl-samples", type=_positive, metavar="M",
+    g.add_argument("--rl-steps", type=_guide("rl_steps"), metavar="N",
+                   help="policy-gradient steps per Update (default 40)")
+    g.add_argument("--rl-samples", type=_guide("rl_samples"), metavar="M",
                    help="simulated trajectories per policy-gradient step (default 1000)")
     c = p.add_argument_group("certificate (docs/certificate.md)")
     c.add_argument("-o", "--out", metavar="DIR", help="where certificate.json and controller.npz go "
@@ -405,7 +409,7 @@ def _run_parser() -> argparse.ArgumentParser:
                         "derives (used for ς only when at least that bound; docs/certificate.md)")
     c.add_argument("--no-report", action="store_true", help="do not write report.html beside the certificate")
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout (docs/cli.md)")
-    p.add_argument("--junit", metavar="FILE", help="write the verdicts as JUnit XML (docs/ci.md)")
+    p.add_argument("--junit", metavar="FILE", type=_file_name, help="write the verdicts as JUnit XML (docs/ci.md)")
     p.add_argument("--device", default="cpu", help="torch device of the synthesis, the interval bound and the "
                    "Monte Carlo's dynamics, e.g. cpu or cuda (default: cpu); with --workers, one GPU per worker")
     p.add_argument("--workers", type=_positive, metavar="N", help="shard the synthesis, the interval bound and the "
@@ -429,7 +433,20 @@ def _widths(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"not a list of widths: {text!r} (write e.g. 10,10)") from None
     if not widths or any(w < 1 for w in widths):
         raise argparse.ArgumentTypeError(f"widths must be positive: {text!r}")
+    if max(widths) > GUIDE_CAPS["hidden"]:  # as the guide block's hidden (limits.GUIDE_CAPS)
+        raise argparse.ArgumentTypeError(f"a width is at most {GUIDE_CAPS['hidden']:,}, not {max(widths):,}")
     return widths
+
+
+def _guide(key: str, least: int = 1) -> Callable[[str], int]:
+    """The option of the guide key ``key``: a whole number >= ``least``, at most the guide block's cap."""
+    def parse(text: str) -> int:
+        n = _count(text)
+        if n < least or n > GUIDE_CAPS[key]:
+            raise argparse.ArgumentTypeError(f"a whole number from {least} to {GUIDE_CAPS[key]:,} (the guide "
+                                             f"block's {key} too), not {text}")
+        return n
+    return parse
 
 
 def _positive(text: str) -> int:
@@ -441,7 +458,7 @@ def _positive(text: str) -> int:
 
 def _seed(text: str) -> int:
     n = _count(text)
-    if n >= 1 << 32:  # as a guide block's seed (docs/language.md, "Limits")
+    if n > MAX_SEED:  # as a guide block's seed and a certificate's (docs/language.md, "Limits")
         raise argparse.ArgumentTypeError(f"a seed is at most 2^32 - 1, not {text}")
     return n
 
@@ -490,6 +507,14 @@ def cost_request(args: argparse.Namespace, model: Model, horizon: int) -> Any:
         raise UsageError("the cost is not weighed on a cluster yet",
                          hint="drop --workers/--ray, or give --cost off")
     return Constrained(tolerance) if args.cost == "constrained" else CostRule(tolerance)
+
+
+def _file_name(text: str) -> str:
+    """An output file's name; not "-": standard output carries the command's own output."""
+    if text == "-":
+        raise argparse.ArgumentTypeError("'-' (standard output) carries the command's own output: give a file "
+                                         "name (/dev/stdout writes it there, before that output)")
+    return text
 
 
 def _count(text: str) -> int:
@@ -553,19 +578,34 @@ def check_output_folder(folder: Path, option: str) -> None:
 
 
 def check_output_file(path: Path, option: str) -> None:
-    """Refuse, before any work, an output file that is a folder or whose folder cannot be written."""
-    if path.is_dir():
+    """Refuse, before any work, an output file that is a folder, a device, pipe or descriptor that
+    cannot be written, or a file whose folder cannot be written (a link: what it leads to; files.py)."""
+    from .files import Target, output_target, unwritable
+
+    try:
+        target = output_target(path)
+    except OSError:  # a part of the path is a file, or a loop of links: the folder's check says which
+        target = Target("new", path)
+    if target.kind == "folder":
         raise InputFileError(f"{option} {path} is a folder, not a file", code="E010",
                              hint=f"give {option} a file name")
-    check_output_folder(path.parent if str(path.parent) else Path("."), option)
+    problem = unwritable(target)
+    if problem is not None:
+        raise InputFileError(f"{option} {path} cannot be written: {problem}", code="E010",
+                             hint=f"give {option} a file, device or pipe you can write to")
+    if target.kind in ("new", "file"):
+        check_output_folder(target.path.parent if str(target.path.parent) else Path("."), option)
 
 
 def cmd_run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    from . import reads
     from .console import Reporter
 
     reporter = Reporter.for_stream(err, args.quiet or args.json)
     try:
-        return _run(args, out, err, reporter)
+        # the digests of the bytes read (the certificate names those), and the --out folder held
+        with reads.recording(), contextlib.ExitStack() as held:
+            return _run(args, out, err, reporter, held)
     except Diagnostic as d:  # the engine's refusals too: E605 (memory), E403 (non-finite dynamics)
         _junit_error(args, d.render())
         raise
@@ -599,7 +639,7 @@ def _synthesise(args: argparse.Namespace, model: Model, spec: Spec, mode: str, l
         # the finest lattice must fit the budget as a uniform grid would (its labels, tables, bound)
         fine_model, fine_spec = refined(model, spec, levels[-1])
         plan_run(fine_model, fine_spec, budget, exhaustive=mode == "exhaustive", local_actions=args.local_actions,
-                 hidden=args.hidden, samples=args.mc)
+                 hidden=args.hidden, samples=args.mc, update=args.update, rl_samples=args.rl_samples)
         return adaptive_refine(model, spec, max_cells=args.max_cells, mode=mode, objective=args.objective,
                                device=args.device, max_memory=args.max_memory, progress=progress,
                                phase=reporter.phase, on_problem=warn_labels, **options)
@@ -607,13 +647,13 @@ def _synthesise(args: argparse.Namespace, model: Model, spec: Spec, mode: str, l
         model, spec, levels, mode=mode, objective=args.objective, device=args.device,
         max_memory=args.max_memory, budget=budget,
         plan={"exhaustive": mode == "exhaustive", "local_actions": args.local_actions, "hidden": args.hidden,
-              "samples": args.mc},
+              "samples": args.mc, "update": args.update, "rl_samples": args.rl_samples},
         progress=progress, phase=reporter.phase, on_problem=warn_labels, **options)
 
 
-def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
-    from .files import atomic_write_text
-    from .limits import auto_levels, default_memory_budget, plan_run
+def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter, held: contextlib.ExitStack) -> int:
+    from .files import atomic_write_text, discard, exclusive
+    from .limits import auto_levels, check_workers, default_memory_budget, plan_run, usable_cpus
 
     t_start = time.perf_counter()
     progress = reporter.progress
@@ -638,7 +678,10 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
                 exhaustive_fits = False
         if not exhaustive_fits:
             plan_run(model, spec, budget, exhaustive=mode == "exhaustive", local_actions=args.local_actions,
-                     hidden=args.hidden, refine=levels[0], samples=args.mc)
+                     hidden=args.hidden, refine=levels[0], samples=args.mc, update=args.update,
+                     rl_samples=args.rl_samples)
+        if args.workers is not None and args.ray is None:  # E609 before Ray starts a process per worker
+            check_workers(args.workers, usable_cpus())
         _print_warnings(model.warnings + spec.warnings, err)
         expert = Path(args.expert) if args.expert else None
         if expert is not None and not expert.is_file():
@@ -647,6 +690,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         # leaves no empty output folder behind)
         folder = Path(args.out) if args.out else default_out(args.model, args.spec)
         check_output_folder(folder, "--out")
+        held.enter_context(exclusive(folder))  # until the run ends: no other run writes here meanwhile
         if args.junit:
             check_output_file(Path(args.junit), "--junit")
     # the inputs are good: now the heavy modules (torch, the engine, matplotlib), not before, so that
@@ -699,13 +743,16 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         with reporter.phase("certificate (margin, Monte Carlo)"):
             cert = certify(chosen, samples=args.mc, seed=args.mc_seed, lipschitz_f=args.lipschitz, progress=progress,
                            device=args.device, cluster=cluster)
-    finally:
-        if cluster is not None:
-            cluster.close()  # Ctrl-C included: the cluster goes down with the run
+    except BaseException as exc:
+        if cluster is not None:  # the cluster goes down with the run; on Ctrl-C at once (Cluster.__exit__)
+            cluster.__exit__(type(exc), exc, exc.__traceback__)
+        raise
+    if cluster is not None:
+        cluster.close()
     report_path = folder / "report.html"
     with reporter.phase("writing"):
         # what an earlier run left here no longer matches: a report must not outlive its certificate
-        report_path.unlink(missing_ok=True)
+        discard(report_path)  # a regular file: a device or pipe there is no report to outlive anything
         cert_path = write(cert, folder, Path(args.model), Path(args.spec))
     if not args.no_report:
         from .report import build, to_html
@@ -713,7 +760,9 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
         with reporter.phase("report"):
             inputs = [Path(args.model), Path(args.spec), *cert.inputs.values()]
             roots = [Path(os.path.realpath(f)).parent for f in inputs]  # the run's own files
-            atomic_write_text(report_path, to_html(build(cert_path, trajectories=30, seed=args.mc_seed, roots=roots)))
+            html = to_html(build(cert_path, trajectories=30, seed=args.mc_seed, roots=roots))
+            with writing(report_path):  # a full disk, a read-only folder: E010 naming the file
+                atomic_write_text(report_path, html)
     d = cert.document
     summary = {"schema": RUN_SCHEMA, "schema_version": JSON_SCHEMA_VERSION,
                "model": str(args.model), "spec": str(args.spec), **result.summary(),
@@ -732,7 +781,9 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO, reporter) -> int:
     if args.junit:
         from .junit import run_junit
 
-        atomic_write_text(Path(args.junit), run_junit(d, args.model, args.spec, summary["total_seconds"]))
+        text = run_junit(d, args.model, args.spec, summary["total_seconds"])
+        with writing(args.junit):
+            atomic_write_text(Path(args.junit), text)
     reporter.close()
     if args.json:
         write_json(summary, out)
@@ -773,15 +824,17 @@ def cmd_verify(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         from .files import atomic_write_text
         from .junit import verify_junit
 
-        atomic_write_text(Path(args.junit), verify_junit(result, time.perf_counter() - t0))
+        text = verify_junit(result, time.perf_counter() - t0)
+        with writing(args.junit):
+            atomic_write_text(Path(args.junit), text)
     if args.json:
         write_json({"schema": VERIFY_SCHEMA, "schema_version": JSON_SCHEMA_VERSION, "certificate": str(result.path),
                     "ok": result.ok, "certified": result.certified,
                     "checks": [{"name": c.name, "ok": c.ok, "detail": c.detail} for c in result.checks]}, out)
     else:
-        out.write(f"{result.path}: {len(result.checks)} checks\n")
+        out.write(printable(f"{result.path}: {len(result.checks)} checks") + "\n")
         for c in result.checks:
-            out.write(f"  {'ok  ' if c.ok else 'FAIL'}  {c.name:<16} {c.detail}\n")
+            out.write(printable(f"  {'ok  ' if c.ok else 'FAIL'}  {c.name:<16} {c.detail}") + "\n")
         if not result.ok:
             out.write(f"verification FAILED: {len(result.failures)} of {len(result.checks)} checks\n")
         else:
@@ -804,40 +857,47 @@ def _held(text: str | None) -> dict[str, float] | None:
 
 
 def cmd_report(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
-    from .files import atomic_write_text
+    from .files import STDOUT, atomic_write_text
     from .report import build, to_html, to_markdown
 
+    to_stdout = args.output == STDOUT or args.markdown and not args.output
+    if args.output and not to_stdout:
+        check_output_file(Path(args.output), "--output")
     dims = [d.strip() for d in args.slice.split(",")] if args.slice else None
     report = build(args.certificate, slice_dims=dims, at=_held(args.at), trajectories=args.trajectories,
                    seed=args.seed, figures=not args.markdown)
     for w in report.warnings:
-        print(f"warning: {w}", file=err)
-    if args.markdown:
-        text = to_markdown(report)
-        if args.output:
-            atomic_write_text(Path(args.output), text)
-        else:
-            out.write(text)
+        print(printable(f"warning: {w}"), file=err)
+    text = to_markdown(report) if args.markdown else to_html(report)
+    if to_stdout:  # the document alone, its control characters visible (docs/language.md, "Diagnostics")
+        out.write(printable(text, keep="\t\n"))
         return EXIT_OK
     target = Path(args.output) if args.output else Path(args.certificate).parent / "report.html"
-    atomic_write_text(target, to_html(report))
-    out.write(f"{target}: {len(report.figures)} plots, verdict {report.verdict}\n")
+    with writing(target):
+        atomic_write_text(target, text)
+    if not args.markdown:
+        out.write(printable(f"{target}: {len(report.figures)} plots, verdict {report.verdict}") + "\n")
     return EXIT_OK
 
 
 def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     from .bundle import open_bundle
-    from .export import build, write
-    from .files import sha256
+    from .export import build
+    from .files import STDOUT, sha256
     from .limits import default_memory_budget, plan_export
 
-    check_output_file(Path(args.output), "--output")
+    output = None if args.output == STDOUT else Path(args.output)
+    if output is None and args.format == "prism":
+        raise UsageError("export --format prism writes two files (.tra and .lab): -o - (standard output) "
+                         "takes one", hint="give -o the files' stem, or use --format drn")
+    if output is not None:
+        check_output_file(output, "--output")
     model = load_model(args.model)
     spec = load_spec(args.spec, model)
     actions = args.actions or ("controller" if args.controller else "all")
     # the caps, the automaton, the transitions, memory and disk (E601-E605, E608) before anything is built
     budget = args.max_memory if args.max_memory is not None else default_memory_budget()
-    plan_export(model, spec, budget, actions_per_cell=None if actions == "all" else 1, output=Path(args.output))
+    plan_export(model, spec, budget, actions_per_cell=None if actions == "all" else 1, output=output)
     controller, layers = None, None
     candidates: str | np.ndarray = "all"
     if actions != "all":
@@ -864,15 +924,29 @@ def cmd_export(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
                                  hint="use --actions all or --actions controller")
         else:
             candidates = arrays.candidates
-            plan_export(model, spec, budget, actions_per_cell=int(candidates.shape[-1]), output=Path(args.output))
+            plan_export(model, spec, budget, actions_per_cell=int(candidates.shape[-1]), output=output)
     t0 = time.perf_counter()
     ex = build(model, spec, candidates, controller, layers)
-    paths = write(ex, Path(args.output), args.format,
-                  comment=f"nnsynth {__version__}: {args.model} x {args.spec}, {actions} actions")
-    out.write(f"{', '.join(str(p) for p in paths)}: {ex.kind.upper()} with {_plural(ex.n_states, 'state')}, "
-              f"{ex.n_choices} choices, {ex.n_transitions} transitions ({time.perf_counter() - t0:.2f} s)\n")
-    out.write(f"check: {ex.property}   (from each state labelled init: the value of its cell)\n")
+    _write_export(ex, args, output, f"nnsynth {__version__}: {args.model} x {args.spec}, {actions} actions",
+                  out, err, t0)
     return EXIT_OK
+
+
+def _write_export(ex: Any, args: argparse.Namespace, output: Path | None, comment: str, out: TextIO, err: TextIO,
+                  t0: float) -> None:
+    """The export to its files, or (``output`` None: -o -) as DRN to standard output; then what was
+    written, on standard output, or on standard error where the export itself went to standard output."""
+    from .export import write, write_drn
+
+    comment = printable(comment)  # one line of the file, whatever the paths hold
+    if output is None:
+        write_drn(ex, out, comment)
+        where, info = "standard output", err
+    else:
+        where, info = ", ".join(str(p) for p in write(ex, output, args.format, comment=comment)), out
+    info.write(printable(f"{where}: {ex.kind.upper()} with {_plural(ex.n_states, 'state')}, {ex.n_choices} "
+                         f"choices, {ex.n_transitions} transitions ({time.perf_counter() - t0:.2f} s)") + "\n")
+    info.write(printable(f"check: {ex.property}   (from each state labelled init: the value of its cell)") + "\n")
 
 
 def _check_device(device: str) -> None:
@@ -932,11 +1006,12 @@ def cmd_examples(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         (target / d.name).mkdir()
         kept = sorted(f for f in d.iterdir() if f.suffix in (".nnm", ".ltl", ".csv"))
         for f in kept:
-            shutil.copyfile(f, target / d.name / f.name)
-        out.write(f"{target / d.name}: {', '.join(f.name for f in kept)}\n")
+            with writing(target / d.name / f.name):
+                shutil.copyfile(f, target / d.name / f.name)
+        out.write(printable(f"{target / d.name}: {', '.join(f.name for f in kept)}") + "\n")
     first = target / "robot2d"
-    out.write(f"{len(folders)} models copied; try: nnsynth-check {first / 'robot2d.nnm'} "
-              f"{first / 'reach-avoid.ltl'}\n")
+    out.write(printable(f"{len(folders)} models copied; try: nnsynth-check {first / 'robot2d.nnm'} "
+                        f"{first / 'reach-avoid.ltl'}") + "\n")
     return EXIT_OK
 
 
@@ -968,8 +1043,9 @@ def _dispatch(args: argparse.Namespace, use_subcommand: bool, out: TextIO, err: 
 
 
 def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: TextIO | None = None) -> int:
-    out = out or sys.stdout
-    err = err or sys.stderr
+    # a closed or full standard output (| head, > /dev/full) is the environment's fault, not ours
+    out = cast(TextIO, Guarded(out or sys.stdout, "standard output"))
+    err = cast(TextIO, Guarded(err or sys.stderr, "standard error", quiet=True))
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     first = next((a for a in argv if not a.startswith("-")), None)
@@ -979,6 +1055,7 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):  # argparse prints to sys.*
                 args = (_parser() if use_subcommand else _run_parser()).parse_args(argv)
         except SystemExit as exc:  # --help and --version
+            out.flush()
             return EXIT_OK if exc.code in (0, None) else EXIT_BAD_INPUT
         # numpy's and torch's warnings (overflow in a user's dynamics, ...) are not for users: every
         # result they could concern is checked (finite dynamics, probabilities in [0, 1]) and reported
@@ -989,12 +1066,15 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
             if use_subcommand:
                 _read_first(args)  # a missing or broken input is reported before torch loads
                 _preload(args, use_subcommand)  # the run loads its modules once its inputs are read
-            return _dispatch(args, use_subcommand, out, err)
+            code = _dispatch(args, use_subcommand, out, err)
+        out.flush()  # what is still buffered: a standard output that cannot take it fails the command
+        return code
     except BaseException as exc:  # noqa: BLE001 - the one place that maps what went wrong to an exit code
         if isinstance(exc, SystemExit):
             raise
+        exc = environment_error(exc) or exc  # a full disk, a read-only folder: exit 2, not 3
         code = _report_failure(exc, err, debug)
-        if "--json" in argv:  # the failure as JSON on stdout too, for the job that reads it
+        if "--json" in argv and not isinstance(exc, OutputClosed):  # the failure as JSON on stdout too
             try:
                 write_json(diagnostic_json(exc), out)
             except Exception:  # noqa: BLE001 - stderr already says what went wrong
@@ -1003,22 +1083,29 @@ def main(argv: Sequence[str] | None = None, out: TextIO | None = None, err: Text
 
 
 def _report_failure(exc: BaseException, err: TextIO, debug: bool) -> int:
-    """Say what went wrong, in the user's terms, and return its exit code (diagnostics.exit_code)."""
+    """Say what went wrong, in the user's terms, and return its exit code (diagnostics.exit_code).
+    A closed standard output or error (OutputClosed) is said nowhere: the reader went away."""
     if isinstance(exc, RecursionError):
         exc = too_deep()
-    if isinstance(exc, UsageError):
-        print(exc.usage.rstrip(), file=err)
-        emit(exc, err)
-    elif isinstance(exc, Diagnostic):
-        emit(exc, err)
-    elif isinstance(exc, KeyboardInterrupt):
-        from .entry import MESSAGE
+    try:
+        if isinstance(exc, OutputClosed):
+            pass
+        elif isinstance(exc, UsageError):
+            print(exc.usage.rstrip(), file=err)
+            emit(exc, err)
+        elif isinstance(exc, Diagnostic):
+            emit(exc, err)
+        elif isinstance(exc, KeyboardInterrupt):
+            from .entry import MESSAGE
 
-        print(MESSAGE, file=err)
-    elif debug:
-        traceback.print_exc(file=err)
-    else:
-        print(InternalError(exc).render(), file=err)
+            print(MESSAGE, file=err)
+        elif debug:
+            traceback.print_exc(file=err)
+        else:
+            print(InternalError(exc).render(), file=err)
+    except OutputClosed as closed:  # standard error went away while we said it
+        silence(closed.stream)
+    silence(getattr(exc, "stream", None))  # the stream that failed: its last flush goes nowhere
     return exit_code(exc)
 
 

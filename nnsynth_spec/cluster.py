@@ -22,6 +22,7 @@ Ray is imported only when a :class:`Cluster` is opened: ``nnsynth[ray]`` is an o
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any, Callable, Sequence
 
@@ -30,10 +31,12 @@ import torch
 
 from .bellman import Problem, Progress, Recursion
 from .diagnostics import ResourceError, UsageError
+from .limits import check_workers, usable_cpus
 from .montecarlo import Batch, simulate_batch
 
 RESTARTS = 3  # how often Ray restarts a worker that died, and the run retries its step
 RESTART_WAIT = 60.0  # seconds a step waits for its restarted worker before E609
+SHUTDOWN_WAIT = 1.0  # on Ctrl-C, the seconds a driver of a cluster at an address is given to disconnect
 
 
 def _ray_errors() -> tuple[type[BaseException], ...]:
@@ -66,26 +69,65 @@ class Cluster:
             raise UsageError("--workers and --ray need Ray: it is not installed",
                              hint="pip install 'nnsynth[ray]'") from None
         if not ray.is_initialized():
+            if self.address is None:  # E609 before Ray starts a process per worker
+                check_workers(self.workers or 1, usable_cpus())
             kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
-            if self.address is not None:
-                ray.init(address=self.address, **kwargs)
-            else:
-                ray.init(num_cpus=self.workers, **kwargs)
-            self.started = True
-        if self.workers is None:
+            self.started = True  # from its first process on
+            try:
+                if self.address is not None:
+                    ray.init(address=self.address, **kwargs)
+                else:
+                    ray.init(num_cpus=self.workers, **kwargs)
+            except BaseException:  # Ctrl-C while Ray starts: what it started so far goes down now
+                self._abort(own=self.address is None)
+                raise
+        try:
             have = ray.cluster_resources()
-            self.workers = max(1, int(have.get("GPU" if self.gpus else "CPU", 1)))
+            if self.workers is None:
+                self.workers = max(1, int(have.get("GPU" if self.gpus else "CPU", 1)))
+            where = "the run's Ray cluster has" if self.address is None else f"the Ray cluster at {self.address} has"
+            check_workers(self.workers, int(have.get("CPU", 0)), where)  # each actor takes one CPU
+        except BaseException as exc:
+            self.__exit__(type(exc), exc, exc.__traceback__)
+            raise
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None = None, *exc: object) -> None:
+        self.close(abort=exc_type is not None and issubclass(exc_type, KeyboardInterrupt))
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        """Shut down what the cluster started: its actors, and Ray where it started Ray. With ``abort``
+        (Ctrl-C) at once: :meth:`_abort`."""
         import ray
 
+        if abort and self.started:
+            self._abort(own=self.address is None)
+            return
         self._release()
         if self.started and ray.is_initialized():
             ray.shutdown()
+        self.started = False
+
+    def _abort(self, own: bool) -> None:
+        """Ctrl-C: kill this run's Ray processes (``own``: the cluster it started, not one at an
+        address) at once — the raylet, the GCS, the workers and the agents (processes.py) — and shut
+        the driver's side down in the background, waiting for that only on a cluster at an address
+        (SHUTDOWN_WAIT; once its processes are gone, Ray's shutdown waits for them for a minute). A
+        second Ctrl-C waits until this is done. Ray is not usable in this process afterwards."""
+        import os
+
+        import ray
+
+        from .entry import deferred_interrupts
+        from .processes import end_processes
+
+        with deferred_interrupts():
+            if own:
+                end_processes(os.path.dirname(os.path.abspath(ray.__file__)), _session_dir())
+            tidy = threading.Thread(target=_shutdown_quietly, daemon=True)
+            tidy.start()
+            tidy.join(0.0 if own else SHUTDOWN_WAIT)
+        self._actors, self._abstraction, self.loaded = [], None, None
         self.started = False
 
     def _release(self) -> None:
@@ -262,6 +304,26 @@ class ShardWorker:
         (model, spec, automaton, layers, controller, mask), v_lo, gp, j_bounds = shared
         return simulate_batch(model, spec, automaton, layers, controller, mask, samples=samples, seed=seed, b=b,
                               v_lo=v_lo, gp=gp, device=device, j_bounds=j_bounds)
+
+
+def _session_dir() -> str | None:
+    """The folder of the Ray session this process started (None before ray.init has made one)."""
+    try:
+        import ray
+
+        node = ray._private.worker._global_node
+        return None if node is None else str(node.get_session_dir_path())
+    except Exception:  # noqa: BLE001 - Ray's private API: without it the process tree alone is searched
+        return None
+
+
+def _shutdown_quietly() -> None:
+    import ray
+
+    try:
+        ray.shutdown()
+    except BaseException:  # noqa: BLE001 - its processes are gone already; nothing left to report
+        pass
 
 
 def _same(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> bool:

@@ -9,6 +9,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Iterator, TextIO
 
+from .diagnostics import printable
+
 if TYPE_CHECKING:
     from rich.progress import TaskID
 
@@ -145,7 +147,8 @@ ROBUST_COST = ("4 to 47 times the centre objective's synthesis time on robot2d a
 
 
 def render_run(s: dict) -> str:
-    """The run's text output (the JSON summary ``s`` of docs/cli.md, as lines)."""
+    """The run's text output (the JSON summary ``s`` of docs/cli.md, as lines; the paths and names
+    it echoes with their control characters escaped)."""
     layers = " ".join(str(n) for n in s["live_states_per_layer"])
     which = "V_min (everywhere)" if s["everywhere"] else "V_avg"
     verdict = "meets" if s["meets_threshold"] else "does NOT meet"
@@ -215,7 +218,7 @@ def render_run(s: dict) -> str:
         lines += _cost_lines(cost)
     for alarm in s.get("alarms", []):
         lines.append(f"  ALARM       {alarm['message']}")
-    return "\n".join(lines) + "\n"
+    return "".join(printable(line) + "\n" for line in lines)
 
 
 def _cost_lines(c: dict) -> list[str]:
@@ -234,7 +237,7 @@ def _cost_lines(c: dict) -> list[str]:
 
 
 def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
-    """(quantity, value, verdict, time) rows of the closing table."""
+    """(quantity, value, verdict, time) rows of the closing table, each cell safe to print."""
     m, iv, mc = s["margin"], s["interval"], s["monte_carlo"]
     t = s.get("phase_seconds", {})
     alarms = {a["kind"] for a in s.get("alarms", [])}
@@ -262,7 +265,7 @@ def summary_rows(s: dict) -> list[tuple[str, str, str, str]]:
         rows.append(("report", s["report"], "", _seconds(t.get("report", 0.0))))
     if s.get("junit"):
         rows.append(("JUnit", s["junit"], "", ""))
-    return rows
+    return [(printable(q), printable(v), printable(verdict), t) for q, v, verdict, t in rows]
 
 
 def _searched(s: dict) -> str:
@@ -275,32 +278,36 @@ def _searched(s: dict) -> str:
 
 def verdict_line(s: dict) -> str:
     """The run in one line (``--quiet``): the verdict, what it rests on, where the certificate is."""
-    return (f"{'CERTIFIED' if s['certified'] else 'NOT CERTIFIED'} {Path(s['model']).name} / "
-            f"{Path(s['spec']).name}: {s['reason']} ({s['certificate']})")
+    return printable(f"{'CERTIFIED' if s['certified'] else 'NOT CERTIFIED'} {Path(s['model']).name} / "
+                     f"{Path(s['spec']).name}: {s['reason']} ({s['certificate']})")
 
 
 def render_summary(s: dict, out: TextIO) -> None:
-    """The closing table: rich on a terminal, aligned text otherwise."""
+    """The closing table: rich on a terminal, aligned text otherwise; the names and paths in it with
+    their control characters escaped (and, for rich, as text: a '[' in a path is no markup)."""
     rows = summary_rows(s)
     head = ("", "value", "verdict", "time")
+    again = printable(f"check it again: nnsynth-check verify {s['certificate']}")
     if hasattr(out, "isatty") and out.isatty():
         from rich.console import Console
         from rich.table import Table
+        from rich.text import Text
 
-        table = Table(title=f"nnsynth: {Path(s['model']).name} / {Path(s['spec']).name}", title_justify="left")
+        title = Text(printable(f"nnsynth: {Path(s['model']).name} / {Path(s['spec']).name}"))
+        table = Table(title=title, title_justify="left")
         for h in head:
             table.add_column(h, overflow="fold")
         for q, v, verdict, t in rows:
             style = None
             if q == "verdict":
                 style = "bold green" if s["certified"] else "bold red"
-            table.add_row(q, v, verdict, t, style=style)
+            table.add_row(Text(q), Text(v), Text(verdict), Text(t), style=style)
         console = Console(file=out)
         console.print(table)
-        console.print(f"check it again: nnsynth-check verify {s['certificate']}", highlight=False)
+        console.print(Text(again), highlight=False)
         return
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(4)]
     out.write("  " + "  ".join(h.ljust(w) for h, w in zip(head, widths)).rstrip() + "\n")
     for r in rows:
         out.write("  " + "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() + "\n")
-    out.write(f"  check it again: nnsynth-check verify {s['certificate']}\n")
+    out.write(f"  {again}\n")

@@ -4,11 +4,13 @@ the named columns as a float array, or an input error that names the file, the l
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from . import reads
 from .diagnostics import InputFileError
 
 
@@ -20,10 +22,12 @@ def read_columns(path: Path, need: Sequence[str], what: str, *, unreadable_code:
     rows: list[tuple[int, list[str]]] = []
     reader = None
     try:
-        with Path(path).open(newline="", encoding="utf-8") as fh:
-            reader = csv.reader(fh)
-            for r in reader:
-                rows.append((reader.line_num, r))
+        data = Path(path).read_bytes()
+        reads.note(path, data)  # the run's certificate names the digest of exactly these bytes
+        # utf-8-sig: a byte order mark (which spreadsheet programs write) is no part of the header
+        reader = csv.reader(io.StringIO(data.decode("utf-8-sig"), newline=""))
+        for r in reader:
+            rows.append((reader.line_num, r))
     except (OSError, UnicodeDecodeError) as exc:
         reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8"
         raise InputFileError(f"cannot read the {what} file {path}: {reason}", code=unreadable_code) from None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import functools
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -16,6 +17,35 @@ from typing import Iterable, Sequence
 MAX_FILE_BYTES = 1 << 20  # a model or specification file larger than 1 MiB is refused (E008)
 MAX_REPORTED = 50  # the most problems one pass reports; the rest are counted ("... and N more")
 BOM = "\ufeff"
+
+
+# What a terminal acts on instead of showing (docs/language.md, "Diagnostics"): the C0 controls, DEL
+# and the C1 controls (ESC, CR, BS, CSI ... move the cursor, recolour, rewrite what was printed), the
+# line and paragraph separators, and the bidirectional controls (they reorder what is shown: "Trojan
+# Source"). Every one is shown as its escape, \xNN or \uNNNN, never sent raw.
+ESCAPED = (*range(0x20), *range(0x7F, 0xA0), 0x061C, 0x200E, 0x200F, 0x2028, 0x2029, *range(0x202A, 0x202F),
+           *range(0x2066, 0x206A))
+_UNSAFE = re.compile("[" + "".join(re.escape(chr(c)) for c in ESCAPED) + "]")
+_NOT_TAB = re.compile(r"[^\t]")
+
+
+def escape(char: str) -> str:
+    r"""The visible escape of one character: ``\x1b`` for ESC (4 characters), ``\u2028`` above U+00FF."""
+    code = ord(char)
+    return f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}"
+
+
+@functools.lru_cache(maxsize=None)
+def _table(keep: str) -> dict[int, str]:
+    return {c: escape(chr(c)) for c in ESCAPED if chr(c) not in keep}
+
+
+def printable(text: str, *, keep: str = "") -> str:
+    r"""``text`` safe to show on a terminal: every character of :data:`ESCAPED` but those in ``keep``
+    (e.g. "\t", or "\t\n" for a document) replaced by its :func:`escape`; a backslash stays as it is."""
+    if _UNSAFE.search(text) is None:  # the usual case, at the speed of a regular expression
+        return text
+    return text.translate(_table(keep))
 
 
 def split_lines(text: str) -> list[str]:
@@ -62,6 +92,9 @@ class Source:
             text = data.decode("utf-8")
         except UnicodeDecodeError as exc:
             raise InputFileError(f"{p} is not UTF-8 text (byte {exc.start})", code="E001") from None
+        from . import reads  # below this module: it imports nothing of ours
+
+        reads.note(p, data)  # the run's certificate names the digest of exactly these bytes
         return cls(str(path), text)
 
     @functools.cached_property
@@ -151,23 +184,28 @@ class Diagnostic(Exception):
     def render_one(self) -> str:
         """This diagnostic alone: location line, quoted source with a caret, hint."""
         head = f"{self.severity}[{self.code}]: {self.message}"
-        if self.span is None:
-            out = [head]
-        else:
-            out = [f"{self.span}: {head}"]
-            text = self.span.source.line(self.span.line)
-            if text:
-                gutter = f"{self.span.line:>5} | "
-                out.append(gutter + text)
-                start = self.span.column - 1
-                end = self.span.end_column - 1 if self.span.end_line == self.span.line else len(text)
-                width = max(1, min(end, len(text)) - start) if start < len(text) else 1
-                # Reproduce tabs so the caret lines up however the terminal expands them.
-                pad = "".join("\t" if c == "\t" else " " for c in text[:start])
-                out.append(" " * (len(gutter) - 2) + "| " + pad + "^" * width)
+        # the message, the path and the hint echo what a user wrote: control characters as escapes
+        out = [printable(head if self.span is None else f"{self.span}: {head}")]
+        if self.span is not None:
+            out += self._quote()
         if self.hint:
-            out.append(f"  hint: {self.hint}")
+            out.append(printable(f"  hint: {self.hint}"))
         return "\n".join(out)
+
+    def _quote(self) -> list[str]:
+        """The source line, its control characters escaped (tabs kept), and the caret under the span,
+        counted in the escaped line: an escaped character is as wide as its escape."""
+        assert self.span is not None
+        text = self.span.source.line(self.span.line)
+        if not text:
+            return []
+        gutter = f"{self.span.line:>5} | "
+        start = self.span.column - 1
+        end = self.span.end_column - 1 if self.span.end_line == self.span.line else len(text)
+        width = max(1, len(printable(text[start:end], keep="\t"))) if start < len(text) else 1
+        # Reproduce tabs so the caret lines up however the terminal expands them.
+        pad = _NOT_TAB.sub(" ", printable(text[:start], keep="\t"))
+        return [gutter + printable(text, keep="\t"), " " * (len(gutter) - 2) + "| " + pad + "^" * width]
 
     def render(self) -> str:
         text = "\n".join(d.render_one() for d in (self, *self.also))
@@ -238,7 +276,7 @@ class InternalError(Exception):
         self.cause = cause
 
     def render(self) -> str:
-        return (f"internal error: {self}\n"
+        return (f"internal error: {printable(str(self))}\n"
                 "  this is a bug in nnsynth; run again with --debug for the traceback and report it")
 
 

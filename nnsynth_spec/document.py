@@ -25,10 +25,12 @@ from typing import Any, Callable, Final, Literal, Mapping, Union
 
 import numpy as np
 
+from .limits import MAX_SEED
+
 SCHEMA: Final = "nnsynth-certificate"
-SCHEMA_VERSION: Final = 5
+SCHEMA_VERSION: Final = 6
 FILE_NAMES = ("model", "spec", "controller", "expert", "error")
-SEED_LOW = -(1 << 63)
+INT64 = (-(1 << 63), (1 << 63) - 1)  # every whole number a certificate holds is a 64-bit integer
 
 
 def rule(*, key: str | None = None, lo: float | None = None, hi: float | None = None,
@@ -83,7 +85,7 @@ class System:
     cells: int = field(metadata=rule(lo=1))
     input_counts: tuple[int, ...] = field(metadata=rule(lo=1))
     actions: int = field(metadata=rule(lo=1))
-    horizon: int = field(metadata=rule(lo=1))
+    horizon: int = field(metadata=rule(lo=0))
     live_states_per_layer: tuple[int, ...] = field(metadata=rule(lo=0))
     init_cells: int = field(metadata=rule(lo=0))
 
@@ -120,7 +122,7 @@ class GuidedSettings:
     epochs: int = field(metadata=rule(lo=1))
     batch_size: int = field(metadata=rule(lo=1))
     learning_rate: float = field(metadata=rule(lo=0))
-    seed: int = field(metadata=rule(lo=SEED_LOW))
+    seed: int = field(metadata=rule(lo=0, hi=MAX_SEED))  # the seeds a run takes (cli._seed, limits.MAX_SEED)
     hidden: tuple[int, ...] = field(metadata=rule(lo=1))
     lift_epochs: int = field(metadata=rule(lo=0))
     expert: str | None
@@ -161,7 +163,7 @@ class ModelError:
     sha256: str = field(metadata=rule(pattern=r"[0-9a-f]{64}", what="a sha256 digest (64 hex digits)"))
     rows: int = field(metadata=rule(lo=1))
     inputs: tuple[str, ...]
-    seed: int = field(metadata=rule(lo=SEED_LOW))
+    seed: int = field(metadata=rule(lo=0, hi=MAX_SEED))  # the seeds a run takes (cli._seed, limits.MAX_SEED)
     fit_seconds: float = field(metadata=rule(lo=0))
     dimensions: tuple[GPHyperparameters, ...]
 
@@ -172,7 +174,7 @@ class MarginSection:
     or none is known)."""
 
     cell_diameter: float | None = field(metadata=rule(key="lambda"))
-    horizon: int = field(metadata=rule(lo=1))
+    horizon: int = field(metadata=rule(lo=0))
     measure: float | None
     lipschitz_f: float | None
     lipschitz_source: str
@@ -205,6 +207,7 @@ class IntervalSection:
     holds: bool  # the verdict: V_lo avg (min) >= p
     reason: str
     seconds: float = field(metadata=rule(lo=0))
+    device: str = "cpu"  # where V_lo was computed: verify compares another device's to 1e-9, cpu's bit for bit
 
 
 @dataclass(frozen=True)
@@ -213,7 +216,7 @@ class MonteCarloSection:
 
     samples: int = field(metadata=rule(lo=0))
     successes: int | None = field(metadata=rule(lo=0))
-    seed: int = field(metadata=rule(lo=SEED_LOW))
+    seed: int = field(metadata=rule(lo=0, hi=MAX_SEED))  # the seeds a run takes (cli._seed, limits.MAX_SEED)
     confidence: float = field(metadata=rule(lo=0, hi=1))
     ci_low: float | None = field(metadata=rule(lo=0, hi=1))
     ci_high: float | None = field(metadata=rule(lo=0, hi=1))
@@ -261,7 +264,7 @@ class Document:
     """certificate.json, schema version 5 (docs/certificate.md)."""
 
     schema: Literal["nnsynth-certificate"]
-    schema_version: Literal[5]
+    schema_version: Literal[6]
     tool: Tool
     created: str = field(metadata=rule(check=_iso_time))
     files: dict[str, FileEntry] = field(metadata=rule(check=lambda v: next(
@@ -419,12 +422,16 @@ def _decode_scalar(tp: Any, v: Any, path: str, meta: Mapping[str, Any], problems
             problems.append((path, f"is not {meta.get('what', 'of the form ' + meta['pattern'])}"))
             return _BAD
         return v
+    if tp in (int, float) and (isinstance(v, Oversized) or isinstance(v, int) and not INT64[0] <= v <= INT64[1]):
+        problems.append((path, f"is {v!r}, beyond the 64-bit integers a certificate holds"))
+        return _BAD
     if tp is int:
         if not isinstance(v, int) or isinstance(v, bool):
             problems.append((path, "is not a whole number"))
             return _BAD
-        if "lo" in meta and v < meta["lo"]:
-            problems.append((path, f"is {v}, below {meta['lo']}"))
+        if "lo" in meta and v < meta["lo"] or "hi" in meta and v > meta["hi"]:
+            problems.append((path, f"is {v}, below {meta['lo']}" if v < meta.get("lo", v) else
+                                   f"is {v}, above {meta['hi']}"))
             return _BAD
         return v
     if tp is float:
@@ -437,6 +444,24 @@ def _decode_scalar(tp: Any, v: Any, path: str, meta: Mapping[str, Any], problems
             return _BAD
         return float(v)
     raise TypeError(f"the certificate schema has no codec for {tp!r}")  # a section defined wrongly
+
+
+class Oversized:
+    """A JSON integer of more digits than any 64-bit integer has (:func:`json_int`): kept unconverted,
+    so that the codec refuses it at its key (Python's int() refuses more than 4300 digits, deep inside
+    the JSON parser, and would take quadratic time below that)."""
+
+    def __init__(self, digits: int) -> None:
+        self.digits = digits
+
+    def __repr__(self) -> str:
+        return f"a whole number of {self.digits:,} digits"
+
+
+def json_int(text: str) -> int | Oversized:
+    """json.loads' ``parse_int``: an integer, or :class:`Oversized` past 19 digits (2^63 has 19)."""
+    digits = len(text) - text.startswith("-")
+    return Oversized(digits) if digits > 19 else int(text)
 
 
 def _checked(v: Any, path: str, meta: Mapping[str, Any], problems: list[tuple[str, str]]) -> Any:
@@ -471,6 +496,8 @@ def json_schema(tp: Any, meta: Mapping[str, Any] | None = None) -> dict[str, Any
                            str: {"type": "string"}}[tp].copy()
     if tp in (int, float):
         out.update({k: meta[m] for k, m in (("minimum", "lo"), ("maximum", "hi")) if m in meta})
+    if tp is int:  # a 64-bit integer, as the codec reads it
+        out = {"minimum": INT64[0], "maximum": INT64[1], **out}
     if tp is str and "pattern" in meta:
         out["pattern"] = f"^(?:{meta['pattern']})$"
     return out
@@ -510,11 +537,11 @@ class ControllerArrays:
         return unpack_controller(self.controller, self.layers)
 
 
-def pack_controller(controller: typing.Sequence[np.ndarray], layers: typing.Sequence[typing.Sequence[int]]
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(H, S, N) action indices padded with -1, and (H + 1, S) live automaton states padded with -1."""
-    H = len(controller)
-    N = controller[0].shape[1] if H else 0
+def pack_controller(controller: typing.Sequence[np.ndarray], layers: typing.Sequence[typing.Sequence[int]],
+                    cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H, S, N) action indices padded with -1, and (H + 1, S) live automaton states padded with -1, on
+    a grid of ``cells`` cells (H = 0, a spec decided at x_0, has no time step to take the size from)."""
+    H, N = len(controller), cells
     widest = max([len(layer) for layer in layers] + [1])
     psi = np.full((H, widest, N), -1, dtype=np.int32)
     for t, rows in enumerate(controller):

@@ -658,7 +658,7 @@ def synthesize(model: Model, spec: Spec, mode: str = "exhaustive", *, candidates
         expected = (spec.horizon, problem.n_cells)
         if cand.ndim != 3 or tuple(cand.shape[:2]) != expected:
             raise ValueError(f"synthesize: candidates must have shape (H={expected[0]}, cells={expected[1]}, K)")
-        if int(cand.min()) < 0 or int(cand.max()) >= problem.n_actions:
+        if cand.numel() and (int(cand.min()) < 0 or int(cand.max()) >= problem.n_actions):  # none when H = 0
             raise ValueError(f"synthesize: candidate indices must lie in 0 .. {problem.n_actions - 1}")
     pref = None
     if preferred is not None:

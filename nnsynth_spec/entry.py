@@ -49,13 +49,14 @@ def main() -> None:
         code = run()
     except KeyboardInterrupt:
         code = interrupted()
-    try:
-        sys.stdout.flush()
-    except (OSError, ValueError, KeyboardInterrupt):  # a reader that went away (| head) is no error
-        pass
+    for stream in (sys.stdout, sys.stderr):  # None where the descriptor was closed (>&-)
+        try:
+            if stream is not None:
+                stream.flush()
+        except (OSError, ValueError, KeyboardInterrupt):  # the command's status already says it (cli.main)
+            pass
     # skip the interpreter's shutdown, where a late interrupt would print "Exception ignored ..."
     # after our one line; everything we wrote is flushed and every file is complete by now
-    sys.stderr.flush()
     os._exit(code)
 
 

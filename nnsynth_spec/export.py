@@ -27,6 +27,7 @@ import torch
 
 from .bellman import Problem, _outer, successor_cells
 from .diagnostics import InputFileError, ResourceError
+from .environment import writing
 from .files import atomic_write
 from .kernel import mass_accounting, window_probabilities
 from .limits import MAX_EXPORT_TRANSITIONS, Geometry, ProductBound, export_sizes
@@ -261,13 +262,16 @@ def write(ex: Explicit, path: Path, fmt: str, comment: str = "") -> list[Path]:
     """Write ``ex`` to ``path`` (DRN) or to ``path`` with .tra and .lab (PRISM); the paths written."""
     path = Path(path)
     if fmt == "drn":
-        atomic_write(path, lambda fh: write_drn(ex, fh, comment), binary=False)
+        with writing(path):  # a full disk, a read-only folder: E010 naming the file (environment.py)
+            atomic_write(path, lambda fh: write_drn(ex, fh, comment), binary=False)
         return [path]
     if fmt == "prism":
         tra, lab = path.with_suffix(".tra"), path.with_suffix(".lab")
         labels = io.StringIO()
         # the labels are small: built in memory so that each file is renamed into place whole
-        atomic_write(tra, lambda fh: write_prism(ex, fh, labels), binary=False)
-        atomic_write(lab, lambda fh: fh.write(labels.getvalue()), binary=False)
+        with writing(tra):
+            atomic_write(tra, lambda fh: write_prism(ex, fh, labels), binary=False)
+        with writing(lab):
+            atomic_write(lab, lambda fh: fh.write(labels.getvalue()), binary=False)
         return [tra, lab]
     raise ValueError(f"export: format is drn or prism, not {fmt!r}")

@@ -195,6 +195,18 @@ def _fold(op: str, a: float, b: float) -> float | None:
     return float(r)
 
 
+# the internal factors of 1 that carry only a domain (nnsynth_spec/functions.py: the derivatives of mod
+# and atan2 hold only between their jumps): 0 times one of them is not 0 over a box holding a jump, so
+# no rule of simplify folds one away (else atan2(0, x), a step, would get the derivative 0 everywhere)
+GUARDS = frozenset({"nojump", "nocut"})
+
+
+def _guarded(e: Expr) -> bool:
+    found: list[bool] = []
+    walk(e, lambda n: found.append(True) if isinstance(n, Call) and n.func in GUARDS else None)
+    return bool(found)
+
+
 def simplify(expr: Expr) -> Expr:
     """Fold constants and drop neutral elements. Keeps spans of the surviving nodes."""
     if isinstance(expr, Neg):
@@ -226,7 +238,7 @@ def simplify(expr: Expr) -> Expr:
         if _is(a, 0):
             return simplify(Neg(b, span=expr.span))
     elif op == "*":
-        if _is(a, 0) or _is(b, 0):
+        if (_is(a, 0) and not _guarded(b)) or (_is(b, 0) and not _guarded(a)):
             return _num(0.0, expr.span)
         if _is(a, 1):
             return b
@@ -239,11 +251,11 @@ def simplify(expr: Expr) -> Expr:
     elif op == "/":
         if _is(b, 1):
             return a
-        if _is(a, 0):
+        if _is(a, 0) and not _guarded(b):
             return _num(0.0, expr.span)
     elif op == "^":
         if _is(b, 1):
             return a
-        if _is(b, 0):
+        if _is(b, 0) and not _guarded(a):
             return _num(1.0, expr.span)
     return BinOp(op, a, b, span=expr.span)

@@ -40,6 +40,16 @@ def up(x: np.ndarray, ulps: int = 1) -> np.ndarray:
     return x
 
 
+def _least(arrays: list[np.ndarray]) -> np.ndarray:
+    """The elementwise least of arrays that broadcast together (a constant argument is 0-d where a
+    varying one is an array: numpy's reduce over the plain list would not broadcast them)."""
+    return np.minimum.reduce(np.broadcast_arrays(*arrays))
+
+
+def _greatest(arrays: list[np.ndarray]) -> np.ndarray:
+    return np.maximum.reduce(np.broadcast_arrays(*arrays))
+
+
 def contains_point(lo: np.ndarray, hi: np.ndarray, offset: float, period: float) -> np.ndarray:
     """Whether [lo, hi] contains offset + k*period for some integer k; errs towards True."""
     slack = 1e-12 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
@@ -124,7 +134,7 @@ def _atan2(y_lo: np.ndarray, y_hi: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarra
     the angle is continuous on the box and takes its extremes at the corners (a convex set)."""
     with np.errstate(invalid="ignore"):
         corners = [np.arctan2(y, x) for y in (y_lo, y_hi) for x in (x_lo, x_hi)]
-    lo, hi = down(np.minimum.reduce(corners), 2), up(np.maximum.reduce(corners), 2)
+    lo, hi = down(_least(corners), 2), up(_greatest(corners), 2)
     wide = _meets_cut(y_lo, y_hi, x_lo, x_hi)
     return np.where(wide, -_PI_UP, np.maximum(lo, -_PI_UP)), np.where(wide, _PI_UP, np.minimum(hi, _PI_UP))
 
@@ -152,7 +162,7 @@ def _one_period(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.n
     enclosure and for where its derivative holds."""
     with np.errstate(all="ignore"):
         q = [a / b for a in (a_lo, a_hi) for b in (b_lo, b_hi)]
-        q_lo, q_hi = np.minimum.reduce(q), np.maximum.reduce(q)
+        q_lo, q_hi = _least(q), _greatest(q)
         k = np.floor(q_lo)
         slack = 4 * np.spacing(np.maximum(np.abs(q_lo), np.abs(q_hi)) + 1.0)
         inside = (q_lo - k > slack) & (k + 1 - q_hi > slack)
@@ -170,7 +180,7 @@ def _mod(a_lo: np.ndarray, a_hi: np.ndarray, b_lo: np.ndarray, b_hi: np.ndarray)
     k, one_period = _one_period(a_lo, a_hi, b_lo, b_hi)
     with np.errstate(all="ignore"):
         kb_lo, kb_hi = np.minimum(k * b_lo, k * b_hi), np.maximum(k * b_lo, k * b_hi)
-        eps = 4 * np.spacing(np.maximum.reduce([np.abs(a_lo), np.abs(a_hi), np.abs(kb_lo), np.abs(kb_hi)]))
+        eps = 4 * np.spacing(_greatest([np.abs(a_lo), np.abs(a_hi), np.abs(kb_lo), np.abs(kb_hi)]))
         s_lo, s_hi = a_lo - kb_hi - eps, a_hi - kb_lo + eps
     return np.where(one_period, np.maximum(lo, s_lo), lo), np.where(one_period, np.minimum(hi, s_hi), hi)
 

@@ -398,7 +398,7 @@ def project(net: PolicyNet, problem: Problem, local_actions: int) -> tuple[np.nd
     proposal = net.propose(net.features(x, t, m if net.n_modes > 1 else None)).reshape(H, widest, N)
     size = [min(local_actions, c) for c in problem.input_counts]
     windows = window_candidates(problem.input_counts, proposal, size)  # (H, widest, N, I^m)
-    return np.moveaxis(windows, 1, 2).reshape(H, N, -1), proposal
+    return np.moveaxis(windows, 1, 2).reshape(H, N, widest * windows.shape[-1]), proposal  # H may be 0
 
 
 def lift(net: PolicyNet, problem: Problem, controller: Sequence[np.ndarray], *, epochs: int, seed: int,
@@ -406,6 +406,8 @@ def lift(net: PolicyNet, problem: Problem, controller: Sequence[np.ndarray], *, 
     """Train the NN to reproduce Ψ at every (cell centre, t, live state) until its proposals equal Ψ on
     LIFT_TARGET of them, or for ``epochs``; returns the share reached."""
     x, t, m = _lattice(problem, [psi.shape[0] for psi in controller])
+    if not len(x):  # nothing to reproduce: no live state at any step (or none at all, a spec of depth 0)
+        return 1.0
     target = np.concatenate([psi.reshape(-1) for psi in controller])
     return train(net, net.features(x, t, m if net.n_modes > 1 else None), target, epochs=epochs,
                  batch_size=LIFT_BATCH, learning_rate=learning_rate, seed=seed, stop_at=LIFT_TARGET,
@@ -581,7 +583,7 @@ def _windows_around(controller: Sequence[np.ndarray], problem: Problem, local_ac
     above), the robust loop finds it there."""
     rows = _rows_as_candidates(controller, problem)
     size = [min(local_actions, c) for c in problem.input_counts]
-    return window_candidates(problem.input_counts, rows, size).reshape(rows.shape[0], rows.shape[1], -1)
+    return window_candidates(problem.input_counts, rows, size).reshape(*rows.shape[:2], rows.shape[2] * math.prod(size))
 
 
 def _rows_as_candidates(controller: Sequence[np.ndarray], problem: Problem) -> np.ndarray:

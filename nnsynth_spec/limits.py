@@ -21,6 +21,7 @@ limit and the free disk space.
 from __future__ import annotations
 
 import math
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +56,13 @@ DEFAULT_MAX_CELLS = 10_000  # --refine auto refines no further than this many ce
 MAX_EXPORT_TRANSITIONS = 10**9  # E608: transitions of an exported product
 MAX_MINIMIZE_ENTRIES = 1 << 20  # states x letters compared by the automaton's minimisation
 MAX_PARTIAL_REGIONS = 16  # a cell partly inside more regions has more than 2^16 possible letters
+# The counts a user gives, one cap each for the model file's guide block and the command line's
+# options alike (E107 in a file, E011 on the command line; docs/language.md, "Limits")
+MAX_SEED = 2**32 - 1  # seeds: a guide's, --seed, --mc-seed, report --seed, a certificate's
+MAX_GUIDE_COUNT = 10**6  # syntax.MAX_COUNT: every whole number of the guide block
+GUIDE_CAPS = {**{key: MAX_GUIDE_COUNT for key in ("local_actions", "iterations", "epochs", "batch_size",
+                                                 "lift_epochs", "hidden", "rl_steps", "rl_samples")},
+              "seed": MAX_SEED}
 
 MIN_BUDGET = 256 << 20
 DEFAULT_FALLBACK_BUDGET = 4 << 30
@@ -243,6 +251,23 @@ def check_samples(samples: int, span: Span | None = None, option: str = "--mc", 
                             hint=hint or f"use {option} {MAX_SAMPLES} or fewer: 10000 give the success rate "
                                          "to about ±1.3% at 99%",
                             needed=samples, limit=MAX_SAMPLES, unit="trajectories", knob=option)
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask; os.cpu_count where there is none)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def check_workers(workers: int, cpus: int, where: str = "this machine has", option: str = "--workers") -> None:
+    """E609: more workers than CPUs. Each takes one: a local cluster would start a process per worker
+    (a million of them for ``--workers 1000000``), an actor on a Ray cluster would wait forever."""
+    if workers > cpus:
+        raise ResourceError(f"{option} {workers:,} asks for more workers than the {cpus:,} CPUs {where}",
+                            code="E609", hint=f"use {option} {max(1, cpus)} or fewer: each worker takes one CPU",
+                            needed=workers, limit=cpus, unit="CPUs", knob=option)
 
 
 def auto_levels(model: "Model", max_cells: int = DEFAULT_MAX_CELLS) -> list[int]:
@@ -580,9 +605,11 @@ def problem_estimate(g: Geometry, pb: ProductBound, budget: int) -> tuple[int, i
 
 
 def synthesis_estimate(g: Geometry, pb: ProductBound, budget: int, *, exhaustive: bool = True,
-                       local_actions: int | None = None, hidden: Sequence[int] | None = None) -> Estimate:
+                       local_actions: int | None = None, hidden: Sequence[int] | None = None,
+                       rl_samples: int | None = None) -> Estimate:
     """The peak of engine.Problem and a synthesis on it (the guided loop's network, lattice and
-    candidate windows too), and what the result keeps."""
+    candidate windows too; with ``rl_samples``, a policy-gradient step's trajectories), and what the
+    result keeps."""
     N = g.N
     build, resident, parts = problem_estimate(g, pb, budget)
     chunk = chunk_elements(budget)
@@ -597,7 +624,7 @@ def synthesis_estimate(g: Geometry, pb: ProductBound, budget: int, *, exhaustive
     parts["prepared step"] = (run - parts["value arrays"] + _x_stage_bytes(g, smax) + N * F8 * (3 * smax + cmax)
                               + x_kernel)
     if not exhaustive:
-        parts.update(_guided_parts(g, pb, local_actions, hidden, budget))
+        parts.update(_guided_parts(g, pb, local_actions, hidden, budget, rl_samples))
     peak = max(build, resident + sum(v for k, v in parts.items() if k not in (
         "labels", "cell centres and indices", "successor tables", "kernel tables")))
     kept = parts["value arrays"] + parts["controller"] + parts.get("kept results", 0)
@@ -608,9 +635,10 @@ FREQUENCIES = 12  # guide.FREQUENCIES (the network's Fourier features)
 
 
 def _guided_parts(g: Geometry, pb: ProductBound, local_actions: int | None, hidden: Sequence[int] | None,
-                  budget: int) -> dict[str, int]:
+                  budget: int, rl_samples: int | None = None) -> dict[str, int]:
     """The guided loop: the network and its optimiser, the (cell, t, state) lattice and its
-    features, the candidate windows, the local DP's ids, the kept best result, the coarse bootstrap."""
+    features, the candidate windows, the local DP's ids, the kept best result, the coarse bootstrap;
+    with ``rl_samples``, the Update by reinforcement learning's step."""
     from .model import GUIDE_DEFAULTS
 
     I = int(local_actions or GUIDE_DEFAULTS["local_actions"])
@@ -632,6 +660,8 @@ def _guided_parts(g: Geometry, pb: ProductBound, local_actions: int | None, hidd
         "guided lattice and windows": max(features + forward, windows, search),
         "kept results": pb.rows * N * F8 + pb.live_pairs * N * F8 + rows * K * F8,  # the best round's
     }
+    if rl_samples:
+        parts[RL_PART] = rl_bytes(rl_samples, H, g, feat, widths)
     factor = max(1, math.ceil((N / 2000) ** (1 / n)))
     if factor > 1:  # the bootstrap's coarse problem and its result stay while the loop runs
         coarse = Geometry(tuple(max(1, c // factor) for c in g.counts), g.input_counts, g.widths, g.u_dims,
@@ -639,6 +669,34 @@ def _guided_parts(g: Geometry, pb: ProductBound, local_actions: int | None, hidd
         _, c_res, _ = problem_estimate(coarse, pb, budget)
         parts["coarse bootstrap"] = c_res + (pb.rows + pb.live_pairs) * coarse.N * F8
     return parts
+
+
+RL_PART = "policy-gradient step"
+
+
+def rl_bytes(samples: int, horizon: int, g: Geometry, features: int, hidden: Sequence[int]) -> int:
+    """guide.reinforce, one policy-gradient step on ``samples`` trajectories: every live (t, trajectory)
+    row keeps, for the backward pass, its features, each hidden layer's activations and each input's
+    log-softmax (float32), and its pick, index and return (int64, float64); then the batch's states, a
+    step's temporaries and the grid's bounds (the initial states). Every row counted live, a quarter
+    more for the backward pass's gradients: measured on robot2d, a live row took 1 919 B with hidden
+    [128, 128] (this counts 2 283 B) and 4 916 B with [512, 512] (6 123 B)."""
+    row = 5 * (sum(hidden) + features + 2 * sum(g.input_counts)) + F8 * (g.m + 24)
+    return samples * max(1, horizon) * row + samples * F8 * (8 * g.n + 2 * g.m + 16) + bounds_peak(g.N, g.n)
+
+
+def _rl_setting(model: "Model", update: str | None, rl_samples: int | None) -> tuple[int | None, Span | None]:
+    """The trajectories of a policy-gradient step, when the Update is ``rl`` (``update``, else the
+    model's), and where the model file gave them (None: the option, or the default)."""
+    from .model import GUIDE_DEFAULTS
+
+    if (update or model.guide_setting("update")) != "rl":
+        return None, None
+    if rl_samples is not None:
+        return rl_samples, None
+    written = model.guide_written.entries if model.guide_written is not None else ()
+    span = next((e.value_span for e in written if e.key == "rl_samples"), None)
+    return int(model.guide_settings.get("rl_samples", GUIDE_DEFAULTS["rl_samples"])), span
 
 
 def monte_carlo_bytes(samples: int, horizon: int, n: int, m: int, regions: int) -> int:
@@ -790,21 +848,28 @@ def plan_structure(model: "Model", spec: "Spec", budget: int, *, floor: bool = T
 
 def plan_run(model: "Model", spec: "Spec", budget: int, *, exhaustive: bool, local_actions: int | None = None,
              hidden: Sequence[int] | None = None, refine: int = 1, samples: int = 0,
-             refine_option: str = "--refine") -> Plan:
-    """``nnsynth-check MODEL SPEC``: the synthesis, then the certificate while the result is kept."""
+             refine_option: str = "--refine", update: str | None = None, rl_samples: int | None = None) -> Plan:
+    """``nnsynth-check MODEL SPEC``: the synthesis, then the certificate while the result is kept.
+    ``update``, ``rl_samples``: the options' (None: the model's guide block, then the defaults)."""
     check_sizes(model, spec)  # first: the grid's own caps point at the model's lines
     check_samples(samples)
     check_refine(model, refine, option=refine_option)
     plan = plan_structure(model, spec, budget)
     g = Geometry.of(model)
     settings = model.guide_settings
+    rl, rl_span = None, None
     if not exhaustive:
         local_actions = local_actions or settings.get("local_actions")
         hidden = hidden or settings.get("hidden")
+        rl, rl_span = _rl_setting(model, update, rl_samples)
     synth = synthesis_estimate(g, plan.bound, budget, exhaustive=exhaustive, local_actions=local_actions,
-                               hidden=hidden)
-    plan.estimates.append(check_budget(synth, budget, cells_span(model), _synthesis_hint(model, spec) + (
-        "" if exhaustive else ", or fewer --local-actions")))
+                               hidden=hidden, rl_samples=rl)
+    span, hint = cells_span(model), _synthesis_hint(model, spec) + ("" if exhaustive else ", or fewer --local-actions")
+    if rl and 2 * synth.parts[RL_PART] >= synth.peak:  # the trajectories are most of it: say so, where they were set
+        span = rl_span
+        hint = (f"use fewer rl_samples ({rl:,} now; --rl-samples, or the guide block's): a policy-gradient step "
+                f"keeps each trajectory's {spec.horizon:,} steps for its gradient, or {MEMORY_HINT}")
+    plan.estimates.append(check_budget(synth, budget, span, hint))
     cert = certificate_estimate(model, spec, plan.bound, refine=refine, samples=samples, g=g)
     cert.peak += synth.kept  # the synthesis result stays while its certificate is derived
     cert.parts["the synthesis result"] = synth.kept
@@ -827,7 +892,8 @@ class Support:
 
 
 def supported(model: "Model", spec: "Spec", mode: str = "guided", *, budget: int | None = None, refine: int = 1,
-              samples: int = 0, local_actions: int | None = None, hidden: Sequence[int] | None = None) -> Support:
+              samples: int = 0, local_actions: int | None = None, hidden: Sequence[int] | None = None,
+              update: str | None = None, rl_samples: int | None = None) -> Support:
     """Whether nnsynth can synthesise and certify ``spec`` on ``model`` in ``mode`` ("guided",
     "exhaustive" or "local") within ``budget`` bytes (default: half of the available memory), asked
     before anything large exists (as Storm's canHandle is): the caps, the automaton and the product's
@@ -835,7 +901,7 @@ def supported(model: "Model", spec: "Spec", mode: str = "guided", *, budget: int
     try:
         plan = plan_run(model, spec, budget if budget is not None else default_memory_budget(),
                         exhaustive=mode == "exhaustive", local_actions=local_actions, hidden=hidden, refine=refine,
-                        samples=samples)
+                        samples=samples, update=update, rl_samples=rl_samples)
     except ResourceError as problem:
         return Support(False, problem)
     return Support(True, None, plan)

@@ -23,6 +23,7 @@ from . import expr as E
 from . import functions as F
 from .diagnostics import Collector, DiagnosticWarning, DomainError, ModelError, Source, Span, at_line, did_you_mean
 from .interval import Interval, enclose
+from .limits import GUIDE_CAPS, MAX_GUIDE_COUNT, MAX_SEED
 from .numeric import to_numpy, to_torch
 from .syntax import (
     MAX_COUNT,
@@ -172,7 +173,6 @@ UPDATES = ("imitation", "rl")  # the guide's Update: imitation of expert data, o
 MAX_NOISE_STD = 1e100  # a standard deviation whose square and sums stay finite
 MIN_RELATIVE_WIDTH, MIN_WIDTH = 1e-9, 1e-200  # a range's width, relative to its bounds and absolute
 GRID_TOLERANCE = 1e-9  # (hi - lo) / step must be whole within this relative error
-MAX_SEED = 2**32 - 1  # the largest guide seed (E107); counts are at most syntax.MAX_COUNT
 MAX_INPUT_POINTS = 10_000  # grid points per input dimension (E107): each is searched per cell
 
 # guide key -> (kind, description); kind: "path", "int", "ints", "float"
@@ -604,7 +604,7 @@ def _check_data_file(model_dir: Path, path: str, span: Span | None, required: li
                   hint=f"paths are relative to the model file's folder ({model_dir or '.'})")
         return
     try:
-        with full.open(newline="", encoding="utf-8") as fh:
+        with full.open(newline="", encoding="utf-8-sig") as fh:  # a byte order mark is no part of the header
             header = next(csv.reader(fh), None)
     except (OSError, UnicodeDecodeError) as exc:
         out.error(f"cannot read {what} file {path}: {exc}", span, code="E242")
@@ -652,13 +652,13 @@ def _check_guide(block: GuideBlock, model_dir: Path, columns: list[str], out: Co
             "float": isinstance(v, float) and v > 0 and math.isfinite(v),
             "ints": isinstance(v, tuple) and len(v) > 0 and all(x == int(x) and x >= 1 for x in v),
         }[kind]
-        cap = MAX_SEED if kind == "seed" else MAX_COUNT
+        cap = GUIDE_CAPS.get(e.key, MAX_GUIDE_COUNT)  # the command line's options share these caps
         if not ok:
             out.error(f"guide key '{e.key}' takes {description}", e.value_span, code="E251")
         elif kind in ("int", "seed", "ints") and _largest(v) > cap:
             out.error(f"guide key '{e.key}' takes at most {cap}, not "
                       f"{E.format_number(_largest(v))}", e.value_span, code="E107",
-                      hint=f"guide counts are at most {MAX_COUNT} (10^6), a seed at most 2^32 - 1")
+                      hint=f"guide counts are at most {MAX_GUIDE_COUNT} (10^6), a seed at most {MAX_SEED} (2^32 - 1)")
         elif kind == "path":
             _check_data_file(model_dir, str(v), e.value_span, columns, "expert", out)
 

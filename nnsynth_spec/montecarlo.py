@@ -27,9 +27,10 @@ from scipy import stats
 
 from .abstraction import UniformGrid
 from .automaton import Automaton
-from .diagnostics import ResourceError
+from .diagnostics import DomainError, ResourceError
 from .gp import GPError
 from .gp import of_model as gp_of_model
+from .interval import Interval, enclose
 from .limits import MC_BATCH, check_samples
 from .model import Model
 from .semantics import holds
@@ -37,9 +38,10 @@ from .spec import Spec
 
 Progress = Callable[[str, int, int], None]
 CONFIDENCE = 0.99
-# a cost's interval is the normal one at CONFIDENCE; the enclosure is contradicted only beyond this
-# many standard errors (a check that a correct bound fails once in 10^6 runs, not once in 100)
-COST_ALARM_SIGMAS = 5.0
+# a cost's interval is the normal one at CONFIDENCE; the enclosure is contradicted only beyond the
+# empirical Bernstein bound at this level (a check that a correct bound fails once in 10^6 runs, not
+# once in 100, whatever the costs' distribution: _cost_alarm_slack)
+COST_ALARM_LEVEL = 1e-6
 INIT_ROUNDS = 1000  # rounds of rejection sampling of init's points before E610
 
 
@@ -329,12 +331,45 @@ def simulate(model: Model, spec: Spec, automaton: Automaton, layers: Sequence[Se
             raise MonteCarloInconsistent(
                 f"Monte Carlo's {100 * CONFIDENCE:.0f}% interval [{low:.4f}, {high:.4f}] lies below the sound "
                 f"bound's mean {comparand:.4f} over the same initial cells: the bound is wrong")
-    return MonteCarlo(n, k, seed, CONFIDENCE, low, high, comparand, time.perf_counter() - t0, _cost_estimate(batches))
+    cost = _cost_estimate(batches, run_cost_width(model, spec.horizon))
+    return MonteCarlo(n, k, seed, CONFIDENCE, low, high, comparand, time.perf_counter() - t0, cost)
 
 
-def _cost_estimate(batches: Sequence[Batch]) -> CostEstimate | None:
-    """The mean cost of the batches and its interval, checked against the enclosure (raise when the
-    mean lies more than COST_ALARM_SIGMAS standard errors outside it: the enclosure is wrong)."""
+def run_cost_width(model: Model, horizon: int) -> float:
+    """The width R of an interval that holds every run's cost, [H·min(c_lo, 0), H·max(c_hi, 0)]: a run
+    pays c at most H times, only inside the box and at input grid points, where c lies in its
+    enclosure [c_lo, c_hi] over the box and the input ranges (inf where c cannot be enclosed)."""
+    if model.cost is None:
+        return 0.0
+    try:
+        iv = enclose(model.cost, {v.name: Interval.of(v.lo, v.hi) for v in model.axes}, model.constant_values)
+    except DomainError:
+        return math.inf
+    return horizon * (max(float(np.max(iv.hi)), 0.0) - min(float(np.min(iv.lo)), 0.0))
+
+
+def _cost_alarm_slack(n: int, sd: float, width: float) -> float:
+    """How far the mean cost of n runs may lie from the mean of their cells' J before it contradicts
+    the enclosure. Not the normal interval's 5 standard errors: the runs' costs can be far from
+    normal, and a sample where every run paid the same (sd 0, easy at 200 runs when the rare dearer
+    or cheaper runs have probability ~1/n) makes that interval a point, while the expectation can lie
+    anywhere a rare run takes it — in [J_lo, J_hi] and away from the point. What holds whatever the
+    distribution is the empirical Bernstein bound (Maurer and Pontil 2009, Theorem 4): n independent
+    costs (given their initial cells; each cell's mean at least its J_lo, at most its J_hi, when the
+    enclosure is sound) in an interval of width R, with sample standard deviation sd, have a mean
+    within sqrt(2 sd² ln(4/δ) / n) + 7 R ln(4/δ) / (3 (n - 1)) of their expectation's but with
+    probability δ (COST_ALARM_LEVEL, two-sided). With sd > 0 its first term is 5.5 standard errors;
+    with sd = 0 the second alone: a constant cost outside the enclosure by more than that is evidence,
+    one inside it (or by rounding's 1e-9 relative) never is."""
+    if n < 2:
+        return math.inf
+    log_term = math.log(4 / COST_ALARM_LEVEL)
+    return math.sqrt(2 * sd * sd * log_term / n) + 7 * width * log_term / (3 * (n - 1))
+
+
+def _cost_estimate(batches: Sequence[Batch], width: float) -> CostEstimate | None:
+    """The mean cost of the batches and its interval, checked against the enclosure: raise when the
+    mean lies beyond _cost_alarm_slack outside it, the runs' costs in an interval of ``width``."""
     if not batches or batches[0].cost_sum is None:
         return None
     n = sum(x.samples for x in batches)
@@ -348,7 +383,7 @@ def _cost_estimate(batches: Sequence[Batch]) -> CostEstimate | None:
     if batches[0].j_sums is not None:
         lo_mean = sum(x.j_sums[0] for x in batches if x.j_sums is not None) / n
         hi_mean = sum(x.j_sums[1] for x in batches if x.j_sums is not None) / n
-        slack = COST_ALARM_SIGMAS * se + 1e-9 * (1 + abs(mean))
+        slack = _cost_alarm_slack(n, sd, width) + 1e-9 * (1 + abs(mean))
         if mean < lo_mean - slack or mean > hi_mean + slack:
             raise MonteCarloInconsistent(
                 f"Monte Carlo's mean cost {mean:.6g} (standard error {se:.3g}) lies outside the sound "

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +28,7 @@ import numpy as np
 from .bound import evaluate, interval_bound
 from .bundle import open_bundle
 from .cost import average, cost_to_go
-from .document import CostSection, Document, Synthesis, Threshold, to_json
+from .document import CostSection, Document, IntervalSection, Refinement, Synthesis, Threshold, to_json
 from .gp import fit as gp_fit
 from .gp import from_hyperparameters
 from .margin import margin
@@ -44,10 +46,17 @@ from .verdicts import (
 
 Progress = Callable[[str, int, int], None]
 
-VALUE_TOLERANCE = 1e-9  # V from an independent evaluation: the same sums in another order
-EXACT_TOLERANCE = 1e-12  # V_lo and the margin: the same arithmetic, recomputed
+# The numbers a verdict rests on (V, V_lo, the margin, the Monte Carlo counts) are recomputed by the
+# same functions on the same inputs, so they must be the certificate's bit for bit: an edit of any of
+# them, however small, fails its check; and the verdicts are computed from the re-derived numbers
+# only. A bound computed on another device (interval.device) sums in another order: its V_lo is
+# compared to DEVICE_TOLERANCE, which cannot move a verdict, which verify derives itself.
+EXACT_TOLERANCE = 0.0
+DEVICE_TOLERANCE = 1e-9
+DEVICE = re.compile(r"cpu|cuda(:\d+)?|mps|xpu(:\d+)?")  # interval.device: where the run computed V_lo
+VALUE_TOLERANCE = 1e-9  # the synthesis's own V (a guided round's V_avg): the DP's sums in another order
 PROVENANCE = ("tool.version", "created", "synthesis.seconds", "synthesis.settings", "synthesis.rounds",
-              "synthesis.refinement", "margin.seconds",
+              "synthesis.refinement.tried[*].seconds", "synthesis.objective", "margin.seconds",
               "interval.seconds", "monte_carlo.seconds", "model_error.fit_seconds", "model_error.file")
 
 
@@ -147,6 +156,8 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
         return v
 
     model, spec = bundle.inputs()
+    if not _same_data_files(v, model, bundle.files):
+        return v
     gp = None
     if doc.model_error is not None:
         stored_gp = doc.model_error
@@ -181,7 +192,8 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
 
     refine, samples, seed = doc.interval.refine, doc.monte_carlo.samples, doc.monte_carlo.seed
     plan_certificate(model, spec, default_memory_budget(), refine=refine, samples=samples,
-                     refine_span=bundle.key_span("refine"), samples_span=bundle.key_span("samples"))
+                     refine_span=bundle.key_span("interval.refine"),
+                     samples_span=bundle.key_span("monte_carlo.samples"))
     # the controller lives on the grid the run synthesised on: the model file's, refined
     model, spec = bundle.synthesis_grid(model, spec)
     ab = build_abstraction(model, spec, gp)
@@ -212,24 +224,24 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
 
     # V: the independent centre evaluation of the stored controller
     centre = evaluate(ab, controller, "centre", progress)
-    worst = float(np.abs(centre.v_init - arrays.v_init).max())
-    v.add("values", worst <= VALUE_TOLERANCE and np.array_equal(arrays.init_mask, mask),
-          f"V per cell re-derived (largest difference {worst:.2e})" if worst <= VALUE_TOLERANCE else
-          f"controller.npz's V differs from the re-derived V by up to {worst:.3g}")
+    same = np.array_equal(centre.v_init, arrays.v_init) and np.array_equal(arrays.init_mask, mask)
+    v.add("values", same, "V per cell re-derived: the certificate's, bit for bit" if same else
+          f"controller.npz's V differs from the re-derived V (by up to "
+          f"{float(np.abs(centre.v_init - arrays.v_init).max()):.3g})")
     derived_v = {"v_avg": float(centre.v_init[mask].mean()), "v_min": float(centre.v_init[mask].min()),
                  "v_max": float(centre.v_init[mask].max())}
-    _compare(v, "v_avg", {"v_avg": doc.v_avg, "v_min": doc.v_min, "v_max": doc.v_max}, derived_v, VALUE_TOLERANCE,
+    _compare(v, "v_avg", {"v_avg": doc.v_avg, "v_min": doc.v_min, "v_max": doc.v_max}, derived_v, EXACT_TOLERANCE,
              f"V_avg {derived_v['v_avg']:.6f}, V_min {derived_v['v_min']:.6f}, V_max {derived_v['v_max']:.6f}",
              top_level=True)
-    # the sections below quote V; they use the certificate's V, now checked against the re-derived one
-    v_quoted = doc.measured
+    # the sections below quote V: the re-derived V, never the certificate's
+    v_derived = derived_v["v_min" if everywhere else "v_avg"]
 
     declared = doc.margin.lipschitz_declared
     if declared is not None and not declared > 0:
         v.add("margin", False, f"margin.lipschitz_declared is {declared!r}, not a number > 0")
         declared = None
     mg = margin(model, H, declared, gp)
-    margin_s = margin_section(mg, v_quoted, p, model, everywhere, 0.0)
+    margin_s = margin_section(mg, v_derived, p, model, everywhere, 0.0)
     detail = margin_s.reason
     if mg.refuted:
         detail = (f"L_f re-derived: the declared {mg.lipschitz_declared:.6g} is below the sound bound "
@@ -237,16 +249,23 @@ def verify(path: Path | str, progress: Progress | None = None, roots: Sequence[P
     _compare(v, "margin", doc.margin, margin_s, EXACT_TOLERANCE, detail)
 
     v_lo, plain = interval_bound(ab, controller, progress)
+    device = doc.interval.device
+    if not v.add("interval device", DEVICE.fullmatch(device) is not None, f"V_lo was computed on {device}"
+                 if DEVICE.fullmatch(device) else f"interval.device {device!r} is no torch device nnsynth runs on"):
+        return v
+    bound_tolerance = EXACT_TOLERANCE if device == "cpu" else DEVICE_TOLERANCE
     worst = float(np.abs(v_lo - arrays.v_lo).max())
-    v.add("interval values", worst <= EXACT_TOLERANCE and bool(np.all(plain <= v_lo + 1e-15)),
-          f"V_lo per cell re-derived (largest difference {worst:.2e})" if worst <= EXACT_TOLERANCE else
+    v.add("interval values", worst <= bound_tolerance and bool(np.all(plain <= v_lo + 1e-15)),
+          f"V_lo per cell re-derived (largest difference {worst:.2e})" if worst <= bound_tolerance else
           f"controller.npz's V_lo differs from the re-derived V_lo by up to {worst:.3g}")
     below = bool(np.all(v_lo <= centre.v_init + 1e-12))
     v.add("V_lo <= V", below, "the bound lies below the centre value in every cell" if below else
           "V_lo exceeds V in some cell: a bug in nnsynth")
-    interval_s = interval_section(arrays.v_lo.astype(np.float64), plain, mask, p, everywhere, refine, 0.0,
-                                  gp is not None)
-    _compare(v, "interval", doc.interval, interval_s, EXACT_TOLERANCE)
+    # the verdict from the re-derived V_lo, never controller.npz's
+    interval_s = dataclasses.replace(interval_section(v_lo, plain, mask, p, everywhere, refine, 0.0, gp is not None),
+                                     device=doc.interval.device)
+    _compare(v, "interval", doc.interval, interval_s, bound_tolerance)
+    _check_refinement(v, doc.synthesis.refinement, interval_s, p, bound_tolerance)
 
     enclosure = None
     if (doc.expected_cost is None) != (model.cost is None):
@@ -327,6 +346,49 @@ def _sweep_problems(stored: CostSection, doc: Document) -> list[str]:
     if meeting and min(m.j_avg for m in meeting) < x.j_avg - VALUE_TOLERANCE * max(1.0, abs(x.j_avg)):
         out.append("a probe that met p has a lower J than the kept one")
     return out
+
+
+# how a refinement may stop (nnsynth_spec/refinement.py): certified, the one grid asked for, or a budget
+STOP_REASONS = ("certified", "--refine", "the cell budget (", "the memory budget at K = ", "the finest lattice (")
+
+
+def _check_refinement(v: Verification, refinement: Refinement, interval_s: IntervalSection, p: float,
+                      tolerance: float) -> None:
+    """The refinement's record against the re-derived bound: its last grid's V_lo is the certificate's
+    (on a uniform grid, which verify rebuilds; an adaptive run's leaves are provenance), the
+    refinement stopped as its rule says (certified exactly when the last grid's V_lo meets p, and no
+    earlier grid met it), and the reason is one the refinement gives."""
+    tried, stop = refinement.tried, refinement.stopped_by
+    measured = interval_s.v_lo_min if interval_s.compared == "V_lo min" else interval_s.v_lo_avg
+    problems = []
+    last = tried[-1] if tried else None
+    if last is not None and last.leaves is None and not _close(last.v_lo, measured, tolerance):
+        problems.append(f"the last grid's V_lo {last.v_lo!r} is not the re-derived {measured!r}")
+    if not any(stop == r or (r.endswith("(") or r.endswith("= ")) and stop.startswith(r) for r in STOP_REASONS):
+        problems.append(f"stopped_by {stop!r} is no reason the refinement gives")
+    if stop == "certified" and not interval_s.holds:
+        problems.append("the refinement says it stopped certified, but the re-derived V_lo does not meet p")
+    if last is not None and last.leaves is None and len(tried) > 1:
+        if interval_s.holds and stop != "certified":
+            problems.append(f"the last grid's V_lo meets p, so the refinement stopped certified, not by {stop!r}")
+        if any(level.v_lo >= p for level in tried[:-1]):
+            problems.append("an earlier grid's V_lo meets p: the refinement would have stopped there")
+    v.add("refinement record", not problems, "; ".join(problems) or
+          f"{len(tried)} grid{'s' if len(tried) != 1 else ''} tried, stopped: {stop}")
+
+
+def _same_data_files(v: Verification, model: Any, files: Any) -> bool:
+    """The GP data the model names is the file the certificate lists (by resolved path; its sha256 was
+    checked with the certificate's files): else the posterior verify rebuilds would be of data other
+    than the model's. (The expert data is provenance: the controller is checked, not how it was found;
+    ``--expert`` may name another file than the model's guide.)"""
+    if model.error is None or "error" not in files:
+        return True
+    declared = Path(os.path.realpath(model.error.path))
+    return v.add("model error file", declared == files["error"],
+                 f"{_shown(declared)} is the file the model names" if declared == files["error"] else
+                 f"the model names {model.error.written or model.error.path} ({_shown(declared)}) but the "
+                 f"certificate lists {_shown(files['error'])}: the GP would be rebuilt from other data")
 
 
 def _needed(doc: Document) -> list[str]:

@@ -108,7 +108,7 @@ def _of_type(tp, meta):
     if tp is bool:
         return st.booleans()
     if tp is int:
-        return st.integers(min_value=int(meta.get("lo", -(1 << 63))), max_value=(1 << 63) - 1)
+        return st.integers(min_value=int(meta.get("lo", -(1 << 63))), max_value=int(meta.get("hi", (1 << 63) - 1)))
     if tp is float:
         return st.floats(min_value=meta.get("lo"), max_value=meta.get("hi"), allow_nan=False, allow_infinity=False)
     if tp is str:

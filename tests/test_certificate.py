@@ -46,12 +46,12 @@ def written(tmp_path, monkeypatch):
 def test_schema_has_the_documented_keys(written):
     path, cert, _, _ = written
     data = json.loads(path.read_text())
-    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 5
+    assert data["schema"] == "nnsynth-certificate" and data["schema_version"] == 6
     assert {"v_avg", "margin", "interval", "monte_carlo", "verdict", "files", "tool", "system",
             "synthesis", "threshold", "expected_cost"} <= set(data)
     assert data["expected_cost"] is None  # the model declares no cost
     assert {"lambda", "horizon", "measure", "lipschitz_f", "l_tau", "value", "holds"} <= set(data["margin"])
-    assert {"v_lo_avg", "v_lo_min", "holds", "refine"} <= set(data["interval"])
+    assert {"v_lo_avg", "v_lo_min", "holds", "refine", "device"} <= set(data["interval"]) and data["interval"]["device"] == "cpu"
     assert {"samples", "successes", "ci_low", "ci_high", "seed"} <= set(data["monte_carlo"])
     assert set(data["files"]) == {"model", "spec", "controller"}
     assert all(len(f["sha256"]) == 64 for f in data["files"].values())
@@ -210,3 +210,39 @@ def test_robot_margin_parts_and_needed_grid():
     # a larger one is a Lipschitz constant too: used, and still sound
     larger = margin_section(margin(model, spec.horizon, 10 * mg.lipschitz_f), 0.98, 0.9, model, False, 0.0)
     assert larger.lipschitz_f == 10 * mg.lipschitz_f and larger.sound and larger.lipschitz_source == "declared"
+
+
+# a spec of depth 0 (no temporal operator): decided at x_0, no input ever applied (docs/semantics.md,
+# "Horizon 0"). Cells [0,1] .. [3,4]; goal = [1.5, 3] holds [2, 3] and half of [1, 2], which is
+# adversarially 0; so V = V_lo = (0, 0, 1, 0), and the Monte Carlo's share of init's points is 3/8
+DEPTH_0_MODEL = ("model tiny\nstate x in [0, 4] step 1\ninput u in [-1, 1] step 1\ndynamics { x' = x + u }\n"
+                 "noise gaussian std 0.5\ncost 1\n")
+DEPTH_0_SPEC = "region goal = x in [1.5, 3]\nrequire {formula}\nprobability >= 0.2\n"
+
+
+@pytest.mark.parametrize("mode", ["exhaustive", "guided"])
+@pytest.mark.parametrize("formula, v", [("goal", [0, 0, 1, 0]), ("true", [1, 1, 1, 1]), ("!goal", [1, 0, 0, 1])])
+def test_a_spec_decided_at_x0_runs_end_to_end(tmp_path, monkeypatch, mode, formula, v):
+    """Before, the guided mode failed ("need at least one array to concatenate") and verify refused
+    every such certificate (E504: system.horizon 0 below 1)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "tiny.nnm").write_text(DEPTH_0_MODEL)
+    (tmp_path / "d0.ltl").write_text(DEPTH_0_SPEC.format(formula=formula))
+    out, err = io.StringIO(), io.StringIO()
+    report = [] if (mode, formula) == ("exhaustive", "goal") else ["--no-report"]
+    code = main(["tiny.nnm", "d0.ltl", "--mode", mode, "--mc", "2000", "-o", "out", "--json", *report],
+                out=out, err=err)
+    assert code == 0, err.getvalue()
+    s = json.loads(out.getvalue())
+    assert s["horizon"] == 0 and s["certified"] and s["margin"]["value"] == 0
+    assert s["v_avg"] == s["v_lo_avg"] == pytest.approx(np.mean(v))
+    mc = s["monte_carlo"]
+    assert mc["ci_low"] <= {"goal": 3 / 8, "true": 1.0, "!goal": 5 / 8}[formula] <= mc["ci_high"]
+    assert s["expected_cost"]["j_avg"] == s["expected_cost"]["mc_mean"] == 0.0  # no step is paid
+    with np.load(tmp_path / "out" / CONTROLLER_FILE) as z:
+        assert z["controller"].shape[0] == 0 and z["controller"].shape[2] == 4
+        assert z["v_init"].tolist() == z["v_lo"].tolist() == v
+    assert main(["verify", "out/certificate.json"], out=io.StringIO(), err=err) == 0, err.getvalue()
+    assert main(["report", "out/certificate.json", "--markdown"], out=io.StringIO(), err=err) == 0, err.getvalue()
+    if not report:
+        assert (tmp_path / "out" / "report.html").is_file()

@@ -13,7 +13,7 @@ from nnsynth_spec.engine import Problem, synthesize, window_candidates
 
 from .conftest import MODELS
 
-ray = pytest.importorskip("ray")
+ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'nnsynth[ray]')")
 
 # every shipped model and spec
 CASES = [("robot2d", "reach-avoid.ltl"), ("double-integrator", "reach-avoid.ltl"), ("duffing", "stay.ltl"),

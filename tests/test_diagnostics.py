@@ -137,3 +137,68 @@ def test_supported_says_yes_with_the_plan_for_a_shipped_benchmark():
     s = load_spec(MODELS / "robot2d" / "reach-avoid.ltl", m)
     ok = supported(m, s, "guided", budget=8 << 30)
     assert ok and ok.problem is None and ok.plan is not None and 0 < ok.plan.peak <= 8 << 30
+
+
+# ---------------------------------------------------------------------------------------------
+# terminal safety: what a user's file holds is shown, never acted on (docs/language.md, "Diagnostics")
+
+
+def _raw_controls(text: str) -> list[str]:
+    """The characters of ``text`` a terminal would act on: C0 but the line break, DEL, C1."""
+    return [c for c in text if ord(c) < 0x20 and c != "\n" or 0x7F <= ord(c) <= 0x9F]
+
+
+def _parse(path, *extra) -> str:
+    err = io.StringIO()
+    assert cli_module.main(["parse", str(path), *map(str, extra)], out=io.StringIO(), err=err) == 2, err.getvalue()
+    return err.getvalue()
+
+
+ESC_MODEL = ("model plant # \x1b]0;owned\x07 a title, and a bell\n"
+             "state x1 in [-10, 10] step 1\n"
+             "input u1 in [-1, 1] step 0.5\n"
+             "dynamics {\n"
+             "  x1' = x1 +\r \x1bu1\n"  # a CR (white space to the parser), then ESC: no token starts with it
+             "}\n"
+             "noise gaussian std 0.5\n")
+
+
+def test_control_characters_of_a_bad_token_are_escaped_and_the_caret_stays_under_them(tmp_path):
+    path = tmp_path / "m\x1b[2J.nnm"  # a path that would clear the screen
+    path.write_bytes(ESC_MODEL.encode())
+    err = _parse(path)
+    assert _raw_controls(err) == [], repr(err)
+    head, quoted, caret = err.split("\n")[:3]
+    assert head.startswith(f"{tmp_path}/m\\x1b[2J.nnm:5:15: error[E100]: unexpected character '\\x1b'"), head
+    assert quoted == "    5 |   x1' = x1 +\\x0d \\x1bu1"
+    start = quoted.index("\\x1bu1")  # the ESC's escape, 4 wide, after the CR's, also 4 wide
+    assert caret == " " * 6 + "|" + " " * (start - 7) + "^^^^"
+
+
+def test_control_characters_in_a_comment_are_escaped_in_the_quote(tmp_path):
+    m = tmp_path / "m.nnm"
+    m.write_bytes(ESC_MODEL.replace("\r \x1bu1", " u1").encode())
+    s = tmp_path / "s.ltl"
+    s.write_bytes("region goal = x1 in [2, 3] & x9 in [1, 3] # \x1b[31m\x7f\x85\x9b\u202e\r\nrequire F[0,3] goal\n"
+                  "probability >= 0.5\n".encode())
+    err = _parse(s, "--model", m)
+    assert _raw_controls(err) == [] and "\u202e" not in err, repr(err)
+    lines = err.split("\n")
+    assert lines[0].startswith(f"{s}:1:30: error["), lines[0]
+    assert lines[1] == "    1 | region goal = x1 in [2, 3] & x9 in [1, 3] # \\x1b[31m\\x7f\\x85\\x9b\\u202e"
+    assert lines[2].index("^") == lines[1].index("x9") and lines[2].endswith("^^")
+
+
+def test_escapes_count_in_the_caret_and_tabs_stay_tabs():
+    src = Source("m.nnm", "\t\x1b\x00x' = y\n")
+    d = ModelError("bad", Span(src, 1, 9, 1, 10), code="E220")
+    quoted, caret = d.render().splitlines()[1:3]
+    assert quoted == "    1 | \t\\x1b\\x00x' = y"
+    assert caret == "      | \t" + " " * 13 + "^"
+    assert quoted[len("    1 | ") + caret.index("^") - len("      | ")] == "y"
+
+
+def test_messages_hints_and_internal_errors_escape_what_they_echo():
+    d = UsageError("unrecognized arguments: \x1b[2J\u2028x", hint="not \x9b here")
+    assert d.render() == "error[E011]: unrecognized arguments: \\x1b[2J\\u2028x\n  hint: not \\x9b here"
+    assert _raw_controls(InternalError(OSError("cannot open a\rb")).render()) == []

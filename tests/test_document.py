@@ -4,6 +4,7 @@ schema allows, and every problem is named by its key path."""
 from __future__ import annotations
 
 import copy
+import io
 import json
 
 import pytest
@@ -11,6 +12,7 @@ from hypothesis import given, settings
 
 from nnsynth_spec import Diagnostic
 from nnsynth_spec.bundle import load_certificate, read_document
+from nnsynth_spec.cli import main
 from nnsynth_spec.document import (
     SCHEMA_VERSION,
     Document,
@@ -56,7 +58,7 @@ def _problems(data) -> list[tuple[str, str]]:
 def test_a_written_certificate_is_a_document(document_json):
     path, data = document_json
     doc = from_json(data)
-    assert isinstance(doc, Document) and doc.schema_version == SCHEMA_VERSION == 5
+    assert isinstance(doc, Document) and doc.schema_version == SCHEMA_VERSION == 6
     assert to_json(doc) == data  # nothing lost, nothing added
     assert all(isinstance(level, RefinementLevel) for level in doc.synthesis.refinement.tried)
 
@@ -135,3 +137,62 @@ def test_load_certificate_gives_the_typed_certificate_and_its_controller(tmp_pat
         load_certificate(path)
     assert info.value.code == "E506" and "reach.ltl" in info.value.message
     assert load_certificate(path, strict=False).changed == (str(sp.resolve()),)
+
+
+# ---------------------------------------------------------------------------------------------
+# Numbers a certificate cannot hold: refused at their key (E504), never an internal error
+
+
+def _refused_at(path, data, key_path, placeholder=None, text=None):
+    """``data`` written to ``path`` (``placeholder``, a string value, replaced by ``text`` in the JSON
+    text), read by read_document and by ``verify``: E504 naming ``key_path`` at its key, exit 2."""
+    raw = json.dumps(data, indent=2)
+    if placeholder is not None:
+        raw = raw.replace(json.dumps(placeholder), text)
+    path.write_text(raw)
+    with pytest.raises(Diagnostic) as info:
+        read_document(path)
+    d = info.value
+    assert d.code == "E504" and key_path in d.message, d.message
+    name = key_path.rsplit(".", 1)[-1]
+    assert raw.splitlines()[d.line - 1][d.column - 1:].startswith(f'"{name}"')
+    out, err = io.StringIO(), io.StringIO()
+    assert main(["verify", str(path)], out=out, err=err) == 2
+    assert "error[E504]" in err.getvalue() and "internal error" not in err.getvalue()
+    return d.message
+
+
+@pytest.mark.parametrize("section, key, value, what", [
+    ("monte_carlo", "seed", -1, "is -1, below 0"),  # numpy refuses a negative seed deep inside verify
+    ("monte_carlo", "seed", 1 << 32, "is 4294967296, above 4294967295"),  # as --mc-seed (2^32 - 1 at most)
+    ("monte_carlo", "samples", 1 << 63, "beyond the 64-bit integers"),
+    ("interval", "refine", -(1 << 70), "beyond the 64-bit integers"),
+    ("margin", "lambda", 10**400, "beyond the 64-bit integers"),  # a float key: float() would overflow
+])
+def test_a_number_out_of_range_is_refused_at_its_key(document_json, tmp_path, section, key, value, what):
+    _, data = document_json
+    edited = copy.deepcopy(data)
+    edited[section][key] = value
+    assert what in _refused_at(tmp_path / "certificate.json", edited, f"{section}.{key}")
+
+
+@pytest.mark.parametrize("section, key", [("monte_carlo", "seed"), ("system", "cells"), ("margin", "lambda"),
+                                          ("synthesis", "rounds")])
+def test_an_integer_of_4301_digits_is_refused_at_its_key(document_json, tmp_path, section, key):
+    """Python's int() refuses more than 4300 digits with a ValueError from inside the JSON parser:
+    such a number is kept unconverted (document.json_int) and refused where it stands."""
+    _, data = document_json
+    edited = copy.deepcopy(data)
+    edited[section][key] = "@BIG@" if key != "rounds" else ["@BIG@"]
+    digits = "-" + "9" * 4301
+    message = _refused_at(tmp_path / "certificate.json", edited, f"{section}.{key}", "@BIG@", digits)
+    assert "a whole number of 4,301 digits" in message
+
+
+def test_an_oversized_schema_version_is_not_a_version(document_json, tmp_path):
+    _, data = document_json
+    bad = tmp_path / "certificate.json"
+    bad.write_text(json.dumps(dict(data, schema_version="@BIG@")).replace('"@BIG@"', "1" * 5000))
+    with pytest.raises(Diagnostic) as info:
+        read_document(bad)
+    assert info.value.code == "E502" and "a whole number of 5,000 digits" in info.value.message

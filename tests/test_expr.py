@@ -57,6 +57,16 @@ def test_simplify_folds_constants_and_neutral_elements():
     assert simplify(parse_expression("--x")) == Name("x")
 
 
+def test_simplify_never_folds_a_guard_away():
+    """0 * nocut(...) is not 0 where atan2 jumps (and 0 / nojump(...), nocut(...)^0 alike): the
+    guard is what keeps a mean-value form or a Lipschitz bound from spanning a jump."""
+    guard = Call("nocut", (Num(0.0), Name("x")))
+    for e in (BinOp("*", Num(0.0), guard), BinOp("*", guard, Num(0.0)), BinOp("/", Num(0.0), guard),
+              BinOp("^", guard, Num(0.0))):
+        assert simplify(e) == e
+    assert simplify(BinOp("*", Num(0.0), Call("sin", (Name("x"),)))) == Num(0.0)
+
+
 def test_names_and_substitute():
     e = parse_expression("a * x + sin(b)")
     assert names(e) == {"a", "x", "b"}

@@ -2,18 +2,24 @@
 
 from __future__ import annotations
 
+import itertools
 import re
 
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from nnsynth_spec.diagnostics import DomainError, ModelError
-from nnsynth_spec.expr import Call, Name
+from nnsynth_spec.bellman import CellImages
+from nnsynth_spec.diagnostics import Diagnostic, DomainError, ModelError
+from nnsynth_spec.expr import BinOp, Call, Name, Neg, Num, names, substitute, to_source
 from nnsynth_spec.functions import BY_NAME, FUNCTIONS, INTERNAL_FUNCTIONS, TABLE, derivative
 from nnsynth_spec.interval import Interval, enclose
+from nnsynth_spec.margin import lipschitz_bound
 from nnsynth_spec.model import model_from_text
 from nnsynth_spec.numeric import to_numpy, to_torch
+from nnsynth_spec.spec import spec_from_text
 
 from .conftest import ROOT
 
@@ -155,3 +161,163 @@ def test_the_model_checks_read_arities_and_internal_names_from_the_table(f):
     with pytest.raises(ModelError) as err:
         model_from_text(MODEL.format(rhs=f"x + 0 * {bad}"))
     assert err.value.code == "E222"
+
+
+# ---------------------------------------------------------------------------------------------
+# Every function, with every mix of constant and varying arguments, through every stage that
+# evaluates expressions: the numpy (centre) and torch evaluations, the interval enclosure (over
+# cells, as the interval bound and the cost enclosure take it, and over the whole box, as the model's
+# domain warnings and the Lipschitz bound take it), the derivatives, the mean-value form of the
+# interval bound, the Lipschitz bound and the model's parser (through to_source). Constant arguments
+# are 0-d where the varying ones are arrays: a stage that mixed them up raised (mod(10, u + 3)).
+
+VARIABLES = ("x", "u")  # a state (a box per cell) and an input (a point per cell)
+MIXES = [pytest.param(f, mix, id=f"{f.name}-{''.join('v' if m else 'c' for m in mix)}")
+         for f in TABLE for mix in itertools.product((False, True), repeat=f.arity)]
+values = st.floats(-4, 4, allow_nan=False).map(lambda v: round(v, 3))
+constant_arguments = st.one_of(values.map(Num), values.map(lambda v: Neg(Num(abs(v)))), st.just(Name("k")),
+                               values.map(lambda v: BinOp("*", Num(v), Name("k"))))
+varying_arguments = st.one_of(st.sampled_from([Name("x"), Name("u"), BinOp("*", Name("x"), Name("u"))]),
+                              values.map(lambda v: BinOp("+", Name("x"), Num(v))),
+                              values.map(lambda v: BinOp("-", Num(v), Name("u"))))
+
+
+def _cells(seed, boxes=24):
+    """Boxes of x (some of them points) and points of u, per cell; and points inside them."""
+    rng = np.random.default_rng(seed)
+    x_lo = rng.uniform(-4, 4, boxes)
+    x_hi = x_lo + np.where(rng.random(boxes) < 0.2, 0.0, rng.uniform(0, 2, boxes))
+    u = rng.uniform(-3, 3, boxes)
+    pts = [x_lo + rng.random((40, boxes)) * (x_hi - x_lo), np.broadcast_to(u, (40, boxes))]
+    pts[0][:2] = np.stack([x_lo, x_hi])  # the ends of the boxes too
+    return {"x": Interval(x_lo, x_hi), "u": Interval.point(u)}, pts
+
+
+def _whole_box(seed):
+    rng = np.random.default_rng(seed)
+    (x_lo, x_hi), (u_lo, u_hi) = np.sort(rng.uniform(-4, 4, 2)), np.sort(rng.uniform(-3, 3, 2))
+    pts = [rng.uniform(x_lo, x_hi, 200), rng.uniform(u_lo, u_hi, 200)]
+    pts[0][:2], pts[1][:2] = (x_lo, x_hi), (u_lo, u_hi)
+    return {"x": Interval.of(x_lo, x_hi), "u": Interval.of(u_lo, u_hi)}, pts
+
+
+def _evaluate(e, constants, pts):
+    """numpy and torch at the points: the same shape and values."""
+    want = to_numpy(e, VARIABLES, constants)(*pts)
+    assert want.shape == np.shape(pts[0]) and want.dtype == np.float64
+    got = to_torch(e, VARIABLES, constants)(*(torch.as_tensor(np.ascontiguousarray(p)) for p in pts))
+    assert tuple(got.shape) == want.shape
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-12, atol=1e-12, equal_nan=True)
+    return want
+
+
+def _enclosure_holds(e, constants, env, pts):
+    """The enclosure over the boxes (None where the expression may leave its domain): of the boxes'
+    shape, lo <= hi, and holding the value at every point (where it is defined there)."""
+    try:
+        iv = enclose(e, env, constants)
+    except DomainError:
+        return None
+    shape = np.shape(env["x"].lo)
+    lo, hi = np.broadcast_to(iv.lo, shape), np.broadcast_to(iv.hi, shape)
+    assert lo.dtype == np.float64 and np.all(lo <= hi)
+    v = _evaluate(e, constants, pts)
+    assert not np.any(np.isnan(v) & np.isfinite(lo) & np.isfinite(hi)), f"{to_source(e)}: NaN in a finite enclosure"
+    inside = np.isnan(v) | ((lo <= v) & (v <= hi))
+    assert np.all(inside), f"{to_source(e)} leaves its enclosure"
+    return lo, hi
+
+
+def _mean_value_holds(e, constants, env, pts):
+    """The interval bound's mean-value form over the cells holds the values too."""
+    box = dict(env)
+    lo, hi = env["x"].lo[:, None], env["x"].hi[:, None]
+    c = (lo + hi) / 2
+    point = {"x": Interval.point(c[:, 0]), "u": env["u"]}
+    grads = [derivative(e, "x") if "x" in names(e) else None]
+    mv = CellImages._mean_value(e, grads, box, point, lo, hi, c, constants)
+    if mv is not None:
+        v = to_numpy(e, VARIABLES, constants)(*pts)
+        shape = np.shape(env["x"].lo)
+        m_lo, m_hi = np.broadcast_to(mv[0], shape), np.broadcast_to(mv[1], shape)
+        assert np.all(np.isnan(v) | ((m_lo <= v) & (v <= m_hi))), f"{to_source(e)} leaves its mean-value form"
+
+
+def _constant_stages(e, constants, pts):
+    """A constant expression as constants and region bounds take it: no arguments at all."""
+    if names(e) & set(VARIABLES):
+        return
+    v = to_numpy(e, [], constants)()
+    assert np.shape(v) == () and np.array_equal(np.broadcast_to(v, np.shape(pts[0])),
+                                                to_numpy(e, VARIABLES, constants)(*pts), equal_nan=True)
+    np.testing.assert_allclose(float(to_torch(e, [], constants)()), float(v), rtol=1e-12, equal_nan=True)
+
+
+def _model_stages(f, e, k):
+    """Written in a model (through to_source and the parser: in the dynamics, and in a constant and a
+    region bound where it is constant), its checks and the Lipschitz bound; the bound, where one is
+    derived, holds |∂f/∂x| at sampled points."""
+    constant = not names(e) & set(VARIABLES)
+    text = (f"model m\nconst k = {k!r}\n" + (f"const c = {to_source(e)}\n" if constant else "")
+            + f"state x in [-2, 2] step 1\ninput u in [-1, 1] step 1\n"
+            f"dynamics {{ x' = {to_source(e)} }}\nnoise gaussian std 0.1\n")
+    try:
+        model = model_from_text(text)
+    except Diagnostic as exc:
+        # an internal function cannot be written; a constant must be a finite number
+        assert (f.internal and exc.code == "E221") or (constant and exc.code == "E225"), exc
+        return
+    assert not f.internal
+    region_bound = to_source(substitute(e, {"k": Num(k)}))  # a region reads numbers and states only
+    try:  # a region bound (constant, or refused: not affine in the state, or naming an input)
+        spec_from_text(f"region r = x <= {region_bound}\nrequire F[0,1] r\nprobability >= 0.5\n", model)
+    except Diagnostic:
+        pass
+    bound = lipschitz_bound(model)
+    assert (bound.value is None) != (bound.unavailable is None)
+    if bound.value is not None and "x" in names(e):
+        rng = np.random.default_rng(0)
+        d = to_numpy(derivative(e, "x"), VARIABLES, {"k": k})(rng.uniform(-2, 2, 100), rng.uniform(-1, 1, 100))
+        assert np.all(np.isnan(d) | (np.abs(d) <= bound.value)), f"{to_source(e)}: |∂f/∂x| above the Lipschitz bound"
+
+
+@pytest.mark.parametrize(("f", "mix"), MIXES)
+@given(data=st.data(), k=values, seed=st.integers(0, 2**32 - 1))
+@settings(max_examples=12, deadline=None)
+def test_every_stage_takes_every_mix_of_constant_and_varying_arguments(f, mix, data, k, seed):
+    args = tuple(data.draw(varying_arguments if m else constant_arguments) for m in mix)
+    e = Call(f.name, args)
+    constants = {"k": k}
+    for env, pts in (_cells(seed), _whole_box(seed)):
+        _evaluate(e, constants, pts)
+        _constant_stages(e, constants, pts)
+        _enclosure_holds(e, constants, env, pts)
+        for var in sorted(names(e) & set(VARIABLES)):
+            d = derivative(e, var)
+            _evaluate(d, constants, pts)
+            _enclosure_holds(d, constants, env, pts)
+    if not f.internal:  # sign, floor and ifpos jump: they only appear in first derivatives, never differentiated
+        env, pts = _cells(seed)
+        _mean_value_holds(e, constants, env, pts)
+    _model_stages(f, e, k)
+
+
+def test_a_step_keeps_its_guard_in_the_derivative():
+    """atan2(0, x) is a step at x = 0 (pi to the left, 0 to the right): its derivative is 0 on
+    either side, but neither the mean-value form nor the Lipschitz bound may cross the step."""
+    d = derivative(Call("atan2", (Num(0.0), Name("x"))), "x")
+    with pytest.raises(DomainError):
+        enclose(d, {"x": Interval.of(-1.0, 1.0)})
+    iv = enclose(d, {"x": Interval.of(0.5, 1.0)})
+    assert float(iv.lo) <= 0.0 <= float(iv.hi) and float(iv.hi - iv.lo) < 1e-300  # 0, rounded outward
+    bound = lipschitz_bound(model_from_text(MODEL.format(rhs="atan2(0, x - 0.5)")))
+    assert bound.value is None and "atan2 jumps" in bound.unavailable
+
+
+def test_mod_of_a_constant_by_an_input_is_enclosed():
+    """The fuzzer's x1' = x1 + mod(10, u1 + 3): a 0-d dividend and an array divisor."""
+    e = Call("mod", (Num(10.0), BinOp("+", Name("u"), Num(3.0))))
+    env, pts = _cells(1)
+    env["u"] = Interval.point(np.linspace(-1, 1, 24))
+    pts[1] = np.broadcast_to(env["u"].lo, pts[0].shape)
+    assert _enclosure_holds(e, {}, env, pts) is not None

@@ -3,7 +3,7 @@
 For every generated model or specification — built from the grammar's pieces, or a seed file with
 tokens or bytes mutated — ``parse`` (and, for a file that passes and is small, a full exhaustive run):
 
-- never exits 3, never prints a traceback or "internal error", and ends within the time limit;
+- never exits 3, never prints a traceback or "internal error", and never hangs;
 - on exit 2 prints an ``error[E...]`` code, with a ``PATH:LINE:COL`` position unless the problem is
   the file as a whole (unreadable, not UTF-8, too large);
 - quotes, after ``LINE | ``, exactly line LINE of the file split at "\\n" (a trailing "\\r" dropped).
@@ -32,7 +32,10 @@ from nnsynth_spec.formula import to_source as formula_source
 
 from .strategies import expressions, formulas
 
-LIMIT_S = 10  # wall-clock seconds per run (the contract: no run over 10 s)
+# A hang guard, not a speed check: a run that spends this much CPU time (the process's, which another
+# job on the machine does not inflate) has hung; the campaign of benchmarks/fuzz.py measures the
+# contract of 10 wall-clock seconds per run
+HANG_CPU_S = 60
 MEMORY_HEADROOM = 4 << 30  # address space a run may add: a runaway allocation fails (exit 3) instead of
 # taking the machine's memory (the campaign kills a worker at 4 GiB resident instead)
 FULL_RUN_SIZE = 2_000  # cells x inputs x (horizon + 1) up to which a passing file gets a full run
@@ -170,7 +173,7 @@ class RunTooLong(BaseException):
 
 
 def _alarm(signum, frame):
-    signal.setitimer(signal.ITIMER_REAL, 0.5)  # again, should this one land in a finalizer and be lost
+    signal.setitimer(signal.ITIMER_PROF, 0.5)  # again, should this one land in a finalizer and be lost
     raise RunTooLong
 
 
@@ -183,20 +186,20 @@ def _lines(data: bytes) -> list[str] | None:
 
 
 def check(argv: list[str], files: dict[str, bytes]) -> int:
-    """Run nnsynth-check in-process under the time limit; assert the contract; return the exit code."""
+    """Run nnsynth-check in-process under the hang guard; assert the contract; return the exit code."""
     out, err = io.StringIO(), io.StringIO()
     soft, hard = resource.getrlimit(resource.RLIMIT_AS)
     cap = _address_space() + MEMORY_HEADROOM
     resource.setrlimit(resource.RLIMIT_AS, (cap if hard == resource.RLIM_INFINITY else min(cap, hard), hard))
-    previous = signal.signal(signal.SIGALRM, _alarm)
-    signal.setitimer(signal.ITIMER_REAL, LIMIT_S)
+    previous = signal.signal(signal.SIGPROF, _alarm)
+    signal.setitimer(signal.ITIMER_PROF, HANG_CPU_S)
     try:
         rc = main(argv, out=out, err=err)
     except RunTooLong:
-        pytest.fail(f"over {LIMIT_S} s: nnsynth-check {' '.join(argv)}\n{_show(files)}")
+        pytest.fail(f"hung (over {HANG_CPU_S} s of CPU time): nnsynth-check {' '.join(argv)}\n{_show(files)}")
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
+        signal.setitimer(signal.ITIMER_PROF, 0)
+        signal.signal(signal.SIGPROF, previous)
         resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
     text = err.getvalue()
     context = f"nnsynth-check {' '.join(argv)} exited {rc}\n--- stderr ---\n{text[:3000]}\n{_show(files)}"
@@ -527,3 +530,46 @@ def _check_text(printed: str, files: dict[str, bytes]) -> None:
     finally:
         globals()["main"] = original
     assert cli.main is not fake
+
+
+# ---------------------------------------------------------------------------------------------
+# Valid pairs: benchmarks/fuzz.py --valid generates tiny valid models and specs and runs each end to
+# end (the run, then verify on its certificate). Three of them here, through the campaign's own
+# oracle, so that the generator stays importable and its pairs valid.
+
+VALID_PAIRS = [(3, 2), (3, 3), (3, 11)]  # (seed, case): guided; exhaustive, a constrained cost, mod; auto, robust
+
+
+def _campaign():
+    import importlib.util
+    import sys
+
+    name = "nnsynth_fuzz_campaign"
+    if name not in sys.modules:
+        path = Path(__file__).resolve().parent.parent / "benchmarks" / "fuzz.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # before it runs: its dataclasses look their module up
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+@pytest.mark.parametrize(("seed", "index"), VALID_PAIRS)
+def test_valid_pair_end_to_end(tmp_path, seed, index):
+    fuzz = _campaign()
+    case = fuzz.make_valid_case(seed, index)
+    assert case == fuzz.make_valid_case(seed, index)  # deterministic in (seed, index)
+    files = {"case.nnm": case.model, "case.ltl": case.spec}
+    previous = signal.signal(signal.SIGPROF, _alarm)
+    signal.setitimer(signal.ITIMER_PROF, HANG_CPU_S)
+    try:
+        run = fuzz.run_valid_pair(case, tmp_path)
+    except RunTooLong:
+        pytest.fail(f"hung (over {HANG_CPU_S} s of CPU time): valid case {index} of seed {seed}\n{_show(files)}")
+    finally:
+        signal.setitimer(signal.ITIMER_PROF, 0)
+        signal.signal(signal.SIGPROF, previous)
+    shown = (f"valid case {index} of seed {seed} ({case.label}), options {case.options}: exit {run.rc}, verify exit "
+             f"{run.extra.get('verify_rc')}\n--- stderr ---\n{run.err[-3000:]}\n{_show(files)}")
+    _require(not run.problems, f"{run.problems}\n{shown}")
+    _require(run.rc in (0, 1) and run.extra.get("verify_rc") == run.rc, f"the pair did not run end to end\n{shown}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import re
 
 from .conftest import ROOT
@@ -102,15 +103,38 @@ def test_no_long_function_in_the_core_without_a_reason():
     assert offenders == [], "split these, or say in the docstring why not ('Long: ...')"
 
 
+# the optional extras (pyproject.toml): `make test` installs none but Ray, and a user may have none
+OPTIONAL = {"stormpy", "ray"}
+
+
+def _top_level_imports(tree):
+    for node in tree.body:
+        if isinstance(node, ast.Import):
+            yield from (alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.module.split(".")[0]
+
+
 def test_every_benchmark_script_imports(monkeypatch):
-    """The scripts the docs quote still import what they use (one once imported a removed name)."""
+    """The scripts the docs quote still import what they use (one once imported a removed name), in
+    the environment the README's `make test` makes; and none imports an optional extra at module
+    level (benchmarks/storm.py once did: the import failed wherever stormpy was not installed), which
+    this checks by reading the source, so also where the extra is installed."""
     import runpy
     import sys
 
     for path in sorted((ROOT / "benchmarks").glob("*.py")):
+        extras = OPTIONAL & set(_top_level_imports(ast.parse(path.read_text(encoding="utf-8"))))
+        assert not extras, f"{path.name} imports {sorted(extras)} at module level: import it where it is used"
         monkeypatch.setattr(sys, "argv", [str(path)])
         namespace = runpy.run_path(str(path), run_name="benchmark_import_check")  # main() is not called
         assert namespace, path.name
+
+
+def test_the_package_imports_no_optional_extra_at_module_level():
+    offenders = [f"{path.name}: {sorted(extras)}" for path in sorted(PACKAGE.rglob("*.py"))
+                 if (extras := OPTIONAL & set(_top_level_imports(ast.parse(path.read_text(encoding="utf-8")))))]
+    assert offenders == []
 
 
 def test_one_reader_of_certificates():

@@ -11,7 +11,6 @@ import io
 import json
 import subprocess
 import sys
-import time
 import tracemalloc
 
 import numpy as np
@@ -22,6 +21,7 @@ from nnsynth_spec.cli import main
 from nnsynth_spec.diagnostics import ResourceError
 
 from .conftest import ROOT
+from .counting import calls
 
 
 @pytest.fixture(autouse=True)
@@ -69,19 +69,18 @@ def write(tmp_path, model=None, spec=None):
     return m, s
 
 
-def refused(*args, code, within=1.0, most_bytes=64 << 20, trace=True):
-    """Run in-process; assert exit 2 with ``code`` within ``within`` seconds, and that the largest
-    allocation (tracemalloc: numpy's and Python's) stayed small. Returns stderr. tracemalloc is
-    measured in a second run (``trace``), since tracing slows Python code down many times."""
-    t0 = time.perf_counter()
+def refused(*args, code, most_calls=100_000, most_bytes=64 << 20, trace=True):
+    """Run in-process; assert exit 2 with ``code``, and that the refusal came before any work: a second
+    run makes fewer than ``most_calls`` function calls (the defects ran for minutes), and a
+    third allocates less than ``most_bytes`` at its peak (tracemalloc: numpy's and Python's; measured
+    apart, since tracing slows Python code down many times; ``trace`` False skips it). Returns stderr."""
     status, out, err = run(*args)
-    seconds = time.perf_counter() - t0
     assert status == 2, err
     assert f"error[{code}]" in err, err
     assert "internal error" not in err and "Traceback" not in err
-    # ``within`` is what it takes on an idle machine; the defects took minutes, so a loaded CI machine
-    # gets a factor of 4 (tests assert a refusal before any work, not a speed)
-    assert seconds < 4 * within, f"refused after {seconds:.2f} s"
+    again, work = calls(run, *args)
+    assert again[0] == 2
+    assert work < most_calls, f"{work:,} calls before refusing"
     if not trace:
         return err
     tracemalloc.start()
@@ -101,12 +100,12 @@ def refused(*args, code, within=1.0, most_bytes=64 << 20, trace=True):
 
 def test_a_grid_of_1e8_cells_is_refused_at_once(tmp_path):
     m, s = write(tmp_path, model_text(states=(("x", 0, 10000, 10000), ("y", 0, 10000, 10000))))
-    err = refused(m, s, "--exhaustive", "--max-memory", "64M", code="E605", within=0.5)
+    err = refused(m, s, "--exhaustive", "--max-memory", "64M", code="E605")
     assert "m.nnm:2:" in err and "^" in err  # the larger state's grid, quoted with a caret
     assert "needs about" in err and "memory budget is 64.0 MiB" in err and "--max-memory" in err
     assert "100,000,000" in err  # the hint names the grid's size
     # the default budget (half of the available memory) refuses it just as fast: 1e8 cells need ~18 GiB
-    err = refused(m, s, "--exhaustive", code="E605", within=0.5)
+    err = refused(m, s, "--exhaustive", code="E605")
 
 
 def test_the_default_budget_respects_ulimit():
@@ -120,31 +119,31 @@ def test_the_default_budget_respects_ulimit():
 def test_horizon_of_a_million_steps_is_refused_at_once(tmp_path):
     m, s = write(tmp_path, model_text(states=(("x", 0, 400, 400),)),
                  spec_text("F goal", horizon=1_000_000))
-    err = refused(m, s, "--exhaustive", code="E603", within=0.5)
+    err = refused(m, s, "--exhaustive", code="E603")
     assert "s.ltl:2:9:" in err and "1,000,000" in err and "10,000" in err
 
 
 def test_a_horizon_within_the_cap_is_still_estimated(tmp_path):
     m, s = write(tmp_path, model_text(states=(("x", 0, 400, 400),)), spec_text("F goal", horizon=10_000))
-    err = refused(m, s, "--exhaustive", "--max-memory", "64M", code="E605", within=1.5)
+    err = refused(m, s, "--exhaustive", "--max-memory", "64M", code="E605")
     assert "value arrays" in err and "shorter horizon" in err
 
 
 def test_four_million_cells_with_a_small_budget_are_refused_at_once(tmp_path):
     m, s = write(tmp_path, model_text(states=(("x", 0, 2000, 2000), ("y", 0, 2000, 2000))))
-    err = refused(m, s, "--exhaustive", "--max-memory", "64M", code="E605", within=0.5)
+    err = refused(m, s, "--exhaustive", "--max-memory", "64M", code="E605")
     assert "4,000,000" in err
 
 
 def test_a_billion_monte_carlo_trajectories_are_refused(tmp_path):
     m, s = write(tmp_path)
-    err = refused(m, s, "--mc", "1000000000", code="E606", within=0.5)
+    err = refused(m, s, "--mc", "1000000000", code="E606")
     assert "1,000,000,000" in err and "--mc" in err
 
 
 def test_a_refinement_of_1000_is_refused(tmp_path):
     m, s = write(tmp_path)
-    err = refused(m, s, "--refine", "1000", code="E607", within=0.5)
+    err = refused(m, s, "--refine", "1000", code="E607")
     assert "--refine 64" in err
 
 
@@ -165,31 +164,34 @@ def test_a_certificate_asking_too_much_is_refused_by_verify(certificate, tmp_pat
     data[section][key] = value
     edited = certificate.parent / f"edited-{key}.json"
     edited.write_text(json.dumps(data, indent=2) + "\n")
-    err = refused("verify", edited, code=code, within=1.0)
-    line = next(i for i, t in enumerate(edited.read_text().splitlines(), 1) if f'"{key}":' in t)
+    err = refused("verify", edited, code=code)
+    lines = edited.read_text().splitlines()
+    opened = next(i for i, t in enumerate(lines) if f'"{section}":' in t)  # the section's, not an earlier key's
+    line = next(i for i, t in enumerate(lines[opened:], opened + 1) if f'"{key}":' in t)
     assert f"{edited}:{line}:" in err  # the key's position in the certificate
 
 
 def test_a_formula_whose_automaton_is_too_large_is_refused(tmp_path):
     m, s = write(tmp_path, spec=spec_text("F[0,5000] (goal & F[0,5000] !goal)"))
-    # (its allocations are the automaton's states, bounded by the cap: not traced, which is slow)
-    err = refused(m, s, "--exhaustive", code="E604", within=2.0, trace=False)
+    # its work and allocations are the automaton's states up to the cap (7.1 million calls measured;
+    # not traced, which is slow)
+    err = refused(m, s, "--exhaustive", code="E604", most_calls=15_000_000, trace=False)
     assert "s.ltl:2:9:" in err and "too large to build" in err
     # the automaton command refuses it the same way
-    refused("automaton", s, "--model", m, code="E604", within=2.0, trace=False)
+    refused("automaton", s, "--model", m, code="E604", most_calls=15_000_000, trace=False)
 
 
 def test_too_many_regions_in_one_obligation_are_refused_before_their_letters_exist(tmp_path):
     regions = tuple(f"r{i} = x in [{i % 4}, {i % 4 + 1}]" for i in range(17))
     m, s = write(tmp_path, spec=spec_text(" & ".join(f"r{i}" for i in range(17)), horizon=1, regions=regions))
-    err = refused("automaton", s, "--model", m, code="E604", within=1.0)
+    err = refused("automaton", s, "--model", m, code="E604")
     assert "transitions" in err
 
 
 def test_a_product_with_too_many_live_pairs_is_refused(tmp_path):
     m, s = write(tmp_path, model_text(states=(("x", 0, 4, 4),)),
                  spec_text("G (goal -> F[0,400] !goal)", horizon=10_000))
-    refused(m, s, "--exhaustive", code="E604", within=1.5)
+    refused(m, s, "--exhaustive", code="E604", most_calls=500_000)  # 185 000 measured: the product's layers
 
 
 @pytest.mark.parametrize("command", ["parse", "automaton", "export", "run"])
@@ -198,20 +200,20 @@ def test_a_subnormal_step_is_refused_by_every_command(tmp_path, command):
                            "dynamics { x' = x + u }\nnoise gaussian std 0.5\n")
     args = {"parse": ["parse", m], "automaton": ["automaton", s, "--model", m],
             "export": ["export", m, s, "-o", tmp_path / "x.drn"], "run": [m, s]}[command]
-    err = refused(*args, code="E107", within=1.0)
+    err = refused(*args, code="E107")
     assert "m.nnm:2:" in err
 
 
 def test_parse_refuses_a_grid_over_the_cell_cap(tmp_path):
     m, _ = write(tmp_path, model_text(states=(("x", 0, 1, 1_000_000), ("y", 0, 1, 1_000_000))))
-    err = refused("parse", m, code="E601", within=0.5)
+    err = refused("parse", m, code="E601")
     assert "m.nnm:2:" in err and "1,000,000,000,000 cells" in err
 
 
 def test_an_export_with_too_many_transitions_is_refused(tmp_path):
     m, s = write(tmp_path, model_text(states=(("x", 0, 400, 400),), inputs=(("u", -1, 1, 10_000), ("w", -1, 1, 1_000))),
                  spec_text("F[0,16] goal"))
-    err = refused("export", m, s, "-o", tmp_path / "x.drn", code="E608", within=1.0)
+    err = refused("export", m, s, "-o", tmp_path / "x.drn", code="E608")
     assert "transitions" in err and not (tmp_path / "x.drn").exists()
 
 
@@ -454,12 +456,18 @@ def test_minimisation_equals_moores_refinement(monkeypatch):
 
 
 def test_long_bounded_operators_build_in_linear_time():
+    """a U[0,n] b has n + 3 states; building it from n to 2n doubles the work (calls made), where the
+    quadratic construction it replaced made four times as many."""
     from nnsynth_spec import formula as L
     from nnsynth_spec.automaton import Automaton
 
-    t0 = time.perf_counter()
-    a = Automaton(L.Until(L.Not(L.Atom("b")), L.Atom("a"), L.Bounds(0, 5000)), ["a", "b"])
-    assert len(a) == 5003 and time.perf_counter() - t0 < 2.0
+    def build(n):
+        return calls(Automaton, L.Until(L.Not(L.Atom("b")), L.Atom("a"), L.Bounds(0, n)), ["a", "b"])
+
+    build(10)  # the formula caches of the shared sub-formulas, warm for both
+    (small, work), (large, work_twice) = build(1000), build(2000)
+    assert (len(small), len(large)) == (1003, 2003)
+    assert work_twice < 2.5 * work, (work, work_twice)
 
 
 def test_sizes_read_well():

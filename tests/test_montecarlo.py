@@ -114,3 +114,73 @@ def test_an_init_that_rejection_sampling_cannot_reach_is_a_clear_error():
         initial_states(model, spec, UniformGrid.of(model), ab.init_mask, 200, np.random.default_rng(0))
     assert info.value.code == "E610" and "--mc 0" in (info.value.hint or "")
     assert info.value.span is not None and info.value.span.line == 3
+
+
+# cost 1 a step. From [0, 1] the input 1 jumps into the goal [2, 4], but x_1 falls short of 2 with
+# probability ~4e-4 and that run pays a second step: the expected cost, and so the enclosure's J_lo,
+# lies above 1, while a sample of 200 runs all paying 1 (standard error 0) is the common case
+RARE = ("model rare\nstate x in [0, 4] step 1\ninput u in [0, 1] step 1\ndynamics { x' = 0.1 * x + 3 * u }\n"
+        "noise gaussian std 0.3\ncost 1\n")
+RARE_SPEC = ("region goal = x in [2, 4]\nregion start = x in [0, 1]\ninit start\nrequire F[0,3] goal\n"
+             "probability >= 0.5\n")
+
+
+def _rare():
+    from nnsynth_spec.cost import cost_to_go
+    from nnsynth_spec.product_abstraction import build_abstraction
+
+    model = model_from_text(RARE)
+    spec = spec_from_text(RARE_SPEC, model)
+    ab, r = build_abstraction(model, spec), synthesize(model, spec)
+    enc = cost_to_go(ab, r.controller, "interval")
+    return model, spec, ab, r, (enc.j_lo, enc.j_hi)
+
+
+def test_runs_that_all_pay_the_same_are_no_evidence_against_the_enclosure():
+    """Before, the zero-width normal interval [1, 1] outside [J_lo, J_hi] ~ [1.0001, 1.003] raised "the
+    enclosure is wrong" (exit 3 on a valid model). A constant far outside still raises."""
+    model, spec, ab, r, j = _rare()
+    args = (model, spec, ab.automaton, ab.product.layers, r.controller, ab.init_mask)
+    for seed in (1, 2, 3):
+        mc = simulate(*args, samples=200, seed=seed, j_bounds=j)
+        assert mc.cost is not None and mc.cost.mean == 1.0 == mc.cost.ci_low == mc.cost.ci_high
+        assert 1.0 < mc.cost.j_lo_sample_mean <= mc.cost.j_hi_sample_mean < 1.01
+    with pytest.raises(MonteCarloInconsistent, match="outside the sound enclosure"):
+        simulate(*args, samples=200, seed=1, j_bounds=(j[0] + 1, j[1] + 1))
+
+
+def test_the_alarm_slack_is_the_empirical_bernstein_bound():
+    from nnsynth_spec.montecarlo import Batch, _cost_alarm_slack, _cost_estimate, run_cost_width
+
+    assert run_cost_width(model_from_text(RARE), 3) == 3.0  # every run pays 0 .. 3
+    log_term = np.log(4e6)
+    assert _cost_alarm_slack(200, 0.0, 3.0) == pytest.approx(7 * 3 * log_term / (3 * 199))
+    assert _cost_alarm_slack(10_000, 2.0, 0.0) == pytest.approx(np.sqrt(2 * 4 * log_term / 10_000))
+    assert _cost_alarm_slack(1, 0.0, 0.0) == np.inf  # one run says nothing
+    # 200 runs that each paid 3: J's mean 0.4 above is no evidence; 0.6 above is (the slack is 0.535)
+    for above, wrong in ((0.4, False), (0.6, True)):
+        batch = Batch(200, 200, None, 600.0, 1800.0, (200 * (3 + above), 200 * (3.1 + above)))
+        if wrong:
+            with pytest.raises(MonteCarloInconsistent):
+                _cost_estimate([batch], 3.0)
+        else:
+            assert _cost_estimate([batch], 3.0).mean == 3.0
+    # a cost that cannot vary (width 0: c = 0, or H = 0) is held to rounding
+    with pytest.raises(MonteCarloInconsistent):
+        _cost_estimate([Batch(200, 200, None, 0.0, 0.0, (200e-6, 400e-6))], 0.0)
+    assert _cost_estimate([Batch(200, 200, None, 0.0, 0.0, (0.0, 0.0))], 0.0).mean == 0.0
+
+
+def test_a_run_whose_sampled_costs_are_all_equal_certifies_and_verifies(tmp_path):
+    import io
+
+    from nnsynth_spec.cli import main
+
+    (tmp_path / "rare.nnm").write_text(RARE)
+    (tmp_path / "rare.ltl").write_text(RARE_SPEC)
+    out, err = io.StringIO(), io.StringIO()
+    code = main([str(tmp_path / "rare.nnm"), str(tmp_path / "rare.ltl"), "--mc", "200", "--mc-seed", "1",
+                 "-o", str(tmp_path / "out"), "--no-report", "-q"], out=out, err=err)
+    assert code == 0, err.getvalue()
+    code = main(["verify", str(tmp_path / "out" / "certificate.json")], out=out, err=err)
+    assert code == 0, err.getvalue()

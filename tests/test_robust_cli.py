@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from nnsynth_spec import load_model, load_spec
+from nnsynth_spec import cli, load_model, load_spec
 from nnsynth_spec.cli import main
 from nnsynth_spec.engine import synthesize
 
@@ -32,10 +32,21 @@ def toy(tmp_path, monkeypatch):
 
 
 def _run(argv):
+    """Exit code, standard output and error, and how often the synthesis was started."""
     out, err = io.StringIO(), io.StringIO()
-    t0 = time.perf_counter()
-    code = main([str(a) for a in argv], out=out, err=err)
-    return code, out.getvalue(), err.getvalue(), time.perf_counter() - t0
+    started = []
+    real = cli._synthesise
+
+    def counted(*args, **kwargs):
+        started.append(args)
+        return real(*args, **kwargs)
+
+    cli._synthesise = counted
+    try:
+        code = main([str(a) for a in argv], out=out, err=err)
+    finally:
+        cli._synthesise = real
+    return code, out.getvalue(), err.getvalue(), len(started)
 
 
 @pytest.mark.parametrize("option", [
@@ -44,16 +55,16 @@ def _run(argv):
     "--max-memory=1e30T", "--seed=-1", "--mc=-5", "--refine=0", "--mc-seed=99999999999999999999999",
 ])
 def test_bad_option_values_are_usage_errors_before_any_work(toy, option):
-    code, _, err, seconds = _run([*toy, "--exhaustive", option, "--out", "o"])
+    code, _, err, started = _run([*toy, "--exhaustive", option, "--out", "o"])
     assert code == 2 and "Traceback" not in err and "internal error" not in err
-    assert option.split("=")[0] in err and seconds < 1.0
+    assert option.split("=")[0] in err and started == 0
 
 
 def test_an_out_that_is_a_file_is_refused_before_the_synthesis(toy, tmp_path):
     (tmp_path / "taken").write_text("x")
     for out in ("taken", "taken/sub"):
-        code, _, err, seconds = _run([*toy, "--exhaustive", "--out", out])
-        assert code == 2 and "E010" in err and "is a file" in err and seconds < 1.0
+        code, _, err, started = _run([*toy, "--exhaustive", "--out", out])
+        assert code == 2 and "E010" in err and "is a file" in err and started == 0
     code, _, err, _ = _run([*toy, "--exhaustive", "--out", "/proc/nnsynth-cannot-write-here"])
     assert code == 2 and "E010" in err and "cannot be written" in err
     code, _, err, _ = _run([*toy, "--exhaustive", "--out", "o", "--junit", str(tmp_path)])
@@ -79,8 +90,8 @@ def test_a_margin_that_cannot_be_computed_is_unavailable_and_the_run_goes_on(tmp
     monkeypatch.chdir(tmp_path)
     (tmp_path / "tank.nnm").write_text(SQRT_MODEL)
     (tmp_path / "ok.ltl").write_text(SQRT_SPEC)
-    code, out, err, _ = _run(["tank.nnm", "ok.ltl", "--exhaustive", "--mc", "200", "--json", "--no-report"])
-    assert code in (0, 1), err
+    code, out, err, started = _run(["tank.nnm", "ok.ltl", "--exhaustive", "--mc", "200", "--json", "--no-report"])
+    assert code in (0, 1) and started == 1, err  # (what the refusals above count: one synthesis here)
     m = json.loads(out)["margin"]
     assert m["value"] is None and m["lipschitz_f"] is None and not m["holds"] and not m["sound"]
     assert "unavailable" in m["reason"] and "h1" in m["lipschitz_unavailable"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import io
 import re
-import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +20,10 @@ from hypothesis import strategies as st
 from nnsynth_spec import Diagnostic, load_model, model_from_text, spec_from_text
 from nnsynth_spec.cli import main
 from nnsynth_spec.datafile import read_columns
-from nnsynth_spec.diagnostics import MAX_FILE_BYTES, MAX_REPORTED, InputFileError, Source, split_lines
+from nnsynth_spec.diagnostics import MAX_FILE_BYTES, MAX_REPORTED, InputFileError, Source, printable, split_lines
 from nnsynth_spec.syntax import MAX_COUNT, MAX_NESTING
+
+from .counting import calls
 
 MODEL = """model plant
 state x1 in [-10, 10] step 1
@@ -40,11 +42,11 @@ probability >= 0.5
 LOCATION = re.compile(r"^(.*):(\d+):(\d+): error\[(E\d{3})\]: ")
 
 
-def _run(args: list[str]) -> tuple[int, str, float]:
+def _run(args: list[str]) -> tuple[int, str, int]:
+    """Exit code, standard error and the work done (function calls made, :mod:`tests.counting`)."""
     out, err = io.StringIO(), io.StringIO()
-    t0 = time.perf_counter()
-    rc = main(args, out=out, err=err)
-    return rc, err.getvalue(), time.perf_counter() - t0
+    rc, work = calls(main, args, out=out, err=err)
+    return rc, err.getvalue(), work
 
 
 def _write(path: Path, text: str) -> Path:
@@ -53,24 +55,26 @@ def _write(path: Path, text: str) -> Path:
 
 
 def _expect(tmp_path: Path, code: str, line: int, col: int, *, model: str = MODEL, spec: str | None = None,
-            seconds: float = 2.0) -> str:
+            most_calls: int = 1_000_000) -> str:
     """Parse the model (or the spec against the model) with the CLI: exit 2, ``code`` at line:col,
-    the quoted line is that line of the file split at "\\n", and the caret stands under col."""
+    the quoted line is that line of the file split at "\\n" with its control characters escaped (tabs
+    kept: docs/language.md, "Diagnostics"), and the caret stands under col in it; the run
+    made fewer than ``most_calls`` function calls (no runaway work before the refusal)."""
     m = _write(tmp_path / "m.nnm", model)
     target, args = m, ["parse", str(m)]
     if spec is not None:
         target = _write(tmp_path / "s.ltl", spec)
         args = ["parse", str(target), "--model", str(m)]
-    rc, err, dt = _run(args)
+    rc, err, work = _run(args)
     assert rc == 2, err
     assert "Traceback" not in err and "internal error" not in err
-    assert dt < seconds, f"{dt:.2f} s"
-    lines = err.split("\n")  # "\n" only: a quoted line may hold \x1c or \x85
+    assert work < most_calls, f"{work:,} calls"
+    lines = err.split("\n")  # "\n" only: a quoted line may hold \x1c or \x85 (escaped, but split to be sure)
     assert lines[0].startswith(f"{target}:{line}:{col}: error[{code}]: "), err
-    quoted = split_lines(target.read_text(encoding="utf-8-sig"))[line - 1]
-    assert lines[1] == f"{line:>5} | {quoted}", err
+    raw = split_lines(target.read_text(encoding="utf-8-sig"))[line - 1]
+    assert lines[1] == f"{line:>5} | {printable(raw, keep=chr(9))}", err
     gutter = lines[2].index("| ") + 2
-    assert lines[2].index("^") - gutter == col - 1, err
+    assert lines[2].index("^") - gutter == len(printable(raw[:col - 1], keep=chr(9))), err
     return err
 
 
@@ -166,7 +170,7 @@ def test_a_long_sum_is_e106_at_the_start_of_the_sum(tmp_path):
 
 def test_fifty_thousand_terms_fail_fast(tmp_path):
     model = MODEL.replace("x1' = x1 + u1", "x1' = " + " + ".join(["u1"] * 60_000))
-    _expect(tmp_path, "E106", 6, 9, model=model, seconds=1.0)
+    _expect(tmp_path, "E106", 6, 9, model=model, most_calls=1_000_000)
 
 
 def test_ten_thousand_minus_signs_are_e106_at_the_crossing_minus(tmp_path):
@@ -199,18 +203,31 @@ def test_nesting_across_lines_points_at_the_operator_not_a_comment(tmp_path):
 
 def test_a_file_over_the_size_cap_is_refused_unread(tmp_path):
     m = tmp_path / "big.nnm"
-    m.write_bytes(MODEL.encode() + b"#" * MAX_FILE_BYTES)
-    rc, err, dt = _run(["parse", str(m)])
+    with m.open("wb") as fh:  # 8 GiB, sparse: reading it whole would allocate all of it
+        fh.write(MODEL.encode())
+        fh.truncate(8 << 30)
+    tracemalloc.start()
+    try:
+        rc, err, _ = _run(["parse", str(m)])
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
     assert rc == 2 and err.startswith(f"error[E008]: {m} is larger than 1 MiB"), err
-    assert dt < 1.0
+    assert peak < 2 * MAX_FILE_BYTES + (1 << 20), f"{peak:,} bytes allocated"  # the cap and one byte were read
 
 
 def test_thousands_of_problems_on_one_long_line_report_the_first_fifty(tmp_path):
-    constraints = " & ".join(f"y{i} in [0, 1]" for i in range(5000))
-    spec = SPEC.replace("x1 in [5, 7] & x2 in [5, 7]", constraints)
-    err = _expect(tmp_path, "E303", 1, 15, spec=spec)
-    assert err.count("error[E303]") == MAX_REPORTED
-    assert err.rstrip().endswith(f"... and {5000 - MAX_REPORTED} more problems, not shown: fix these first")
+    """Only the first fifty are shown, and the work grows linearly with the problems: twice as many
+    cost at most 2.5 times the calls (each problem quoting the whole long line cost four times)."""
+    work = {}
+    for n in (2500, 5000):
+        constraints = " & ".join(f"y{i} in [0, 1]" for i in range(n))
+        spec = SPEC.replace("x1 in [5, 7] & x2 in [5, 7]", constraints)
+        err = _expect(tmp_path, "E303", 1, 15, spec=spec, most_calls=2_000 * n)
+        assert err.count("error[E303]") == MAX_REPORTED
+        assert err.rstrip().endswith(f"... and {n - MAX_REPORTED} more problems, not shown: fix these first")
+        work[n] = _run(["parse", str(tmp_path / "s.ltl"), "--model", str(tmp_path / "m.nnm")])[2]
+    assert work[5000] < 2.5 * work[2500], work
 
 
 def _deep(shape: str, depth: int) -> str:
@@ -332,7 +349,7 @@ def test_every_quoted_line_is_the_line_split_at_newline(data):
         rendered = d.render_one().split("\n")
         quoted = lines[d.line - 1]
         if quoted:
-            assert rendered[1] == f"{d.line:>5} | {quoted}", (text, d.render())
+            assert rendered[1] == f"{d.line:>5} | {printable(quoted, keep=chr(9))}", (text, d.render())
         assert 1 <= d.column <= len(quoted) + 1, (text, d.render())
         if d.code == "E100":  # the unexpected character is where the position says
             assert repr(quoted[d.column - 1]) in d.message, (text, d.render())

@@ -15,12 +15,12 @@ DATA = ROOT / "tests" / "data"
 
 HEAVY = ("torch", "scipy", "matplotlib", "rich", "networkx")
 PROBE = """
-import io, json, sys, time
-t0 = time.perf_counter()
+import io, json, sys
+before = set(sys.modules)
 import nnsynth_spec.cli
-imported = time.perf_counter() - t0
+imported = len(set(sys.modules) - before)
 code = nnsynth_spec.cli.main(sys.argv[1:], out=io.StringIO(), err=io.StringIO())
-print(json.dumps({"code": code, "import_seconds": imported, "seconds": time.perf_counter() - t0,
+print(json.dumps({"code": code, "imported_modules": imported,
                   "heavy": [m for m in %r if m in sys.modules]}))
 """ % (HEAVY,)
 
@@ -48,19 +48,24 @@ def test_quick_answers_load_no_heavy_module(argv, code):
 
 
 def test_the_cli_module_imports_quickly_without_torch():
-    """Measured here (2 cores): about 0.3 s, against 2-3 s once torch loads. The bound is loose, for
-    shared CI machines; what it guards is the heavy imports coming back."""
-    got = min((_probe("--version") for _ in range(3)), key=lambda g: g["import_seconds"])
-    assert got["heavy"] == [] and got["import_seconds"] < 1.5, got
+    """The import's work, counted in modules: about 200 here (numpy, lark and the standard library's),
+    against more than a thousand once torch loads (about 0.3 s against 2-3 s on 2 cores). What it
+    guards is the heavy imports coming back, whatever the machine's load."""
+    got = _probe("--version")
+    assert got["heavy"] == [] and got["imported_modules"] < 400, got
 
 
 def test_a_run_without_workers_imports_no_ray(tmp_path):
     """--workers and --ray are the only ways in: a whole run (synthesis, bound, certificate) without
     them never imports Ray."""
+    from .test_certificate import SPEC
+    from .test_engine import PLANE
+
     probe = PROBE.replace("%r" % (HEAVY,), "('ray',)")
-    folder = MODELS / "double-integrator"
-    model, spec = folder / "double-integrator.nnm", folder / "reach-avoid.ltl"
-    done = subprocess.run([sys.executable, "-c", probe, str(model), str(spec), "--mc", "0", "--no-report",
-                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
+    model, spec = tmp_path / "plane.nnm", tmp_path / "reach.ltl"  # a small model: what is imported counts
+    model.write_text(PLANE.format(cutoff="cutoff probability 0.01"))
+    spec.write_text(SPEC.format(p=0.2))
+    done = subprocess.run([sys.executable, "-c", probe, str(model), str(spec), "--mc", "50",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=600)
     got = json.loads(done.stdout.splitlines()[-1])
     assert got["code"] in (0, 1) and got["heavy"] == [], got

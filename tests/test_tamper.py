@@ -7,6 +7,7 @@ import copy
 import io
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -99,6 +100,7 @@ def _mutated(value):
 
 
 def _is_provenance(path: str) -> bool:
+    path = re.sub(r"\[\d+\]", "[*]", path)  # PROVENANCE names a key of every list item as [*]
     return any(path == p or path.startswith(p + ".") or path.startswith(p + "[") for p in PROVENANCE)
 
 
@@ -349,4 +351,164 @@ def test_malformed_certificates_are_located_errors(certificates, monkeypatch, ed
             assert main(command, out=io.StringIO(), err=err) == 2, command
             assert "error[E5" in err.getvalue()
     finally:
+        path.write_text(original)
+
+
+# ---------------------------------------------------------------------------------------------
+# Nothing a verdict rests on is taken from the certificate
+
+
+def _rewrite_controller(path, **edits):
+    """controller.npz with arrays replaced, and the certificate's digest of it updated (as a forger
+    would)."""
+    ctrl = path.parent / CONTROLLER_FILE
+    with np.load(ctrl) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(edits)
+    with open(ctrl, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    data = json.loads(path.read_text())
+    data["files"]["controller"]["sha256"] = sha256(ctrl)
+    path.write_text(json.dumps(data, indent=2))
+
+
+# one number of each kind a verdict rests on (the field walk above edits every one of them grossly)
+VERDICT_NUMBERS = ["v_avg", "interval.v_lo_avg", "margin.value", "monte_carlo.ci_low",
+                   "synthesis.refinement.tried[0].v_lo"]
+
+
+def test_a_verdict_number_edited_by_one_ulp_is_rejected(certificates, monkeypatch):
+    """The smallest edit there is (the next float) of a number a verdict rests on, in certificate.json
+    or in one cell of controller.npz, fails its check: verify recomputes each with the same
+    arithmetic, bit for bit."""
+    path = certificates["exhaustive"]
+    monkeypatch.chdir(path.parent.parent)
+    original, ctrl = path.read_text(), (path.parent / CONTROLLER_FILE).read_bytes()
+    data = json.loads(original)
+    try:
+        for leaf in VERDICT_NUMBERS:
+            value = dict(_leaves(data))[leaf]
+            assert isinstance(value, float), (leaf, value)
+            edited = copy.deepcopy(data)
+            _set(edited, leaf, float(np.nextafter(value, np.inf)))
+            path.write_text(json.dumps(edited))
+            assert _outcome(path)[0] == "rejected", f"{leaf} moved by one ulp was accepted"
+        for array in ("v_lo", "v_init"):
+            path.write_text(original)
+            with np.load(path.parent / CONTROLLER_FILE) as z:
+                values = z[array].copy()
+            cell = int(np.flatnonzero((values > 0) & (values < 1))[0])
+            values.flat[cell] = np.nextafter(values.flat[cell], 1.0)
+            _rewrite_controller(path, **{array: values})
+            assert _outcome(path)[0] == "rejected", f"controller.npz's {array} moved by one ulp was accepted"
+            (path.parent / CONTROLLER_FILE).write_bytes(ctrl)
+    finally:
+        path.write_text(original)
+        (path.parent / CONTROLLER_FILE).write_bytes(ctrl)
+
+
+def test_a_bound_a_hair_below_p_is_not_certified_by_raising_every_stored_v_lo(tmp_path, monkeypatch):
+    """The forgery of the campaign: an honest V_lo avg 5e-13 below p, every stored V_lo raised by
+    9e-13 (controller.npz, the interval section, the refinement, the verdict): verify re-derives the
+    bound, and its verdict is its own."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "probe").mkdir()
+    probe = json.loads(_toy(tmp_path / "probe", mode="exhaustive").read_text())
+    p = probe["interval"]["v_lo_avg"] + 5e-13
+    path = _toy(tmp_path, mode="exhaustive", p=p)
+    data = json.loads(path.read_text())
+    assert not data["certified"] and data["interval"]["v_lo_avg"] < p
+    with np.load(path.parent / CONTROLLER_FILE) as z:
+        v_lo = z["v_lo"] + 9e-13
+    _rewrite_controller(path, v_lo=v_lo)
+    data = json.loads(path.read_text())
+    for key in ("v_lo_avg", "v_lo_min"):
+        data["interval"][key] += 9e-13
+    data["synthesis"]["refinement"]["tried"][-1]["v_lo"] += 9e-13
+    data["interval"]["holds"] = data["certified"] = True
+    data["verdict"] = "certified"
+    path.write_text(json.dumps(data, indent=2))
+    result = verify(path)
+    assert not result.ok and result.certified is False
+    assert {"interval values", "interval"} <= {c.name for c in result.failures}
+
+
+def test_the_refinements_stop_reason_is_checked(certificates, monkeypatch):
+    path = certificates["exhaustive"]
+    monkeypatch.chdir(path.parent.parent)
+    original = path.read_text()
+    data = json.loads(original)
+    assert data["synthesis"]["refinement"]["stopped_by"] == "--refine"
+    try:
+        for stop in ("certified" if not data["certified"] else "the memory budget at K = 4 (made up)",
+                     "because I said so"):
+            edited = copy.deepcopy(data)
+            edited["synthesis"]["refinement"]["stopped_by"] = stop
+            path.write_text(json.dumps(edited))
+            if stop == "because I said so" or not data["certified"]:
+                assert _outcome(path)[0] == "rejected", stop
+    finally:
+        path.write_text(original)
+
+
+GP_MODEL = ('model m\nstate x in [0, 4] step 1\ninput u in [0, 1] step 1\ndynamics { x\' = x + u }\n'
+            'noise gaussian std 0.5\nerror gp "e.csv"\n')
+
+
+def _gp_data(drift):
+    rows = [f"{x},{u},{drift}" for x in (0.5, 1.5, 2.5, 3.5) for u in (0, 1)]
+    return "x,u,g_x\n" + "\n".join(rows * 2) + "\n"
+
+
+def test_a_gp_certificate_of_other_data_is_rejected(tmp_path, monkeypatch):
+    """files.error pointing at another CSV (with its own digest) while the model names e.csv: the
+    posterior would be rebuilt from data the model does not declare."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "m.nnm").write_text(GP_MODEL)
+    (tmp_path / "e.csv").write_text(_gp_data(-0.4))
+    (tmp_path / "other.csv").write_text(_gp_data(0.0))
+    (tmp_path / "s.ltl").write_text("region a = x in [3, 4]\nrequire F[0,2] a\nprobability >= 0.5\n")
+    code = main(["m.nnm", "s.ltl", "--exhaustive", "--mc", "100", "--no-report", "--quiet", "--out", "o"],
+                out=io.StringIO(), err=io.StringIO())
+    assert code in (0, 1)
+    path = tmp_path / "o" / CERTIFICATE_FILE
+    assert verify(path).ok
+    data = json.loads(path.read_text())
+    data["files"]["error"] = {"path": "../other.csv", "sha256": sha256(tmp_path / "other.csv")}
+    path.write_text(json.dumps(data, indent=2))
+    result = verify(path)
+    assert not result.ok and [c.name for c in result.failures] == ["model error file"]
+
+
+def test_the_data_files_a_model_names_follow_the_file_rules(certificates, tmp_path, monkeypatch):
+    """A model naming a file outside the allowed folders that is no .csv (/etc/shadow, say): verify
+    refuses it before the model's checks would open it."""
+    path = certificates["exhaustive"]
+    monkeypatch.chdir(path.parent.parent)
+    original = path.read_text()
+    model = path.parent.parent / "plane.nnm"
+    text = model.read_text()
+    secret = tmp_path / "elsewhere" / "secret"
+    secret.parent.mkdir()
+    secret.write_text("x,u,g_x\n")
+    opened = []
+    real_open = type(secret).open
+
+    def watched(self, *args, **kwargs):
+        opened.append(os.path.realpath(self))
+        return real_open(self, *args, **kwargs)
+
+    try:
+        model.write_text(text + f'error gp "{secret}"\n')
+        data = json.loads(original)
+        data["files"]["model"]["sha256"] = sha256(model)
+        path.write_text(json.dumps(data))
+        monkeypatch.setattr(type(secret), "open", watched)
+        with pytest.raises(Diagnostic) as caught:
+            verify(path)
+        assert caught.value.code == "E505" and "the model's error file" in str(caught.value)
+        assert str(secret) not in opened
+    finally:
+        monkeypatch.undo()
+        model.write_text(text)
         path.write_text(original)
