@@ -12,7 +12,7 @@ import functools
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 MAX_FILE_BYTES = 1 << 20  # a model or specification file larger than 1 MiB is refused (E008)
 MAX_REPORTED = 50  # the most problems one pass reports; the rest are counted ("... and N more")
@@ -169,6 +169,11 @@ class Diagnostic(Exception):
         self.also = tuple(also)
         self.omitted = omitted  # further problems of the same pass, counted but not reported
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # its keyword-only code cannot go through Exception's default (positional) pickling; a Ray
+        # worker's warning or refusal travels to the driver this way
+        return (_restore_diagnostic, (type(self), self.args, dict(self.__dict__)))
+
     @property
     def path(self) -> str | None:
         return self.span.source.path if self.span else None
@@ -237,6 +242,13 @@ class SpecError(Diagnostic):
 
 class DomainError(Diagnostic):
     """An expression leaves the domain of a function (log, sqrt, division, tan) over a box."""
+
+
+def _restore_diagnostic(cls: type[Diagnostic], args: tuple[Any, ...], state: dict[str, Any]) -> Diagnostic:
+    d = cls.__new__(cls)
+    Exception.__init__(d, *args)
+    d.__dict__.update(state)
+    return d
 
 
 class DiagnosticWarning(Diagnostic):

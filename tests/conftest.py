@@ -15,6 +15,12 @@ MODELS = ROOT / "models"
 # every JSON document the CLI prints during the tests (in-process and in subprocesses, which inherit
 # it) is validated against the shipped JSON Schema first (nnsynth_spec/contract.py)
 os.environ["NNSYNTH_CHECK_JSON"] = "1"
+# Under pytest-xdist (`make test` runs two workers on two cores) each worker computes on one thread:
+# torch's and the BLAS's own threads would otherwise oversubscribe the cores. Set before numpy and
+# torch are first imported; the subprocesses tests start inherit it.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
 DATA = Path(__file__).resolve().parent / "data"
 
 settings.register_profile("default", deadline=None, max_examples=200,

@@ -37,10 +37,21 @@ def toy_certificate(folder, *, refine: int, samples: int, seed: int):
     return write(cert, folder / "out", mp, sp), cert, mp, sp
 
 
+@pytest.fixture(scope="module")
+def _master(tmp_path_factory):
+    """The toy's certificate, synthesised and certified once for the module."""
+    folder = tmp_path_factory.mktemp("master")
+    return folder, toy_certificate(folder, refine=2, samples=2000, seed=5)[1]
+
+
 @pytest.fixture
-def written(tmp_path, monkeypatch):
+def written(_master, tmp_path, monkeypatch):
+    """A copy of the master certificate's folder (model, spec, out/) for a test to edit: its files
+    name each other relative to it."""
+    folder, cert = _master
+    shutil.copytree(folder, tmp_path, dirs_exist_ok=True)
     monkeypatch.chdir(tmp_path)  # verify reads files below the current folder or the certificate's
-    return toy_certificate(tmp_path, refine=2, samples=2000, seed=5)
+    return tmp_path / "out" / CERTIFICATE_FILE, cert, tmp_path / "plane.nnm", tmp_path / "reach.ltl"
 
 
 def test_schema_has_the_documented_keys(written):
@@ -51,7 +62,8 @@ def test_schema_has_the_documented_keys(written):
             "synthesis", "threshold", "expected_cost"} <= set(data)
     assert data["expected_cost"] is None  # the model declares no cost
     assert {"lambda", "horizon", "measure", "lipschitz_f", "l_tau", "value", "holds"} <= set(data["margin"])
-    assert {"v_lo_avg", "v_lo_min", "holds", "refine", "device"} <= set(data["interval"]) and data["interval"]["device"] == "cpu"
+    assert {"v_lo_avg", "v_lo_min", "holds", "refine", "device"} <= set(data["interval"])
+    assert data["interval"]["device"] == "cpu"
     assert {"samples", "successes", "ci_low", "ci_high", "seed"} <= set(data["monte_carlo"])
     assert set(data["files"]) == {"model", "spec", "controller"}
     assert all(len(f["sha256"]) == 64 for f in data["files"].values())

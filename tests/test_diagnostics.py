@@ -202,3 +202,19 @@ def test_messages_hints_and_internal_errors_escape_what_they_echo():
     d = UsageError("unrecognized arguments: \x1b[2J\u2028x", hint="not \x9b here")
     assert d.render() == "error[E011]: unrecognized arguments: \\x1b[2J\\u2028x\n  hint: not \\x9b here"
     assert _raw_controls(InternalError(OSError("cannot open a\rb")).render()) == []
+
+
+def test_diagnostics_survive_pickling():
+    """A Ray worker's warning or refusal reaches the driver pickled (its keyword-only code broke
+    Exception's pickling: exit 3 for a model with a warning under --workers)."""
+    import pickle
+
+    from nnsynth_spec.diagnostics import DiagnosticWarning, ResourceError, Source, Span
+
+    source = Source("m.nnm", "model m\nstate x in [0, 1] step 0.5\n")
+    for d in (Diagnostic("bad", Span(source, 2, 1, 2, 6), code="E101", hint="fix it"),
+              DiagnosticWarning("odd", None, code="W303"),
+              ResourceError("too big", None, code="E605", needed=2.0, limit=1.0, unit="bytes", knob="--max-memory")):
+        back = pickle.loads(pickle.dumps(d))
+        assert type(back) is type(d) and back.render() == d.render() and back.code == d.code
+        assert str(back) == str(d) and getattr(back, "needed", None) == getattr(d, "needed", None)
