@@ -223,10 +223,13 @@ def render_run(s: dict) -> str:
 
 def _cost_lines(c: dict) -> list[str]:
     """The expected cost J (docs/objectives.md, "Cost"): how it was weighed and what the controller spends."""
-    how = {"lexicographic": f"lexicographic: the best V within {c['tolerance']:.3g}, then the least J",
-           "constrained": f"constrained: the least J with V_avg >= p, Lagrangian weight {c['weight']:.4g} "
-                          f"after {len(c['probes'])} probes",
-           "off": "not weighed (--cost off)"}[c["method"]]
+    if c["method"] == "lexicographic":
+        how = f"lexicographic: the best V within {c['tolerance']:.3g}, then the least J"
+    elif c["method"] == "constrained":
+        how = (f"constrained: the least J with V_avg >= p, Lagrangian weight {c['weight']:.4g} after "
+               f"{len(c['probes'])} probes")
+    else:  # off: no tolerance, no weight (each formatted only where it exists)
+        how = "not weighed (--cost off)"
     out = [f"  cost        J = E Σ c(x_t, u_t), c = {c['expression']}; {how}",
            f"              J_avg {c['j_avg']:.6g} (abstraction), sound enclosure [{c['j_lo_avg']:.6g}, "
            f"{c['j_hi_avg']:.6g}] over the init cells"]

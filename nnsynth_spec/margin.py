@@ -81,13 +81,16 @@ class Margin:
 
     def needed_diameter(self, v_avg: float, p: float) -> float | None:
         """The λ that would make the margin rule hold with this V_avg: (V_avg - p) / (H 𝒜 L_τ); None
-        when no λ can (V_avg does not exceed p, or L_τ is unknown)."""
+        when no λ can (V_avg does not exceed p, or L_τ is unknown), or when the quotient overflows (a
+        subnormal H 𝒜 L_τ: no finite λ is needed)."""
         if self.l_tau is None or not v_avg > p:
             return None
         scale = self.horizon * self.measure * self.l_tau
         if scale <= 0 or not math.isfinite(scale):
             return 0.0 if scale > 0 else None
-        return max(0.0, (v_avg - p) / scale)
+        with np.errstate(over="ignore"):
+            lam = max(0.0, (v_avg - p) / scale)
+        return lam if math.isfinite(lam) else None
 
     def needed_cells(self, v_avg: float, p: float, model: Model) -> float:
         """Cells of a grid refined uniformly (all steps scaled alike) to the needed λ."""

@@ -75,3 +75,19 @@ def test_a_run_prints_nothing_raw(tmp_path, monkeypatch):
     assert _raw_controls(out.getvalue()) == [] and _raw_controls(err.getvalue()) == [], (out.getvalue(),
                                                                                          err.getvalue())
     assert "pl\\x1b[2Jane\\x0d.nnm" in out.getvalue() and "o\\x1b]0;title\\x07ut/certificate.json" in out.getvalue()
+
+
+@pytest.mark.parametrize("method, line", [
+    ("off", "not weighed (--cost off)"),
+    ("lexicographic", "lexicographic: the best V within 0.01, then the least J"),
+    ("constrained", "constrained: the least J with V_avg >= p, Lagrangian weight 0.5 after 2 probes"),
+])
+def test_the_cost_line_of_each_method(method, line):
+    """--cost off has no tolerance and no weight (None): formatting them ended in exit 3 (found by the
+    end-to-end fuzzer of valid models)."""
+    from nnsynth_spec.console import _cost_lines
+
+    c = {"method": method, "tolerance": 0.01 if method == "lexicographic" else None,
+         "weight": 0.5 if method == "constrained" else None, "probes": [{}, {}] if method == "constrained" else [],
+         "expression": "u^2", "j_avg": 1.0, "j_lo_avg": 0.5, "j_hi_avg": 2.0, "mc_mean": None}
+    assert line in _cost_lines(c)[0]

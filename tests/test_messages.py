@@ -3,7 +3,9 @@ region no cell fits wholly is a warning that says what grid would fit one."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import math
 
 import pytest
 
@@ -65,6 +67,10 @@ def test_no_needed_lambda_when_v_does_not_exceed_p():
     mg = margin(model, 5)
     assert mg.needed_diameter(0.4, 0.5) is None and mg.needed_diameter(0.5, 0.5) is None
     assert mg.needed_diameter(0.6, 0.5) > 0
+    # a subnormal H·𝒜·L_τ overflowed the quotient to inf, which no certificate holds (found by the
+    # end-to-end fuzzer of valid models: exit 3 while writing the certificate)
+    tiny = dataclasses.replace(mg, l_tau=5e-324)
+    assert tiny.needed_diameter(0.6, 0.0) is None and tiny.needed_cells(0.6, 0.0, model) == math.inf
 
 
 def test_searched_per_cell_never_exceeds_the_inputs():
