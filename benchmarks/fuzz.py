@@ -772,6 +772,8 @@ def check_run(run: Run, files: dict[str, bytes], limit: float) -> None:
     if run.rc not in (0, 1, 2, 3):
         run.problems.append(f"exit {run.rc}")
         run.signature = run.signature or f"exit {run.rc}"
+    from nnsynth_spec.diagnostics import printable  # what a quote shows of a line: controls escaped
+
     lines = err.split("\n")
     found_error = None
     for k, line in enumerate(lines):
@@ -793,13 +795,13 @@ def check_run(run: Run, files: dict[str, bytes], limit: float) -> None:
         elif not 1 <= n <= len(src):
             problem = f"line {n} is past the end of the file ({len(src)} lines)"
         else:
-            want = src[n - 1]
+            want = printable(src[n - 1], keep="\t")  # quoted as a terminal may show it: controls escaped
             q = QUOTE.fullmatch(lines[k + 1]) if k + 1 < len(lines) else None
             if q is None:
                 problem = None if want == "" else "no quoted line"
             elif int(q[1]) != n:
                 problem = f"quotes line {q[1]} for line {n}"
-            elif q[2] == want or (n == 1 and q[2] == want.removeprefix("\ufeff")):
+            elif q[2] == want or (n == 1 and q[2] == printable(src[0].removeprefix("\ufeff"), keep="\t")):
                 problem = None
             else:
                 problem = "quoted line differs"

@@ -248,8 +248,8 @@ def _action_maps(model: Model, spec: Spec, automaton: Automaton, grid: UniformGr
 
     from .montecarlo import region_masks
 
-    if len(sl.dims) != 2 or not layers or not len(layers[0]):
-        return None
+    if len(sl.dims) != 2 or not layers or not len(layers[0]) or not len(controller):
+        return None  # (no step: a spec decided at x_0 applies no input)
     centres = grid.centres()
     q0 = automaton.step_masks(automaton.initial, region_masks(spec, centres))
     index = np.full(grid.n_cells, -1, dtype=np.int64)
@@ -434,9 +434,12 @@ def _automaton_figure(automaton: Automaton) -> Figure | None:
 
 def _cost_rows(c: Any) -> list[tuple[str, str]]:
     """The expected_cost section as key/value rows (docs/objectives.md, "Cost")."""
-    how = {"lexicographic": f"lexicographic: the best V within {c.tolerance:.3g}, then the least J",
-           "constrained": f"constrained: the least J with V_avg >= p (Lagrangian weight {c.weight:.6g})",
-           "off": "not weighed by the synthesis (--cost off)"}[c.method]
+    if c.method == "lexicographic":
+        how = f"lexicographic: the best V within {c.tolerance:.3g}, then the least J"
+    elif c.method == "constrained":
+        how = f"constrained: the least J with V_avg >= p (Lagrangian weight {c.weight:.6g})"
+    else:  # off: no tolerance, no weight (each formatted only where it exists)
+        how = "not weighed by the synthesis (--cost off)"
     rows = [("cost c(x, u)", c.expression), ("method", how),
             ("J_avg (abstraction)", f"{c.j_avg:.6g}"),
             ("sound enclosure (avg over init)", f"[{c.j_lo_avg:.6g}, {c.j_hi_avg:.6g}]")]

@@ -6,6 +6,7 @@ the modules a refusal never reaches (Ray), not by time."""
 from __future__ import annotations
 
 import io
+import os
 import subprocess
 import sys
 import tracemalloc
@@ -132,7 +133,7 @@ def test_the_rl_trajectories_are_in_the_memory_plan(files):
 
 
 RL_SCRIPT = """
-import resource, torch
+import torch
 torch.set_num_threads(1)
 from nnsynth_spec import limits, load_model, load_spec
 from nnsynth_spec.bellman import Problem
@@ -144,15 +145,22 @@ part = limits.synthesis_estimate(limits.Geometry.of(m), plan.product, 8 << 30, e
                                  rl_samples=8000).parts[limits.RL_PART]
 problem = Problem(m, s)
 net = PolicyNet(m, s.horizon, _widest_layer(problem), (128, 128))
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+def status(key):
+    with open("/proc/self/status") as fh:
+        return next(int(line.split()[1]) << 10 for line in fh if line.startswith(key + ":"))
+base = status("VmRSS")
+with open("/proc/self/clear_refs", "w") as fh:  # the peak (VmHWM) from here on, not the set-up's
+    fh.write("5")
 reinforce(net, problem, steps=1, samples=8000, learning_rate=1e-3, seed=0)
-print(part, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base)
+print(part, status("VmHWM") - base)
 """
 
 
+@pytest.mark.skipif(not os.access("/proc/self/clear_refs", os.W_OK), reason="needs Linux's /proc/self/clear_refs")
 def test_the_rl_estimate_bounds_the_measured_peak():
     """torch's allocations are not tracemalloc's: the peak resident memory of one policy-gradient step
-    stays below the plan's part for it."""
+    (Linux's VmHWM, reset when the step starts: the process's earlier peak is not the step's) stays
+    below the plan's part for it."""
     out = subprocess.run([sys.executable, "-c", RL_SCRIPT], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr
     estimate, measured = (int(x) for x in out.stdout.split())

@@ -27,6 +27,7 @@ from hypothesis import strategies as st
 
 from nnsynth_spec import load_model, load_spec
 from nnsynth_spec.cli import main
+from nnsynth_spec.diagnostics import printable
 from nnsynth_spec.expr import to_source as expr_source
 from nnsynth_spec.formula import to_source as formula_source
 
@@ -225,7 +226,7 @@ def check(argv: list[str], files: dict[str, bytes]) -> int:
         n = int(m["line"])
         _require(source is not None, f"a position in a file that is not UTF-8\n{context}")
         _require(1 <= n <= len(source), f"line {n} is past the end ({len(source)} lines)\n{context}")
-        want = source[n - 1]
+        want = printable(source[n - 1], keep="\t")  # quoted as a terminal may show it: controls escaped
         quote = QUOTE.fullmatch(lines[k + 1]) if k + 1 < len(lines) else None
         if want == "":
             _require(quote is None or quote[2] == "",
@@ -233,7 +234,7 @@ def check(argv: list[str], files: dict[str, bytes]) -> int:
             continue
         _require(quote is not None, f"line {n} ({want[:80]!r}) is not quoted after {line[:200]!r}\n{context}")
         _require(int(quote[1]) == n, f"quotes line {quote[1]} for line {n}\n{context}")
-        _require(quote[2] == want or (n == 1 and quote[2] == want.removeprefix("\ufeff")),
+        _require(quote[2] == want or (n == 1 and quote[2] == printable(source[0].removeprefix("\ufeff"), keep="\t")),
                  f"quotes {quote[2][:120]!r} as line {n}, which is {want[:120]!r}\n{context}")
     if rc == 2:
         _require(first_error is not None, f"exit 2 without an error[E...] code\n{context}")

@@ -126,3 +126,24 @@ def test_a_drawn_trajectory_stops_where_the_spec_is_decided():
     automaton = Automaton(parse_formula("F[0,3] goal"), ["goal"])
     masks = np.array([[0, 0, 0], [0, 1, 0], [1, 0, 0], [0, 0, 0]])  # (t, trajectory): bit 0 = goal
     assert decided_at(automaton, masks).tolist() == [2, 1, 3]  # reached at t = 2, t = 1; never: the end
+
+
+TWO_D_COST = ("model m\nstate x1 in [0, 4] cells 4\nstate x2 in [0, 4] cells 4\ninput u in [-1, 1] points 3\n"
+              "dynamics {\n  x1' = x1 + u\n  x2' = x2\n}\nnoise gaussian std 0.5\ncost u^2\n")
+
+
+@pytest.mark.parametrize("spec, options", [
+    ("region goal = x1 in [3, 4]\nrequire F[0,2] goal\nprobability >= 0.5\n", ["--cost", "off"]),
+    ("region goal = x1 in [3, 4]\nhorizon 0\nrequire F goal\nprobability >= 0.1\n", []),
+])
+def test_the_report_of_cost_off_and_of_a_spec_decided_at_x0(tmp_path, monkeypatch, spec, options):
+    """Both ended in exit 3 while the report was drawn (found by benchmarks/fuzz.py --valid): --cost
+    off has no tolerance to print, and a spec of depth 0 no step whose actions a map could show."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "m.nnm").write_text(TWO_D_COST)
+    (tmp_path / "s.ltl").write_text(spec)
+    err = io.StringIO()
+    code = main(["m.nnm", "s.ltl", "-e", "--mc", "50", "-q", "-o", "o", *options], out=io.StringIO(), err=err)
+    assert code in (0, 1), err.getvalue()
+    page = (tmp_path / "o" / "report.html").read_text()
+    assert "Traceback" not in err.getvalue() and "<html" in page
