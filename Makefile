@@ -29,8 +29,11 @@ demo: $(STAMP)
 	$(BIN)/nnsynth-check models/robot2d/robot2d.nnm models/robot2d/reach-avoid.ltl
 	$(BIN)/nnsynth-check verify nnsynth-out/robot2d-reach-avoid/certificate.json
 
+# two pytest-xdist workers, one file each at a time (module fixtures built once); PYTEST_ARGS adds
+# options, e.g. `make test PYTEST_ARGS="-n 0"` for one process
+PYTEST_ARGS ?=
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check nnsynth_spec tests benchmarks

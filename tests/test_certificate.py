@@ -195,8 +195,8 @@ def test_cli_run_writes_and_verify_reads(tmp_path, monkeypatch):
     assert "verified: " in out2.getvalue()
     # a threshold the bound cannot meet: not certified, exit 1, and verify agrees
     sp.write_text(SPEC.format(p=0.99))
-    assert main([str(mp), str(sp), "--exhaustive", "--out", str(folder), "--mc", "200"],
-                out=io.StringIO(), err=err) == 1
+    assert main([str(mp), str(sp), "--exhaustive", "--out", str(folder), "--mc", "200", "--refine", "1"],
+                out=io.StringIO(), err=err) == 1  # (on the model's grid: auto would refine it to the cell budget)
     out3 = io.StringIO()
     assert main(["verify", str(folder / CERTIFICATE_FILE)], out=out3, err=err) == 1
     assert "verified: not certified" in out3.getvalue()

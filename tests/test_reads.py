@@ -89,3 +89,13 @@ def test_the_lock_survives_a_holder_that_removed_it_meanwhile(tmp_path):
         with exclusive(tmp_path):
             pass
     assert getattr(caught.value, "code", None) == "E021"
+
+
+def test_a_byte_order_mark_before_a_csv_header_is_no_part_of_it(tmp_path):
+    """Spreadsheet programs write one; the model's check of the header refused it (E241)."""
+    from nnsynth_spec import load_model
+
+    (tmp_path / "e.csv").write_bytes(b"\xef\xbb\xbfx,u,g_x\n0.5,0,0.1\n1.5,1,0.1\n")
+    (tmp_path / "m.nnm").write_text('model m\nstate x in [0, 2] step 1\ninput u in [0, 1] step 1\n'
+                                    'dynamics { x\' = x + u }\nnoise gaussian std 0.5\nerror gp "e.csv"\n')
+    assert load_model(tmp_path / "m.nnm").error is not None
