@@ -67,8 +67,8 @@ def margin_section(mg: Margin, v: float, p: float, model: Model, everywhere: boo
         lipschitz_f=mg.lipschitz_f, lipschitz_source=source, lipschitz_declared=mg.lipschitz_declared,
         lipschitz_derived=mg.lipschitz_derived, lipschitz_unavailable=mg.unavailable, sound=mg.sound,
         l_tau=mg.l_tau, value=mg.value, vacuous=mg.vacuous, estimated=mg.estimated, compared=which,
-        needed_lambda=lam, needed_cells=None if not math.isfinite(cells) else math.ceil(cells), holds=bool(holds),
-        reason=reason, seconds=seconds)
+        needed_lambda=lam, needed_cells=math.ceil(cells) if cells < 2**63 else None,  # (a certificate's ints: 64 bits)
+        holds=bool(holds), reason=reason, seconds=seconds)
 
 
 def monte_carlo_section(mc: Any, samples: int, seed: int, p: float) -> MonteCarloSection:

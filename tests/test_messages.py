@@ -71,6 +71,14 @@ def test_no_needed_lambda_when_v_does_not_exceed_p():
     # end-to-end fuzzer of valid models: exit 3 while writing the certificate)
     tiny = dataclasses.replace(mg, l_tau=5e-324)
     assert tiny.needed_diameter(0.6, 0.0) is None and tiny.needed_cells(0.6, 0.0, model) == math.inf
+    # a grid of 10^22 cells is no 64-bit integer, which is all a certificate holds (its own writer
+    # wrote one that verify refused, E504: found by benchmarks/fuzz.py --valid)
+    from nnsynth_spec.verdicts import margin_section
+
+    steep = dataclasses.replace(mg, l_tau=1e12)
+    assert steep.needed_cells(0.6, 0.5, model) >= 2**63
+    assert margin_section(steep, 0.6, 0.5, model, False, 0.0).needed_cells is None
+    assert margin_section(mg, 0.6, 0.5, model, False, 0.0).needed_cells == math.ceil(mg.needed_cells(0.6, 0.5, model))
 
 
 def test_searched_per_cell_never_exceeds_the_inputs():
