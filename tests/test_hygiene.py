@@ -54,7 +54,8 @@ OUTSIDE = re.compile(r"\b(DESIGN|LANGUAGE|BENCHMARKS|STYLE)\.md\b|\.\./shared\b|
 def _repository_text_files():
     skip = {".git", ".venv", "node_modules", "__pycache__", ".pytest_cache", ".hypothesis", "build", "dist"}
     for path in ROOT.rglob("*"):
-        if path.is_file() and not (skip & set(path.relative_to(ROOT).parts)) and (
+        parts = path.relative_to(ROOT).parts
+        if path.is_file() and not (skip & set(parts)) and not any(p.startswith(".venv") for p in parts) and (
                 path.suffix in TEXT_SUFFIXES or path.name in ("Makefile", "run")):
             yield path
 
