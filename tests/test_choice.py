@@ -23,7 +23,7 @@ def test_the_estimates_follow_the_work():
     settings = guided_settings(model, {})
     assert settings["expert_rows"] == 1936 and settings["local_actions"] == 10
     seconds, path = C.exhaustive_seconds(p)
-    assert path == "contraction" and 0 < seconds < 10
+    assert path == "contraction" and 0 < seconds < 10  # an estimate from the shapes and fitted rates, not a timing
     one, two = C.guided_seconds(p, {**settings, "iterations": 1}), C.guided_seconds(p, {**settings, "iterations": 2})
     assert 0 < one < two  # every round counted
     assert C.guided_seconds(p, {**settings, "iterations": 1, "local_actions": 5}) < one  # fewer local actions
