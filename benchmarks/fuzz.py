@@ -58,6 +58,7 @@ from collections import Counter, defaultdict, deque
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from pathlib import Path
+from typing import Sequence
 
 # ---------------------------------------------------------------------------------------------
 # Seed files: tiny grids, so that a file that passes the checks synthesises in well under a second.
@@ -937,8 +938,11 @@ class Pool:
             s.kill()
 
 
-def campaign(args) -> int:
-    stopping = []  # SIGINT / SIGTERM / --max-minutes: finish the runs under way, then print the table
+def _start(args, prefix: str) -> tuple[list[str], Path, Path, Sequence[int]]:
+    """What both campaigns set up: a stop flag that SIGINT / SIGTERM set (finish the runs under way,
+    then print the table; a second signal gives up at once), the scratch folder, the failures folder
+    (emptied, unless --only re-runs cases into it) and the case indices."""
+    stopping: list[str] = []
 
     def stop_signal(*_):
         if stopping:  # a second signal: give up at once (the workers are still stopped)
@@ -947,12 +951,18 @@ def campaign(args) -> int:
 
     signal.signal(signal.SIGTERM, stop_signal)
     signal.signal(signal.SIGINT, stop_signal)
-    root = Path(tempfile.mkdtemp(prefix="nnsynth-fuzz-"))
+    root = Path(tempfile.mkdtemp(prefix=prefix))
     failures_dir = Path(args.failures)
     if failures_dir.exists() and not args.only:
         shutil.rmtree(failures_dir)
     failures_dir.mkdir(parents=True, exist_ok=True)
     indices = [int(i) for i in args.only.split(",")] if args.only else range(args.count)
+    return stopping, root, failures_dir, indices
+
+
+def campaign(args) -> int:
+    # --max-minutes also stops it (stopping), like a signal
+    stopping, root, failures_dir, indices = _start(args, "nnsynth-fuzz-")
     cases = {}
     results: dict[int, list[Run]] = defaultdict(list)
     all_runs: list[Run] = []
@@ -1789,21 +1799,7 @@ def _exit2_cause(err: str) -> str:
 
 
 def valid_campaign(args) -> int:
-    stopping = []
-
-    def stop_signal(*_):
-        if stopping:
-            raise SystemExit(143)
-        stopping.append("signal")
-
-    signal.signal(signal.SIGTERM, stop_signal)
-    signal.signal(signal.SIGINT, stop_signal)
-    root = Path(tempfile.mkdtemp(prefix="nnsynth-fuzz-valid-"))
-    failures_dir = Path(args.failures)
-    if failures_dir.exists() and not args.only:
-        shutil.rmtree(failures_dir)
-    failures_dir.mkdir(parents=True, exist_ok=True)
-    indices = [int(i) for i in args.only.split(",")] if args.only else range(args.count)
+    stopping, root, failures_dir, indices = _start(args, "nnsynth-fuzz-valid-")
     cases: dict[int, ValidCase] = {}
     runs: list[Run] = []
     signatures: Counter = Counter()
